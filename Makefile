@@ -1,0 +1,41 @@
+# Two entry points on a fresh machine: `make demo` and `make test`. Both set up .venv first
+# (idempotent: a stamp file records that pyproject.toml is installed).
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test lint protos bench clean
+
+$(STAMP): pyproject.toml
+	bash scripts/system_deps.sh
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	# The CPU build on local disk; a looser spec would pull a multi-GB CUDA build.
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e ".[sim,dev]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: setup
+	$(VENV)/bin/agentic-exec rollout --suite libero_spatial --tasks 0-9 --episodes 5
+
+test: setup
+	$(PY) scripts/gen_protos.py --check
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -ra
+
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+protos: setup
+	$(PY) scripts/gen_protos.py
+
+bench: setup
+	$(PY) benchmarks/bench_action_server.py
+	$(PY) benchmarks/bench_steps_per_second.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

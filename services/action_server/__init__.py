@@ -1,0 +1,1 @@
+"""The gRPC ActionServer: a thin servicer over a PolicyBackend chosen by name."""

@@ -1,0 +1,1 @@
+"""Simulation workers: LIBERO episodes driven by an action server."""

@@ -1,0 +1,79 @@
+"""`agentic-exec rollout`: command-line front end of sim_worker.rollout."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from sim_worker.disturbance import DisturbanceConfig
+from sim_worker.suites import SUITES, TaskSelectionError, parse_task_range
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "rollout",
+        help="run LIBERO episodes with actions from an action server",
+        description="Run LIBERO episodes in parallel workers with actions from an action server (one is started "
+        "unless --policy-server is given), print a per-task success table and write a run directory "
+        "(config.json, episodes.jsonl, episodes/*.npz, summary.json, success.png).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--suite", default="libero_spatial", choices=SUITES, help="LIBERO suite")
+    p.add_argument("--tasks", default="0-9", help="task indices: '0-9', '0,3,7' or 'all'")
+    p.add_argument("--episodes", type=int, default=5, help="episodes per task (initial states 0, 1, ...)")
+    p.add_argument("--disturb", action="store_true", help="inject one 5-step U(-3,3) action disturbance per episode")
+    p.add_argument("--disturb-window", default="0.0,0.5", metavar="START,END",
+                   help="fractions of the step budget between which the disturbance starts")
+    p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1),
+                   help="parallel simulation worker processes (0: run in this process)")
+    p.add_argument("--policy-server", metavar="HOST:PORT", help="use a running action server instead of starting one")
+    p.add_argument("--backend", default="scripted", help="backend of the action server started here")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="backend option, repeatable (e.g. noise=0)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of disturbances and policy noise")
+    p.add_argument("--run-dir", type=Path, help="output directory (default runs/<time>-rollout-<suite>)")
+    p.add_argument("--call-timeout", type=float, default=10.0, help="deadline of each action-server call, seconds")
+    p.add_argument("--no-save-episodes", action="store_true", help="skip the per-episode .npz files")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def run(args) -> int:
+    from rich.console import Console
+
+    from services.action_server.cli import parse_options
+    from sim_worker.report import plot_success, print_report
+    from sim_worker.rollout import RolloutConfig, RolloutError, run_rollout
+
+    console = Console(stderr=True)
+    try:
+        start, _, end = args.disturb_window.partition(",")
+        cfg = RolloutConfig(
+            suite=args.suite,
+            tasks=parse_task_range(args.tasks),
+            episodes=args.episodes,
+            disturbance=DisturbanceConfig(enabled=args.disturb, window=(float(start), float(end or 1.0))),
+            workers=args.workers,
+            policy_server=args.policy_server,
+            backend=args.backend,
+            backend_options=parse_options(args.option),
+            seed=args.seed,
+            run_dir=args.run_dir,
+            call_timeout_s=args.call_timeout,
+            save_episodes=not args.no_save_episodes,
+        )
+    except (ValueError, TaskSelectionError) as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        return 2
+    try:
+        summary = run_rollout(cfg, progress=not args.no_progress)
+    except RolloutError as exc:
+        console.print(f"[red]rollout failed:[/red] {exc}")
+        return 1
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted[/yellow]; partial results are in " + str(cfg.run_dir))
+        return 130
+    plot_success(summary, cfg.run_dir / "success.png")
+    print_report(summary, Console())
+    return 0 if summary["episodes"] else 1

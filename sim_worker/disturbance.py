@@ -1,0 +1,52 @@
+"""Action disturbances (SPEC §1.4): once per episode, at a uniformly random step, the
+low-level action is replaced by noise U(-magnitude, magnitude) on every dimension for
+`duration` consecutive steps. Seeded, so an episode's disturbance is reproducible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """Settings of the disturbance setting. Validated on construction."""
+
+    enabled: bool = False
+    duration: int = 5
+    magnitude: float = 3.0
+    #: Start step drawn uniformly from [window[0], window[1]] x step budget. The default covers
+    #: the first half of the budget: the scripted expert and strong VLAs finish most successful
+    #: episodes in about half of it, and a disturbance after the task is done tests nothing.
+    window: tuple[float, float] = (0.0, 0.5)
+
+    def __post_init__(self):
+        lo, hi = self.window
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"disturbance window must satisfy 0 <= start <= end <= 1, got {self.window}")
+        if self.duration <= 0 or self.magnitude <= 0:
+            raise ValueError("disturbance duration and magnitude must be > 0")
+
+
+class DisturbanceSchedule:
+    """The disturbance of one episode: which steps, and the noise that replaces the action."""
+
+    def __init__(self, cfg: DisturbanceConfig, budget: int, seed: int):
+        self.cfg = cfg
+        rng = np.random.default_rng(seed)
+        lo = int(round(cfg.window[0] * budget))
+        hi = max(lo, min(int(round(cfg.window[1] * budget)), budget - cfg.duration))
+        self.start: int | None = int(rng.integers(lo, hi + 1)) if cfg.enabled else None
+        self._rng = rng
+
+    def active(self, step: int) -> bool:
+        return self.start is not None and self.start <= step < self.start + self.cfg.duration
+
+    def apply(self, step: int, action: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The action to execute at `step`, and whether it was replaced by noise."""
+        if not self.active(step):
+            return action, False
+        noise = self._rng.uniform(-self.cfg.magnitude, self.cfg.magnitude, size=np.shape(action))
+        return noise.astype(np.float32), True

@@ -1,0 +1,164 @@
+"""A gymnasium-style LIBERO environment that speaks the project's Observation.
+
+`reset()` restores one of the benchmark's fixed initial states with a soft reset
+(`hard_reset=False` + `set_init_state`, tens of milliseconds instead of seconds) and runs the
+settle steps; `step()` returns `(obs, reward, terminated, truncated, info)`. Cameras are
+rendered only when asked for, so the CPU default path is state based.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from agentic_exec.observation import Observation
+from sim_worker.contact import DEFAULT_THRESHOLD_N, ContactSensor
+from sim_worker.suites import SETTLE_STEPS, STEP_BUDGETS, TaskSelectionError, init_states, task_info
+
+log = logging.getLogger(__name__)
+
+#: Our camera names -> robosuite camera names.
+CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
+NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
+
+
+@dataclass
+class LiberoEnvConfig:
+    """Which task to run and what to observe. Validated on construction."""
+
+    suite: str
+    task_index: int
+    #: camera name ("agentview", "wrist") -> (height, width); empty = state only.
+    cameras: dict[str, tuple[int, int]] = field(default_factory=dict)
+    #: Put privileged simulator state (object poses) into each Observation.
+    privileged: bool = False
+    settle_steps: int = SETTLE_STEPS
+    #: Control steps after settling before truncation; None = the suite's budget.
+    max_steps: int | None = None
+    contact_threshold_n: float = DEFAULT_THRESHOLD_N
+
+    def __post_init__(self):
+        if self.suite not in STEP_BUDGETS:
+            raise TaskSelectionError(f"unknown suite {self.suite!r}; choose one of {', '.join(STEP_BUDGETS)}")
+        unknown = set(self.cameras) - set(CAMERAS)
+        if unknown:
+            raise ValueError(f"unknown cameras {sorted(unknown)}; available: {sorted(CAMERAS)}")
+        sizes = {tuple(v) for v in self.cameras.values()}
+        if len(sizes) > 1:
+            raise ValueError(f"all cameras must share one size (robosuite renders them alike); got {sorted(sizes)}")
+        if self.max_steps is None:
+            self.max_steps = STEP_BUDGETS[self.suite]
+        if self.max_steps <= 0 or self.settle_steps < 0:
+            raise ValueError("max_steps must be > 0 and settle_steps >= 0")
+
+
+class LiberoEnv(gym.Env):
+    """One LIBERO task. Observations are `agentic_exec.observation.Observation` objects."""
+
+    metadata = {"render_modes": []}
+    action_space = gym.spaces.Box(-1.0, 1.0, shape=(7,), dtype=np.float32)
+
+    def __init__(self, cfg: LiberoEnvConfig):
+        self.cfg = cfg
+        self.task = task_info(cfg.suite, cfg.task_index)
+        self._init_states = init_states(cfg.suite, cfg.task_index)
+        t0 = time.perf_counter()
+        self._env = _make_env(self.task.bddl_file, cfg.cameras)
+        self.timings = {"construct_s": time.perf_counter() - t0}
+        self.raw = self._env.env
+        self.contact = ContactSensor(self.raw, cfg.contact_threshold_n)
+        self._privileged_fn = None
+        if cfg.privileged:
+            from sim_worker.privileged import privileged_state
+
+            self._privileged_fn = privileged_state
+        self.episode_id = ""
+        self.step_count = 0
+        self.init_state_index = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Restore an initial state and settle. options: init_state (int), episode_id (str)."""
+        super().reset(seed=seed)
+        options = options or {}
+        index = int(options.get("init_state", 0))
+        if not 0 <= index < len(self._init_states):
+            raise TaskSelectionError(
+                f"{self.task.task_id} has initial states 0-{len(self._init_states) - 1}; got {index}"
+            )
+        self.init_state_index = index
+        self.episode_id = str(options.get("episode_id", f"{self.task.task_id}/{index}"))
+        t0 = time.perf_counter()
+        self._env.reset()
+        raw_obs = self._env.set_init_state(self._init_states[index])
+        reset_s = time.perf_counter() - t0
+        self.contact.begin_calibration()
+        for _ in range(self.cfg.settle_steps):
+            raw_obs, _, _, _ = self._env.step(NOOP_ACTION)
+            self.contact.sample_bias()
+        self.contact.end_calibration()
+        self.step_count = 0
+        self.timings.update(reset_s=reset_s, settle_s=time.perf_counter() - t0 - reset_s)
+        self._raw_obs = raw_obs
+        return self._observation(raw_obs), {"contact": False, "contact_force": 0.0, "success": False}
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (7,) or not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be 7 finite numbers, got shape {action.shape}")
+        raw_obs, _, _, _ = self._env.step(action)
+        self._raw_obs = raw_obs
+        self.step_count += 1
+        success = bool(self._env.check_success())
+        contact, force = self.contact.in_contact()
+        truncated = not success and self.step_count >= self.cfg.max_steps
+        info = {"success": success, "contact": contact, "contact_force": force}
+        return self._observation(raw_obs), float(success), success, truncated, info
+
+    def state_of_robot(self) -> np.ndarray:
+        """The current proprioceptive state vector (no rendering, no copy of images)."""
+        return _proprio(self._raw_obs)
+
+    def close(self):
+        env, self._env = getattr(self, "_env", None), None
+        if env is not None:
+            env.close()
+
+    def _observation(self, raw_obs: dict) -> Observation:
+        images = {}
+        for name in self.cfg.cameras:
+            # Rotated 180 degrees, as the common VLA LIBERO evaluators feed their models.
+            images[name] = np.ascontiguousarray(raw_obs[f"{CAMERAS[name]}_image"][::-1, ::-1])
+        return Observation(
+            state=_proprio(raw_obs),
+            instruction=self.task.instruction,
+            task_id=self.task.task_id,
+            episode_id=self.episode_id,
+            step=self.step_count,
+            images=images,
+            privileged=self._privileged_fn(self.raw) if self._privileged_fn else {},
+        )
+
+
+def _proprio(raw_obs: dict) -> np.ndarray:
+    return np.concatenate(
+        [raw_obs["robot0_eef_pos"], raw_obs["robot0_eef_quat"], raw_obs["robot0_gripper_qpos"], raw_obs["robot0_joint_pos"]]
+    ).astype(np.float32)
+
+
+def _make_env(bddl_file: str, cameras: dict[str, tuple[int, int]]):
+    if cameras:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    from libero.libero.envs import OffScreenRenderEnv
+
+    kwargs = dict(bddl_file_name=bddl_file, hard_reset=False, use_camera_obs=bool(cameras))
+    if cameras:
+        height, width = next(iter(cameras.values()))
+        kwargs.update(camera_names=[CAMERAS[c] for c in cameras], camera_heights=height, camera_widths=width)
+    else:
+        kwargs.update(has_offscreen_renderer=False, camera_names=[])
+    return OffScreenRenderEnv(**kwargs)

@@ -1,0 +1,66 @@
+"""What a person sees at the end of a rollout: a per-task table and a success plot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from sim_worker.suites import task_info
+
+
+def success_table(summary: dict) -> Table:
+    """Per-task success table; the last row is the whole run."""
+    table = Table(title=f"{summary['suite']} - success per task (budget {summary['budget']} steps)")
+    for name, justify in [("task", "right"), ("instruction", "left"), ("episodes", "right"), ("success", "right"),
+                          ("rate", "right"), ("mean steps", "right"), ("disturbed", "right")]:
+        table.add_column(name, justify=justify)
+    for task, row in summary["per_task"].items():
+        instruction = task_info(summary["suite"], int(task)).instruction
+        table.add_row(task, instruction, str(row["episodes"]), str(row["successes"]), f"{row['success_rate']:.0%}",
+                      f"{row['mean_steps']:.0f}", str(row["disturbed"]))
+    table.add_section()
+    table.add_row("all", "", str(summary["episodes"]), str(summary["successes"]), f"{summary['success_rate']:.0%}",
+                  "", "")
+    return table
+
+
+def print_report(summary: dict, console: Console | None = None) -> None:
+    console = console or Console()
+    console.print(success_table(summary))
+    startup = summary.get("worker_startup") or []
+    if startup:
+        first = startup[0]
+        console.print(
+            f"worker start-up: import {first.get('import_s', 0):.1f} s, env construction "
+            f"{sum(s['construct_s'] for s in startup) / len(startup):.1f} s (mean of {len(startup)})"
+        )
+    console.print(
+        f"{summary['episodes']} episodes in {summary['wall_s']:.0f} s; {summary['steps_per_s_per_worker']:.0f} "
+        f"steps/s per worker, {summary['steps_per_s_total']:.0f} steps/s in all; mean reset "
+        f"{summary['mean_reset_s'] * 1e3:.0f} ms"
+    )
+    console.print(f"results: {summary['run_dir']}")
+
+
+def plot_success(summary: dict, path: Path) -> Path | None:
+    """Bar chart of success per task; None when matplotlib is missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    tasks = list(summary["per_task"])
+    rates = [summary["per_task"][t]["success_rate"] * 100 for t in tasks]
+    fig, ax = plt.subplots(figsize=(max(4, 0.6 * len(tasks) + 2), 3))
+    ax.bar(tasks, rates, color="#4c72b0")
+    ax.axhline(summary["success_rate"] * 100, color="#dd8452", ls="--", label=f"all: {summary['success_rate']:.0%}")
+    ax.set(xlabel="task", ylabel="success (%)", ylim=(0, 100), title=f"{summary['suite']} success per task")
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
