@@ -36,8 +36,9 @@ class DisturbanceSchedule:
     def __init__(self, cfg: DisturbanceConfig, budget: int, seed: int):
         self.cfg = cfg
         rng = np.random.default_rng(seed)
-        lo = int(round(cfg.window[0] * budget))
-        hi = max(lo, min(int(round(cfg.window[1] * budget)), budget - cfg.duration))
+        last = max(0, budget - cfg.duration)  # the whole disturbance fits in the budget
+        lo = min(int(round(cfg.window[0] * budget)), last)
+        hi = max(lo, min(int(round(cfg.window[1] * budget)), last))
         self.start: int | None = int(rng.integers(lo, hi + 1)) if cfg.enabled else None
         self._rng = rng
 

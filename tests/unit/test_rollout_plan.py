@@ -1,0 +1,82 @@
+import numpy as np
+import pytest
+
+from sim_worker.episode import episode_seed
+from sim_worker.policy import ActionQueue
+from sim_worker.rollout import RolloutConfig, plan_jobs
+from sim_worker.suites import TaskSelectionError, parse_task_id, parse_task_range
+
+
+def test_task_range_forms():
+    assert parse_task_range("0-9") == list(range(10))
+    assert parse_task_range("3") == [3]
+    assert parse_task_range("0,2-4,2") == [0, 2, 3, 4]
+    assert parse_task_range("all") == list(range(10))
+
+
+@pytest.mark.parametrize("text", ["", "a", "5-2", "0-10", "1,,2", "-3"])
+def test_bad_task_ranges_name_the_valid_ones(text):
+    with pytest.raises(TaskSelectionError, match="0-9|e.g."):
+        parse_task_range(text)
+
+
+def test_task_id_round_trip_and_errors():
+    assert parse_task_id("libero_object/7") == ("libero_object", 7)
+    with pytest.raises(TaskSelectionError, match="libero_spatial"):
+        parse_task_id("libero_nope/1")
+    with pytest.raises(TaskSelectionError, match="<suite>/<index>"):
+        parse_task_id("libero_spatial")
+
+
+def test_jobs_group_episodes_by_task_and_cover_every_episode(tmp_path):
+    cfg = RolloutConfig(tasks=[0, 1, 2], episodes=4, workers=2, run_dir=tmp_path)
+    jobs = plan_jobs(cfg)
+    assert len(jobs) == 3 and all(len({s.task_index for s in job}) == 1 for job in jobs)
+    assert sorted((s.task_index, s.init_state) for job in jobs for s in job) == [(t, e) for t in range(3) for e in range(4)]
+
+
+def test_a_single_task_is_split_across_workers(tmp_path):
+    jobs = plan_jobs(RolloutConfig(tasks=[5], episodes=6, workers=3, run_dir=tmp_path))
+    assert [len(j) for j in jobs] == [2, 2, 2]
+
+
+def test_episode_seeds_are_stable_and_distinct():
+    seeds = {episode_seed(0, "libero_spatial", t, e) for t in range(10) for e in range(50)}
+    assert len(seeds) == 500
+    assert episode_seed(0, "libero_spatial", 1, 2) == episode_seed(0, "libero_spatial", 1, 2)
+    assert episode_seed(1, "libero_spatial", 1, 2) != episode_seed(0, "libero_spatial", 1, 2)
+
+
+def test_bad_rollout_config_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="episodes"):
+        RolloutConfig(episodes=0, run_dir=tmp_path)
+    with pytest.raises(TaskSelectionError):
+        RolloutConfig(suite="libero_nope", run_dir=tmp_path)
+
+
+class _ChunkSource:
+    def __init__(self, chunk: int):
+        self.chunk, self.calls = chunk, 0
+
+    def infer(self, obs):
+        self.calls += 1
+        return np.arange(self.chunk * 7, dtype=np.float32).reshape(self.chunk, 7) + 100 * self.calls
+
+
+def test_action_queue_hands_out_chunk_rows_in_order_and_drops():
+    source = _ChunkSource(chunk=3)
+    queue = ActionQueue(source)
+    rows = [queue.next(None) for _ in range(4)]
+    assert source.calls == 2
+    assert [r[0] for r in rows] == [100, 107, 114, 200]
+    assert queue.drop() == 2 and len(queue) == 0
+    assert queue.next(None)[0] == 300 and source.calls == 3
+
+
+def test_action_queue_refuses_a_malformed_chunk():
+    class Flat:
+        def infer(self, obs):
+            return np.zeros(7)
+
+    with pytest.raises(ValueError, match="chunk, action_dim"):
+        ActionQueue(Flat()).next(None)
