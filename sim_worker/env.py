@@ -153,12 +153,15 @@ def _proprio(raw_obs: dict) -> np.ndarray:
 def _make_env(bddl_file: str, cameras: dict[str, tuple[int, int]]):
     if cameras:
         os.environ.setdefault("MUJOCO_GL", "egl")
-    from libero.libero.envs import OffScreenRenderEnv
+    # ControlEnv, not OffScreenRenderEnv: the latter always builds a GL render context (over a
+    # second of start-up, and EGL errors at exit) even when no camera is read.
+    from libero.libero.envs.env_wrapper import ControlEnv
 
-    kwargs = dict(bddl_file_name=bddl_file, hard_reset=False, use_camera_obs=bool(cameras))
+    kwargs = dict(bddl_file_name=bddl_file, hard_reset=False, use_camera_obs=bool(cameras), has_renderer=False,
+                  has_offscreen_renderer=bool(cameras))
     if cameras:
         height, width = next(iter(cameras.values()))
         kwargs.update(camera_names=[CAMERAS[c] for c in cameras], camera_heights=height, camera_widths=width)
     else:
-        kwargs.update(has_offscreen_renderer=False, camera_names=[])
-    return OffScreenRenderEnv(**kwargs)
+        kwargs.update(camera_names=[])
+    return ControlEnv(**kwargs)

@@ -69,3 +69,41 @@ class ActionQueue:
         n = len(self._queue)
         self._queue.clear()
         return n
+
+
+def metadata_from_proto(message) -> BackendMetadata:
+    """BackendMetadata from an `agentic_exec.v1.PolicyMetadata` message."""
+    return BackendMetadata(
+        backend=message.backend,
+        version=message.version,
+        action_dim=message.action_dim,
+        chunk_size=message.chunk_size,
+        cameras={c.name: (c.height, c.width) for c in message.cameras},
+        state_layout=tuple((f.name, f.size) for f in message.state_layout),
+        requires_privileged_state=message.requires_privileged_state,
+        description=message.description,
+        settings=dict(message.settings),
+    )
+
+
+class RemoteActionSource:
+    """An action server over gRPC: unary Infer with a deadline per call, retried on UNAVAILABLE."""
+
+    def __init__(self, target: str, timeout_s: float = 10.0):
+        from services.action_server.client import ActionClient
+
+        self.client = ActionClient(target, timeout_s=timeout_s)
+        self.client.wait_ready(timeout_s=max(timeout_s, 30.0))
+        self._meta = metadata_from_proto(self.client.metadata())
+
+    def metadata(self) -> BackendMetadata:
+        return self._meta
+
+    def reset(self, episode_id: str, task_id: str, seed: int = 0) -> None:
+        self.client.reset(episode_id, task_id, seed)
+
+    def infer(self, obs: Observation) -> np.ndarray:
+        return self.client.infer(obs)
+
+    def close(self) -> None:
+        self.client.close()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 from dataclasses import dataclass
 from functools import cache
@@ -46,7 +48,8 @@ def check_suite(suite: str) -> str:
 def _benchmark(suite: str):
     from libero.libero import benchmark
 
-    return benchmark.get_benchmark_dict()[check_suite(suite)]()
+    with contextlib.redirect_stdout(io.StringIO()):  # it prints the task order it applies
+        return benchmark.get_benchmark_dict()[check_suite(suite)]()
 
 
 def task_info(suite: str, index: int) -> TaskInfo:
