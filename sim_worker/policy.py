@@ -93,7 +93,7 @@ class RemoteActionSource:
         from services.action_server.client import ActionClient
 
         self.client = ActionClient(target, timeout_s=timeout_s)
-        self.client.wait_ready(timeout_s=max(timeout_s, 30.0))
+        self.client.wait_ready(timeout_s=3 * timeout_s)
         self._meta = metadata_from_proto(self.client.metadata())
 
     def metadata(self) -> BackendMetadata:

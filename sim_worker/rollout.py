@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from pathlib import Path
 
+from services.action_server.backend import known_backends
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.episode import EpisodeSpec, episode_seed, run_episode
 from sim_worker.suites import STEP_BUDGETS, check_suite
@@ -55,6 +56,8 @@ class RolloutConfig:
             raise ValueError(f"--episodes must be > 0, got {self.episodes}")
         if self.workers < 0:
             raise ValueError(f"--workers must be >= 0, got {self.workers}")
+        if self.policy_server is None and self.backend not in known_backends():
+            raise ValueError(f"unknown backend {self.backend!r}; known backends: {', '.join(known_backends())}")
         if self.run_dir is None:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
             self.run_dir = Path("runs") / f"{stamp}-rollout-{self.suite}"
@@ -173,7 +176,10 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True) -> dict:
 
     try:
         if cfg.workers == 0:
-            run_jobs(0, target, jobs, cfg, on_event)
+            try:
+                run_jobs(0, target, jobs, cfg, on_event)
+            except Exception as exc:  # the same report a worker process gives
+                raise RolloutError(f"{type(exc).__name__}: {exc} (action server {target})") from exc
         else:
             _run_parallel(cfg, target, jobs, on_event)
     finally:
@@ -222,7 +228,7 @@ def _run_parallel(cfg: RolloutConfig, target: str, jobs, on_event) -> None:
                 p.kill()
     if error:
         log.debug("worker trace:\n%s", error.get("trace", ""))
-        raise RolloutError(error["error"])
+        raise RolloutError(f"{error['error']} (action server {target})")
 
 
 def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wall_s: float) -> dict:
