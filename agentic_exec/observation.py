@@ -89,7 +89,8 @@ def observation_from_proto(
             message.images[name], name=f"observation.images[{name!r}]", dtype=np.uint8, shape=(height, width, 3)
         )
     privileged = {
-        k: decode_tensor(v, name=f"observation.privileged[{k!r}]", dtype=np.float32) for k, v in message.privileged.items()
+        k: decode_tensor(v, name=f"observation.privileged[{k!r}]", dtype=np.float32)
+        for k, v in message.privileged.items()
     }
     return Observation(
         state=state,

@@ -65,7 +65,9 @@ def decode_tensor(
         )
     if dtype is not None and wire.newbyteorder("=") != np.dtype(dtype):
         raise TensorError(f"{name}: dtype {wire.newbyteorder('=')}, expected {np.dtype(dtype)}")
-    if shape is not None and (len(shape) != len(dims) or any(e is not None and e != d for e, d in zip(shape, dims))):
+    if shape is not None and (
+        len(shape) != len(dims) or any(e is not None and e != d for e, d in zip(shape, dims, strict=True))
+    ):
         want = ["*" if e is None else e for e in shape]
         raise TensorError(f"{name}: shape {list(dims)}, expected {want}")
     array = np.frombuffer(message.data, dtype=wire).reshape(dims)

@@ -6,12 +6,19 @@ alone (observation_to_proto -> bytes -> observation_from_proto) to show where th
 By default the server runs in a separate process, as in deployment (`--server thread` puts it
 in this process, where client and server share the GIL). Prints figures only; asserts nothing.
 
-    .venv/bin/python benchmarks/bench_action_server.py --n 3000
+`--tune-malloc` keeps freed buffers of a few hundred KB (images, serialized messages) in glibc's
+heap instead of returning them to the OS with munmap and faulting fresh pages in on the next
+request, in both processes. On VMs where page faults are expensive this matters; the same
+effect is had in deployment with MALLOC_MMAP_THRESHOLD_ / MALLOC_TRIM_THRESHOLD_ (see MALLOC_ENV).
+
+    .venv/bin/python benchmarks/bench_action_server.py --n 3000 [--tune-malloc]
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import os
 import re
 import statistics
@@ -32,6 +39,17 @@ from services.backends.constant import ConstantBackend, parse_cameras
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {"state only": "", "2 x 224x224x3 uint8": "agentview:224x224,wrist:224x224"}
+#: glibc settings of --tune-malloc: allocations under 32 MiB from the heap, heap trimmed past 256 MiB.
+MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": str(32 << 20), "MALLOC_TRIM_THRESHOLD_": str(256 << 20)}
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt parameter numbers from <malloc.h>
+
+
+def tune_malloc() -> None:
+    """Apply MALLOC_ENV to this (already running) process through mallopt(3); glibc only."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    for param, name in ((_M_MMAP_THRESHOLD, "MALLOC_MMAP_THRESHOLD_"), (_M_TRIM_THRESHOLD, "MALLOC_TRIM_THRESHOLD_")):
+        if libc.mallopt(param, int(MALLOC_ENV[name])) != 1:
+            raise SystemExit(f"mallopt({name}) failed; --tune-malloc needs glibc")
 
 
 def _observation(cameras: str) -> Observation:
@@ -58,7 +76,7 @@ def _time(call: Callable[[], object], n: int, warmup: int) -> list[float]:
 
 
 @contextmanager
-def _server(cameras: str, mode: str) -> Iterator[str]:
+def _server(cameras: str, mode: str, env: dict[str, str]) -> Iterator[str]:
     """An action server with the constant backend; yields its address."""
     options = {"cameras": cameras} if cameras else {}
     if mode == "thread":
@@ -70,7 +88,7 @@ def _server(cameras: str, mode: str) -> Iterator[str]:
         return
     argv = [sys.executable, "-m", "agentic_exec.cli", "serve", "--backend", "constant", "--port", "0"]
     argv += ["--option", f"cameras={cameras}"] if cameras else []
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, **env, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(argv, cwd=ROOT, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     try:
         for line in proc.stderr:
@@ -89,30 +107,38 @@ def _stats(samples: list[float]) -> tuple[float, float, float]:
     return float(p50), float(p99), statistics.fmean(samples)
 
 
-def run(n: int, warmup: int, server_mode: str) -> list[tuple[str, str, list[float]]]:
-    rows = []
-    for case, cameras in CASES.items():
-        obs = _observation(cameras)
-        backend = ConstantBackend(cameras=cameras or None)
-        backend.reset(obs.episode_id, obs.task_id)
-        meta = backend.metadata()
-        rows.append((case, "in-process backend.infer", _time(lambda: backend.infer(obs), n, warmup)))
+Row = tuple[str, str, list[float]]
 
-        def codec(obs=obs, meta=meta) -> None:
-            wire = observation_pb2.Observation.FromString(observation_to_proto(obs).SerializeToString())
-            observation_from_proto(wire, state_dim=meta.state_dim, cameras=meta.cameras)
 
-        rows.append((case, "codec only (no network)", _time(codec, n, warmup)))
-        with _server(cameras, server_mode) as address, ActionClient(address, timeout_s=10.0) as client:
-            client.wait_ready(30.0)
-            client.reset(obs.episode_id, obs.task_id)
-            rows.append((case, "gRPC unary Infer", _time(lambda: client.infer(obs), n, warmup)))
-            with client.stream() as stream:
-                rows.append((case, "gRPC InferStream", _time(lambda: stream.infer(obs), n, warmup)))
+def measure_case(
+    case: str, cameras: str, n: int, warmup: int, server_mode: str, server_env: dict[str, str]
+) -> list[Row]:
+    """The rows of one case: in process, codec only, a trivial rpc, unary Infer, InferStream."""
+    obs = _observation(cameras)
+    backend = ConstantBackend(cameras=cameras or None)
+    backend.reset(obs.episode_id, obs.task_id)
+    meta = backend.metadata()
+
+    def codec() -> None:
+        wire = observation_pb2.Observation.FromString(observation_to_proto(obs).SerializeToString())
+        observation_from_proto(wire, state_dim=meta.state_dim, cameras=meta.cameras)
+
+    rows = [
+        (case, "in-process backend.infer", _time(lambda: backend.infer(obs), n, warmup)),
+        (case, "codec only (no network)", _time(codec, n, warmup)),
+    ]
+    with _server(cameras, server_mode, server_env) as address, ActionClient(address, timeout_s=10.0) as client:
+        client.wait_ready(30.0)
+        client.reset(obs.episode_id, obs.task_id)
+        # The cheapest rpc there is (a cached reply): the transport's own floor on this machine.
+        rows.append((case, "gRPC GetMetadata (floor)", _time(client.metadata, n, warmup)))
+        rows.append((case, "gRPC unary Infer", _time(lambda: client.infer(obs), n, warmup)))
+        with client.stream() as stream:
+            rows.append((case, "gRPC InferStream", _time(lambda: stream.infer(obs), n, warmup)))
     return rows
 
 
-def print_table(rows: list[tuple[str, str, list[float]]]) -> None:
+def print_table(rows: list[Row]) -> None:
     baseline = {case: _stats(samples)[0] for case, mode, samples in rows if mode.startswith("in-process")}
     header = f"{'case':<22}{'mode':<27}{'p50 ms':>9}{'p99 ms':>9}{'mean ms':>9}{'+p50 ms':>10}{'p50 ratio':>11}"
     print(header)
@@ -134,13 +160,19 @@ def main() -> int:
         default="process",
         help="run the server in a child process (as deployed) or in a thread of this process",
     )
+    parser.add_argument("--tune-malloc", action="store_true", help="keep image-sized buffers in the heap (glibc)")
     args = parser.parse_args()
     if args.n <= 0 or args.warmup < 0:
         parser.error("--n must be positive and --warmup >= 0")
-    rows = run(args.n, args.warmup, args.server)
+    if args.tune_malloc:
+        tune_malloc()
+    env = MALLOC_ENV if args.tune_malloc else {}
+    rows = [
+        row for case, cams in CASES.items() for row in measure_case(case, cams, args.n, args.warmup, args.server, env)
+    ]
     print(
         f"ActionServer round trip over loopback, constant backend, server in a {args.server}, n={args.n}, "
-        f"{os.cpu_count()} CPUs"
+        f"malloc {'tuned' if args.tune_malloc else 'default'}, {os.cpu_count()} CPUs"
     )
     print_table(rows)
     return 0

@@ -69,7 +69,10 @@ def main() -> int:
         proc.wait(timeout=10)
         env.close()
     rate = {name: steps / busy for name, (steps, busy) in totals.items()}
-    print(f"\nsteps/s, {args.suite} task {args.task}, backend {args.backend}, {args.rounds}x{args.episodes} episodes per arm")
+    print(
+        f"\nsteps/s, {args.suite} task {args.task}, backend {args.backend}, "
+        f"{args.rounds}x{args.episodes} episodes per arm"
+    )
     print(f"{'arm':<12}{'steps':>8}{'seconds':>10}{'steps/s':>10}")
     for name, (steps, busy) in totals.items():
         print(f"{name:<12}{steps:>8}{busy:>10.2f}{rate[name]:>10.1f}")

@@ -23,14 +23,23 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--tasks", default="0-9", help="task indices: '0-9', '0,3,7' or 'all'")
     p.add_argument("--episodes", type=int, default=5, help="episodes per task (initial states 0, 1, ...)")
     p.add_argument("--disturb", action="store_true", help="inject one 5-step U(-3,3) action disturbance per episode")
-    p.add_argument("--disturb-window", default="0.0,0.5", metavar="START,END",
-                   help="fractions of the step budget between which the disturbance starts")
-    p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1),
-                   help="parallel simulation worker processes (0: run in this process)")
+    p.add_argument(
+        "--disturb-window",
+        default="0.0,0.5",
+        metavar="START,END",
+        help="fractions of the step budget between which the disturbance starts",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=min(4, os.cpu_count() or 1),
+        help="parallel simulation worker processes (0: run in this process)",
+    )
     p.add_argument("--policy-server", metavar="HOST:PORT", help="use a running action server instead of starting one")
     p.add_argument("--backend", default="scripted", help="backend of the action server started here")
-    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                   help="backend option, repeatable (e.g. noise=0)")
+    p.add_argument(
+        "--option", action="append", default=[], metavar="KEY=VALUE", help="backend option, repeatable (e.g. noise=0)"
+    )
     p.add_argument("--seed", type=int, default=0, help="base seed of disturbances and policy noise")
     p.add_argument("--run-dir", type=Path, help="output directory (default runs/<time>-rollout-<suite>)")
     p.add_argument("--call-timeout", type=float, default=10.0, help="deadline of each action-server call, seconds")

@@ -146,7 +146,12 @@ class LiberoEnv(gym.Env):
 
 def _proprio(raw_obs: dict) -> np.ndarray:
     return np.concatenate(
-        [raw_obs["robot0_eef_pos"], raw_obs["robot0_eef_quat"], raw_obs["robot0_gripper_qpos"], raw_obs["robot0_joint_pos"]]
+        [
+            raw_obs["robot0_eef_pos"],
+            raw_obs["robot0_eef_quat"],
+            raw_obs["robot0_gripper_qpos"],
+            raw_obs["robot0_joint_pos"],
+        ]
     ).astype(np.float32)
 
 
@@ -157,8 +162,13 @@ def _make_env(bddl_file: str, cameras: dict[str, tuple[int, int]]):
     # second of start-up, and EGL errors at exit) even when no camera is read.
     from libero.libero.envs.env_wrapper import ControlEnv
 
-    kwargs = dict(bddl_file_name=bddl_file, hard_reset=False, use_camera_obs=bool(cameras), has_renderer=False,
-                  has_offscreen_renderer=bool(cameras))
+    kwargs = dict(
+        bddl_file_name=bddl_file,
+        hard_reset=False,
+        use_camera_obs=bool(cameras),
+        has_renderer=False,
+        has_offscreen_renderer=bool(cameras),
+    )
     if cameras:
         height, width = next(iter(cameras.values()))
         kwargs.update(camera_names=[CAMERAS[c] for c in cameras], camera_heights=height, camera_widths=width)

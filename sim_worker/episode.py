@@ -84,7 +84,9 @@ class EpisodeRecord:
         return path
 
 
-def run_episode(env: LiberoEnv, source: ActionSource, spec: EpisodeSpec, disturbance: DisturbanceConfig) -> EpisodeRecord:
+def run_episode(
+    env: LiberoEnv, source: ActionSource, spec: EpisodeSpec, disturbance: DisturbanceConfig
+) -> EpisodeRecord:
     """Run one episode to success or the step budget. Recovery is not part of this loop."""
     t_start = time.perf_counter()
     obs, info = env.reset(seed=spec.seed, options={"init_state": spec.init_state, "episode_id": spec.episode_id})

@@ -13,16 +13,31 @@ from sim_worker.suites import task_info
 def success_table(summary: dict) -> Table:
     """Per-task success table; the last row is the whole run."""
     table = Table(title=f"{summary['suite']} - success per task (budget {summary['budget']} steps)")
-    for name, justify in [("task", "right"), ("instruction", "left"), ("episodes", "right"), ("success", "right"),
-                          ("rate", "right"), ("mean steps", "right"), ("disturbed", "right")]:
+    for name, justify in [
+        ("task", "right"),
+        ("instruction", "left"),
+        ("episodes", "right"),
+        ("success", "right"),
+        ("rate", "right"),
+        ("mean steps", "right"),
+        ("disturbed", "right"),
+    ]:
         table.add_column(name, justify=justify)
     for task, row in summary["per_task"].items():
         instruction = task_info(summary["suite"], int(task)).instruction
-        table.add_row(task, instruction, str(row["episodes"]), str(row["successes"]), f"{row['success_rate']:.0%}",
-                      f"{row['mean_steps']:.0f}", str(row["disturbed"]))
+        table.add_row(
+            task,
+            instruction,
+            str(row["episodes"]),
+            str(row["successes"]),
+            f"{row['success_rate']:.0%}",
+            f"{row['mean_steps']:.0f}",
+            str(row["disturbed"]),
+        )
     table.add_section()
-    table.add_row("all", "", str(summary["episodes"]), str(summary["successes"]), f"{summary['success_rate']:.0%}",
-                  "", "")
+    table.add_row(
+        "all", "", str(summary["episodes"]), str(summary["successes"]), f"{summary['success_rate']:.0%}", "", ""
+    )
     return table
 
 

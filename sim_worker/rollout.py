@@ -73,7 +73,8 @@ def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
     jobs = []
     for task in cfg.tasks:
         specs = [
-            EpisodeSpec(cfg.suite, task, e % 50, episode_seed(cfg.seed, cfg.suite, task, e)) for e in range(cfg.episodes)
+            EpisodeSpec(cfg.suite, task, e % 50, episode_seed(cfg.seed, cfg.suite, task, e))
+            for e in range(cfg.episodes)
         ]
         size = math.ceil(len(specs) / splits)
         jobs.extend(specs[i : i + size] for i in range(0, len(specs), size))
@@ -102,7 +103,10 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit) -> Non
                     env.close()
                 env = LiberoEnv(
                     LiberoEnvConfig(
-                        spec.suite, spec.task_index, cameras=dict(meta.cameras), privileged=meta.requires_privileged_state
+                        spec.suite,
+                        spec.task_index,
+                        cameras=dict(meta.cameras),
+                        privileged=meta.requires_privileged_state,
                     )
                 )
                 env_task = spec.task_index
@@ -135,7 +139,9 @@ def _worker_main(worker_id: int, target: str, cfg: RolloutConfig, jobs: mp.Queue
                 break
             run_jobs(worker_id, target, [job], cfg, emit)
     except BaseException as exc:  # reported to the coordinator, which stops the run
-        events.put(("error", {"worker": worker_id, "error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc()}))
+        events.put(
+            ("error", {"worker": worker_id, "error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc()})
+        )
     finally:
         events.put(("done", {"worker": worker_id}))
 

@@ -22,8 +22,13 @@ def _cli(*args, timeout=600):
 def test_expert_episode_through_the_action_server_succeeds(tmp_path):
     """Noise-free expert on libero_spatial task 0: success is reported, and it ends the episode early."""
     cfg = RolloutConfig(
-        suite="libero_spatial", tasks=[0], episodes=1, workers=0, backend="scripted",
-        backend_options={"noise": 0.0}, run_dir=tmp_path,
+        suite="libero_spatial",
+        tasks=[0],
+        episodes=1,
+        workers=0,
+        backend="scripted",
+        backend_options={"noise": 0.0},
+        run_dir=tmp_path,
     )
     summary = run_rollout(cfg, progress=False)
     assert summary["episodes"] == 1 and summary["successes"] == 1
@@ -37,8 +42,13 @@ def test_expert_episode_through_the_action_server_succeeds(tmp_path):
 
 def test_a_policy_that_does_nothing_fails_at_the_budget_with_the_disturbance_recorded(tmp_path):
     cfg = RolloutConfig(
-        suite="libero_spatial", tasks=[1], episodes=1, workers=0, backend="constant",
-        disturbance=DisturbanceConfig(enabled=True), run_dir=tmp_path,
+        suite="libero_spatial",
+        tasks=[1],
+        episodes=1,
+        workers=0,
+        backend="constant",
+        disturbance=DisturbanceConfig(enabled=True),
+        run_dir=tmp_path,
     )
     summary = run_rollout(cfg, progress=False)
     assert summary["successes"] == 0
@@ -54,8 +64,20 @@ def test_a_policy_that_does_nothing_fails_at_the_budget_with_the_disturbance_rec
 
 def test_cli_runs_parallel_workers_and_writes_the_run_directory(tmp_path):
     out = tmp_path / "run"
-    result = _cli("rollout", "--backend", "constant", "--tasks", "0-1", "--episodes", "1", "--workers", "2",
-                  "--run-dir", str(out), "--no-progress")
+    result = _cli(
+        "rollout",
+        "--backend",
+        "constant",
+        "--tasks",
+        "0-1",
+        "--episodes",
+        "1",
+        "--workers",
+        "2",
+        "--run-dir",
+        str(out),
+        "--no-progress",
+    )
     assert result.returncode == 0, result.stderr
     assert "success per task" in result.stdout and "all" in result.stdout
     summary = json.loads((out / "summary.json").read_text())
@@ -79,7 +101,8 @@ def test_cli_refuses_bad_input_without_a_traceback(args, message, tmp_path):
 
 
 def test_an_unreachable_policy_server_is_a_clear_error(tmp_path):
-    cfg = RolloutConfig(tasks=[0], episodes=1, workers=0, policy_server="127.0.0.1:9", call_timeout_s=0.5,
-                        run_dir=tmp_path)
+    cfg = RolloutConfig(
+        tasks=[0], episodes=1, workers=0, policy_server="127.0.0.1:9", call_timeout_s=0.5, run_dir=tmp_path
+    )
     with pytest.raises(RolloutError, match="127.0.0.1:9"):
         run_rollout(cfg, progress=False)

@@ -32,7 +32,9 @@ def test_jobs_group_episodes_by_task_and_cover_every_episode(tmp_path):
     cfg = RolloutConfig(tasks=[0, 1, 2], episodes=4, workers=2, run_dir=tmp_path)
     jobs = plan_jobs(cfg)
     assert len(jobs) == 3 and all(len({s.task_index for s in job}) == 1 for job in jobs)
-    assert sorted((s.task_index, s.init_state) for job in jobs for s in job) == [(t, e) for t in range(3) for e in range(4)]
+    assert sorted((s.task_index, s.init_state) for job in jobs for s in job) == [
+        (t, e) for t in range(3) for e in range(4)
+    ]
 
 
 def test_a_single_task_is_split_across_workers(tmp_path):

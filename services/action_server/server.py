@@ -1,0 +1,181 @@
+"""Start and run the ActionServer: config, bound server, health, reflection, graceful stop.
+
+`start_server(cfg)` returns a RunningServer with the port actually bound (tests pass port 0);
+`serve(cfg)` is the blocking process entry: it runs until SIGTERM/SIGINT, then reports
+NOT_SERVING on the health service, drains in-flight calls for `grace_s` and closes the backend.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from concurrent import futures
+from dataclasses import dataclass, field
+from typing import Any
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from agentic_exec.v1 import action_server_pb2_grpc
+from services.action_server.backend import BackendError, PolicyBackend, create_backend
+from services.action_server.client import DEFAULT_MAX_MESSAGE_BYTES
+from services.action_server.servicer import SERVICE_NAME, ActionServerServicer
+
+log = logging.getLogger(__name__)
+
+
+class ServerConfig(BaseModel):
+    """Settings of one action server, validated on construction (pydantic; unknown keys refused)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    #: Interface to bind; the default keeps the server private to this machine.
+    host: str = "127.0.0.1"
+    #: TCP port; 0 binds a free one (RunningServer.port says which).
+    port: int = Field(default=50051, ge=0, le=65535)
+    #: Backend name in the registry (services.action_server.backend.known_backends()); no
+    #: default, so a deployment never falls back to the test backend by accident.
+    backend: str = Field(min_length=1)
+    #: Keyword options passed to the backend's constructor.
+    backend_options: dict[str, Any] = Field(default_factory=dict)
+    #: Threads serving calls; each open InferStream holds one for its lifetime.
+    max_workers: int = Field(default=8, ge=1, le=1024)
+    #: Largest message accepted or sent, bytes.
+    max_message_bytes: int = Field(default=DEFAULT_MAX_MESSAGE_BYTES, ge=1024 * 1024)
+    #: Seconds in-flight calls get to finish on shutdown before they are cancelled.
+    grace_s: float = Field(default=5.0, ge=0.0)
+    #: Episodes remembered between Reset and Infer (least recently used evicted first).
+    max_episodes: int = Field(default=4096, ge=1)
+
+    @field_validator("host")
+    @classmethod
+    def _host_not_blank(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("host is empty")
+        return value.strip()
+
+    def grpc_options(self) -> list[tuple[str, int]]:
+        return [
+            ("grpc.max_send_message_length", self.max_message_bytes),
+            ("grpc.max_receive_message_length", self.max_message_bytes),
+        ]
+
+
+def format_address(host: str, port: int) -> str:
+    """host:port, with IPv6 literals bracketed."""
+    if ":" in host and not host.startswith("["):
+        host = f"[{host}]"
+    return f"{host}:{port}"
+
+
+def backend_from_config(cfg: ServerConfig) -> PolicyBackend:
+    """Create cfg.backend with cfg.backend_options; raises BackendError for an unknown name or
+    options the backend rejects (a misspelt keyword included), so callers can report one error."""
+    try:
+        return create_backend(cfg.backend, **cfg.backend_options)
+    except BackendError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise BackendError(f"backend {cfg.backend!r} rejected options {cfg.backend_options}: {exc}") from exc
+
+
+@dataclass
+class RunningServer:
+    """A started server. `port` is the port bound; `stop()` is graceful and idempotent."""
+
+    server: grpc.Server
+    port: int
+    config: ServerConfig
+    backend: PolicyBackend
+    servicer: ActionServerServicer
+    health: health.HealthServicer
+    _stopped: bool = field(default=False, repr=False)
+
+    @property
+    def address(self) -> str:
+        return format_address(self.config.host, self.port)
+
+    def stop(self, grace_s: float | None = None) -> None:
+        """Report NOT_SERVING, stop accepting calls, let in-flight ones finish for `grace_s`
+        (default cfg.grace_s), then close the backend."""
+        if self._stopped:
+            return
+        self._stopped = True
+        # Health first, so load balancers and wait_ready() stop sending work here.
+        self.health.enter_graceful_shutdown()
+        self.server.stop(self.config.grace_s if grace_s is None else grace_s).wait()
+        try:
+            self.backend.close()
+        except Exception:
+            log.exception("backend.close failed")
+        log.info("action server on %s stopped", self.address)
+
+
+def start_server(cfg: ServerConfig, backend: PolicyBackend | None = None) -> RunningServer:
+    """Build, bind and start a server for `backend` (default: created from cfg).
+
+    Registers the ActionServer, the standard grpc.health.v1 service (SERVING for "" and for
+    "agentic_exec.v1.ActionServer") and server reflection. Raises RuntimeError when the
+    address cannot be bound, BackendError when the backend cannot be created.
+    """
+    owns_backend = backend is None
+    backend = backend_from_config(cfg) if backend is None else backend
+    try:
+        servicer = ActionServerServicer(backend, max_episodes=cfg.max_episodes)
+        server = grpc.server(futures.ThreadPoolExecutor(max_workers=cfg.max_workers), options=cfg.grpc_options())
+        action_server_pb2_grpc.add_ActionServerServicer_to_server(servicer, server)
+        health_servicer = health.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+        for service in ("", SERVICE_NAME):
+            health_servicer.set(service, health_pb2.HealthCheckResponse.SERVING)
+        reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
+        address = format_address(cfg.host, cfg.port)
+        try:
+            port = server.add_insecure_port(address)
+        except RuntimeError as exc:  # recent grpcio raises; older ones return 0
+            raise RuntimeError(f"cannot bind {address}: {exc}") from exc
+        if port == 0:
+            raise RuntimeError(f"cannot bind {address}")
+        server.start()
+    except BaseException:
+        if owns_backend:
+            backend.close()
+        raise
+    running = RunningServer(server, port, cfg, backend, servicer, health_servicer)
+    meta = servicer.meta
+    log.info(
+        "action server listening on %s (backend=%s version=%s cameras=%s)",
+        running.address,
+        meta.backend,
+        meta.version,
+        ",".join(meta.cameras) or "none",
+    )
+    return running
+
+
+def serve(cfg: ServerConfig, backend: PolicyBackend | None = None) -> int:
+    """Run a server until SIGTERM or SIGINT, then stop it gracefully; returns the exit code (0).
+
+    Must be called from the main thread (signal handlers are installed there).
+    """
+    running = start_server(cfg, backend)
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame) -> None:
+        log.info("received %s; draining for up to %.1f s", signal.Signals(signum).name, cfg.grace_s)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        # A timed wait keeps the main thread responsive to signals on every platform.
+        while not stop.wait(0.5):
+            pass
+    finally:
+        # Back to the default handlers: a second signal during the drain ends the process.
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        running.stop()
+    return 0

@@ -1,0 +1,157 @@
+"""Privileged simulator state for state-based experts (the `scripted` backend).
+
+`privileged_state(env)` reads the raw LIBERO env (`OffScreenRenderEnv(...).env`, a
+`BDDLBaseDomain`) and returns float32 arrays keyed by name. The simulation worker calls it
+every step and puts the result into `Observation.privileged`; a visuomotor policy never
+sees it.
+
+Keys (all float32, world frame, metres / radians; quaternions are (x, y, z, w) like the
+rest of the observation):
+
+- `"<object>/pos"` [3]: body position of every object and fixture of the task
+  (`env.objects_dict` and `env.fixtures_dict`), e.g. `"akita_black_bowl_1/pos"`.
+- `"<object>/quat"` [4]: body orientation, xyzw.
+- `"<object>/bbox"` [6]: (min xyz, max xyz) of the object's collision geoms in its own body
+  frame, measured once per env; the expert derives grasp points and heights from it.
+- `"<object>/joints"` [n]: positions of the non-free joints of articulated objects and
+  fixtures (drawer slides, door and knob hinges), in the order `env.get_object(name).joints`
+  lists them; absent for rigid objects.
+- `"<site>/pos"` [3], `"<site>/quat"` [4], `"<site>/size"` [3]: every region site of the
+  task (`env.object_sites_dict`: placement regions, `basket_1_contain_region`,
+  `flat_stove_1_cook_region`, drawer regions ...); size is the half-extent LIBERO's `In`/`On`
+  checks use.
+
+Cost: ids, joint addresses and the constant arrays are computed once per MjSim and cached
+on the env object; a call is then a few fancy-indexed reads (about 0.05 ms for a LIBERO
+scene). The cache is rebuilt when LIBERO replaces the MjSim (hard reset).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+_CACHE_ATTRIBUTE = "_agentic_exec_privileged_index"
+
+
+@dataclass
+class _Index:
+    """Everything about one MjSim that does not change from step to step."""
+
+    sim: object
+    body_names: list[str]
+    body_ids: np.ndarray
+    site_names: list[str]
+    site_ids: np.ndarray
+    #: name -> qpos addresses of its non-free joints.
+    joint_addresses: dict[str, np.ndarray]
+    #: constant entries (bboxes, site sizes), copied into every result.
+    constants: dict[str, np.ndarray]
+
+
+def privileged_state(env) -> dict[str, np.ndarray]:
+    """The privileged state of a LIBERO env as documented in the module docstring.
+
+    `env` is the raw `BDDLBaseDomain` (not the OffScreenRenderEnv wrapper). The returned
+    arrays are fresh copies, safe to keep after the next step.
+    """
+    index = getattr(env, _CACHE_ATTRIBUTE, None)
+    if index is None or index.sim is not env.sim:
+        index = _build_index(env)
+        setattr(env, _CACHE_ATTRIBUTE, index)
+    data = env.sim.data._data
+    out: dict[str, np.ndarray] = dict(index.constants)
+
+    body_pos = data.xpos[index.body_ids].astype(np.float32)
+    # MuJoCo stores wxyz; roll to xyzw to match robosuite's observation convention.
+    body_quat = np.roll(data.xquat[index.body_ids], -1, axis=1).astype(np.float32)
+    for row, name in enumerate(index.body_names):
+        out[f"{name}/pos"] = body_pos[row]
+        out[f"{name}/quat"] = body_quat[row]
+
+    if index.site_names:
+        site_pos = data.site_xpos[index.site_ids].astype(np.float32)
+        site_quat = np.empty((len(index.site_ids), 4))
+        for row, site_id in enumerate(index.site_ids):
+            mujoco.mju_mat2Quat(site_quat[row], data.site_xmat[site_id])
+        site_quat = np.roll(site_quat, -1, axis=1).astype(np.float32)
+        for row, name in enumerate(index.site_names):
+            out[f"{name}/pos"] = site_pos[row]
+            out[f"{name}/quat"] = site_quat[row]
+
+    for name, addresses in index.joint_addresses.items():
+        out[f"{name}/joints"] = data.qpos[addresses].astype(np.float32)
+    return out
+
+
+def _build_index(env) -> _Index:
+    model = env.sim.model._model
+    data = env.sim.data._data
+    body_names = [*env.objects_dict, *env.fixtures_dict]
+    body_ids = np.array([env.obj_body_id[name] for name in body_names], dtype=np.int64)
+    constants: dict[str, np.ndarray] = {}
+    for name, body_id in zip(body_names, body_ids, strict=True):
+        constants[f"{name}/bbox"] = _body_frame_bbox(model, data, int(body_id))
+
+    site_names, site_ids = [], []
+    for name, site_object in getattr(env, "object_sites_dict", {}).items():
+        site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)
+        if site_id < 0:
+            continue
+        site_names.append(name)
+        site_ids.append(site_id)
+        size = getattr(site_object, "size", None)
+        size = model.site_size[site_id] if size is None else size
+        constants[f"{name}/size"] = np.asarray(size, dtype=np.float32).reshape(3)
+
+    joint_addresses: dict[str, np.ndarray] = {}
+    for name in body_names:
+        addresses = []
+        for joint in getattr(env.get_object(name), "joints", []) or []:
+            joint_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint)
+            if joint_id < 0 or model.jnt_type[joint_id] == mujoco.mjtJoint.mjJNT_FREE:
+                continue
+            addresses.append(model.jnt_qposadr[joint_id])
+        if addresses:
+            joint_addresses[name] = np.array(addresses, dtype=np.int64)
+
+    for value in constants.values():
+        value.setflags(write=False)
+    return _Index(
+        sim=env.sim,
+        body_names=body_names,
+        body_ids=body_ids,
+        site_names=site_names,
+        site_ids=np.array(site_ids, dtype=np.int64),
+        joint_addresses=joint_addresses,
+        constants=constants,
+    )
+
+
+def _body_frame_bbox(model, data, root_id: int) -> np.ndarray:
+    """(min xyz, max xyz) of the collision geoms under body `root_id`, in its frame.
+
+    Uses the current pose of the subtree, so articulated fixtures are measured as they
+    stand when the index is built (their moving parts are reported by `/joints`).
+    """
+    in_subtree = np.zeros(model.nbody, dtype=bool)
+    in_subtree[root_id] = True
+    for body in range(root_id + 1, model.nbody):  # MuJoCo orders parents before children
+        in_subtree[body] = in_subtree[model.body_parentid[body]]
+    collides = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
+    geoms = np.flatnonzero(in_subtree[model.geom_bodyid] & collides)
+    if geoms.size == 0:
+        return np.zeros(6, dtype=np.float32)
+    root_pos = data.xpos[root_id]
+    root_rot = data.xmat[root_id].reshape(3, 3)
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    corners = []
+    for geom in geoms:
+        center, half = model.geom_aabb[geom][:3], model.geom_aabb[geom][3:]
+        local = center + signs * half  # 8 corners in the geom frame
+        world = data.geom_xpos[geom] + local @ data.geom_xmat[geom].reshape(3, 3).T
+        corners.append((world - root_pos) @ root_rot)  # into the body frame
+    corners = np.concatenate(corners)
+    return np.concatenate([corners.min(axis=0), corners.max(axis=0)]).astype(np.float32)
