@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from agentic_exec.v1 import tensor_pb2
@@ -55,12 +57,13 @@ def decode_tensor(
     dims = tuple(int(d) for d in message.shape)
     if any(d < 0 for d in dims):
         raise TensorError(f"{name}: negative dimension in shape {list(dims)}")
-    count = int(np.prod(dims, dtype=np.int64)) if dims else 1
+    count = math.prod(dims)
     if count > MAX_ELEMENTS:
         raise TensorError(f"{name}: shape {list(dims)} has {count} elements, over the limit of {MAX_ELEMENTS}")
-    if len(message.data) != count * wire.itemsize:
+    data = message.data  # each read of a bytes field copies it: read once
+    if len(data) != count * wire.itemsize:
         raise TensorError(
-            f"{name}: {len(message.data)} bytes of data, but shape {list(dims)} of {wire.newbyteorder('=')} "
+            f"{name}: {len(data)} bytes of data, but shape {list(dims)} of {wire.newbyteorder('=')} "
             f"needs {count * wire.itemsize}"
         )
     if dtype is not None and wire.newbyteorder("=") != np.dtype(dtype):
@@ -70,7 +73,7 @@ def decode_tensor(
     ):
         want = ["*" if e is None else e for e in shape]
         raise TensorError(f"{name}: shape {list(dims)}, expected {want}")
-    array = np.frombuffer(message.data, dtype=wire).reshape(dims)
+    array = np.frombuffer(data, dtype=wire).reshape(dims)
     if not wire.isnative:
         array = array.astype(wire.newbyteorder("="))
     return array

@@ -47,7 +47,11 @@ def main() -> int:
         generated = [p for p in generate(Path(tmp)) if p.is_file()]
         target = ROOT / PACKAGE_DIR
         if args.check:
-            stale = [p.name for p in generated if not (target / p.name).exists() or not filecmp.cmp(p, target / p.name, shallow=False)]
+            stale = [
+                p.name
+                for p in generated
+                if not (target / p.name).exists() or not filecmp.cmp(p, target / p.name, shallow=False)
+            ]
             extra = sorted({p.name for p in target.glob("*.py*")} - {p.name for p in generated})
             if stale or extra:
                 print(f"stubs out of date: {stale + extra}; run `python scripts/gen_protos.py`", file=sys.stderr)
