@@ -43,6 +43,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="base seed of disturbances and policy noise")
     p.add_argument("--run-dir", type=Path, help="output directory (default runs/<time>-rollout-<suite>)")
     p.add_argument("--call-timeout", type=float, default=10.0, help="deadline of each action-server call, seconds")
+    p.add_argument("--max-steps", type=int, help="step budget per episode (default: the suite's, e.g. 220)")
     p.add_argument("--no-save-episodes", action="store_true", help="skip the per-episode .npz files")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -71,6 +72,7 @@ def run(args) -> int:
             run_dir=args.run_dir,
             call_timeout_s=args.call_timeout,
             save_episodes=not args.no_save_episodes,
+            max_steps=args.max_steps,
         )
     except (ValueError, TaskSelectionError) as exc:
         console.print(f"[red]error:[/red] {exc}")

@@ -47,6 +47,8 @@ class RolloutConfig:
     #: Deadline of every call to the action server, seconds.
     call_timeout_s: float = 10.0
     save_episodes: bool = True
+    #: Step budget override (smoke tests); None = the suite's budget.
+    max_steps: int | None = None
 
     def __post_init__(self):
         check_suite(self.suite)
@@ -54,6 +56,8 @@ class RolloutConfig:
             raise ValueError("no tasks selected")
         if self.episodes <= 0:
             raise ValueError(f"--episodes must be > 0, got {self.episodes}")
+        if self.max_steps is not None and self.max_steps <= 0:
+            raise ValueError(f"--max-steps must be > 0, got {self.max_steps}")
         if self.workers < 0:
             raise ValueError(f"--workers must be >= 0, got {self.workers}")
         if self.policy_server is None and self.backend not in known_backends():
@@ -107,6 +111,7 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit) -> Non
                         spec.task_index,
                         cameras=dict(meta.cameras),
                         privileged=meta.requires_privileged_state,
+                        max_steps=cfg.max_steps,
                     )
                 )
                 env_task = spec.task_index
@@ -256,7 +261,7 @@ def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wal
     n = len(results)
     return {
         "suite": cfg.suite,
-        "budget": STEP_BUDGETS[cfg.suite],
+        "budget": cfg.max_steps or STEP_BUDGETS[cfg.suite],
         "episodes": n,
         "successes": sum(r["success"] for r in results),
         "success_rate": sum(r["success"] for r in results) / n if n else 0.0,

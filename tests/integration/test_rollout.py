@@ -106,3 +106,40 @@ def test_an_unreachable_policy_server_is_a_clear_error(tmp_path):
     )
     with pytest.raises(RolloutError, match="127.0.0.1:9"):
         run_rollout(cfg, progress=False)
+
+
+def test_cameras_are_rendered_and_sent_only_when_the_policy_asks(tmp_path):
+    """A policy whose metadata asks for cameras gets both 128x128 views over gRPC at every step."""
+    from services.action_server.server import ServerConfig, start_server
+
+    seen = []
+
+    class Recording:
+        def __init__(self):
+            from services.backends.constant import ConstantBackend
+
+            self.inner = ConstantBackend(cameras="agentview:128x128,wrist:128x128")
+
+        def metadata(self):
+            return self.inner.metadata()
+
+        def reset(self, *args):
+            self.inner.reset(*args)
+
+        def infer(self, obs):
+            seen.append({k: v.shape for k, v in obs.images.items()})
+            return self.inner.infer(obs)
+
+        def close(self):
+            pass
+
+    server = start_server(ServerConfig(port=0, backend="constant"), backend=Recording())
+    try:
+        cfg = RolloutConfig(
+            tasks=[0], episodes=1, workers=0, max_steps=3, policy_server=f"127.0.0.1:{server.port}", run_dir=tmp_path
+        )
+        summary = run_rollout(cfg, progress=False)
+    finally:
+        server.stop()
+    assert summary["episodes"] == 1 and summary["budget"] == 3
+    assert seen == [{"agentview": (128, 128, 3), "wrist": (128, 128, 3)}] * 3
