@@ -11,6 +11,7 @@ import numpy as np
 
 from agentic_exec.observation import Observation
 from services.action_server.backend import BackendMetadata, PolicyBackend
+from services.action_server.metadata import metadata_from_proto
 
 
 class ActionSource(Protocol):
@@ -69,21 +70,6 @@ class ActionQueue:
         n = len(self._queue)
         self._queue.clear()
         return n
-
-
-def metadata_from_proto(message) -> BackendMetadata:
-    """BackendMetadata from an `agentic_exec.v1.PolicyMetadata` message."""
-    return BackendMetadata(
-        backend=message.backend,
-        version=message.version,
-        action_dim=message.action_dim,
-        chunk_size=message.chunk_size,
-        cameras={c.name: (c.height, c.width) for c in message.cameras},
-        state_layout=tuple((f.name, f.size) for f in message.state_layout),
-        requires_privileged_state=message.requires_privileged_state,
-        description=message.description,
-        settings=dict(message.settings),
-    )
 
 
 class RemoteActionSource:

@@ -24,7 +24,8 @@ import numpy as np
 from agentic_exec.observation import Observation, observation_from_proto
 from agentic_exec.tensor import TensorError, encode_tensor
 from agentic_exec.v1 import action_server_pb2, action_server_pb2_grpc
-from services.action_server.backend import BackendError, BackendMetadata, PolicyBackend
+from services.action_server.backend import BackendError, PolicyBackend
+from services.action_server.metadata import metadata_to_proto
 
 log = logging.getLogger(__name__)
 
@@ -63,25 +64,6 @@ class EpisodeRegistry:
     def __len__(self) -> int:
         with self._lock:
             return len(self._tasks)
-
-
-def metadata_to_proto(meta: BackendMetadata) -> action_server_pb2.PolicyMetadata:
-    """BackendMetadata -> PolicyMetadata, state layout with explicit start indices."""
-    layout, start = [], 0
-    for name, size in meta.state_layout:
-        layout.append(action_server_pb2.StateField(name=name, start=start, size=size))
-        start += size
-    return action_server_pb2.PolicyMetadata(
-        action_dim=meta.action_dim,
-        chunk_size=meta.chunk_size,
-        cameras=[action_server_pb2.CameraSpec(name=n, height=h, width=w) for n, (h, w) in meta.cameras.items()],
-        state_layout=layout,
-        backend=meta.backend,
-        version=meta.version,
-        requires_privileged_state=meta.requires_privileged_state,
-        description=meta.description,
-        settings=dict(meta.settings),
-    )
 
 
 class ActionServerServicer(action_server_pb2_grpc.ActionServerServicer):
