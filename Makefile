@@ -14,6 +14,7 @@ $(STAMP): pyproject.toml
 	# The CPU build on local disk; a looser spec would pull a multi-GB CUDA build.
 	$(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -e ".[sim,dev]"
+	$(PY) -m sim_worker.warmup
 	touch $(STAMP)
 
 setup: $(STAMP)
