@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 from sim_worker.disturbance import DisturbanceConfig
@@ -86,5 +87,6 @@ def run(args) -> int:
         console.print("[yellow]interrupted[/yellow]; partial results are in " + str(cfg.run_dir))
         return 130
     plot_success(summary, cfg.run_dir / "success.png")
-    print_report(summary, Console())
+    # Off a terminal rich assumes 80 columns; the instructions read better on one line.
+    print_report(summary, Console() if sys.stdout.isatty() else Console(width=160))
     return 0 if summary["episodes"] else 1

@@ -22,6 +22,12 @@ from sim_worker.suites import SETTLE_STEPS, STEP_BUDGETS, TaskSelectionError, in
 
 log = logging.getLogger(__name__)
 
+# robosuite warns at import that it has no private macro file (we need none) and copies every
+# warning to the root logger; keep its errors only.
+_robosuite_log = logging.getLogger("robosuite_logs")
+_robosuite_log.setLevel(logging.ERROR)
+_robosuite_log.propagate = False
+
 #: Our camera names -> robosuite camera names.
 CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)

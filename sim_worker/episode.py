@@ -93,6 +93,7 @@ def run_episode(
     source.reset(spec.episode_id, spec.task_id, spec.seed)
     schedule = DisturbanceSchedule(disturbance, env.cfg.max_steps, spec.seed)
     queue = ActionQueue(source)
+    t_loop = time.perf_counter()
     actions, policy_actions, proprio, contact, force = [], [], [obs.state], [], []
     env_ms = 0.0
     success = False
@@ -116,6 +117,7 @@ def run_episode(
         "reset_s": env.timings["reset_s"],
         "settle_s": env.timings["settle_s"],
         "wall_s": time.perf_counter() - t_start,
+        "loop_s": time.perf_counter() - t_loop,
         "env_step_ms": env_ms / max(steps, 1),
         "infer_ms_p50": float(np.percentile(infer, 50)),
         "infer_ms_p99": float(np.percentile(infer, 99)),

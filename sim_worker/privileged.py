@@ -41,11 +41,14 @@ class _Index:
     """Everything about one MjSim that does not change from step to step."""
 
     sim: object
-    body_names: list[str]
     body_ids: np.ndarray
+    body_pos_keys: list[str]
+    body_quat_keys: list[str]
     site_names: list[str]
     site_ids: np.ndarray
-    #: name -> qpos addresses of its non-free joints.
+    site_pos_keys: list[str]
+    site_quat_keys: list[str]
+    #: "<name>/joints" -> qpos addresses of its non-free joints.
     joint_addresses: dict[str, np.ndarray]
     #: constant entries (bboxes, site sizes), copied into every result.
     constants: dict[str, np.ndarray]
@@ -66,23 +69,36 @@ def privileged_state(env) -> dict[str, np.ndarray]:
 
     body_pos = data.xpos[index.body_ids].astype(np.float32)
     # MuJoCo stores wxyz; roll to xyzw to match robosuite's observation convention.
-    body_quat = np.roll(data.xquat[index.body_ids], -1, axis=1).astype(np.float32)
-    for row, name in enumerate(index.body_names):
-        out[f"{name}/pos"] = body_pos[row]
-        out[f"{name}/quat"] = body_quat[row]
+    body_quat = data.xquat[index.body_ids][:, [1, 2, 3, 0]].astype(np.float32)
+    out.update(zip(index.body_pos_keys, body_pos, strict=True))
+    out.update(zip(index.body_quat_keys, body_quat, strict=True))
 
     if index.site_names:
-        site_pos = data.site_xpos[index.site_ids].astype(np.float32)
-        site_quat = np.empty((len(index.site_ids), 4))
-        for row, site_id in enumerate(index.site_ids):
-            mujoco.mju_mat2Quat(site_quat[row], data.site_xmat[site_id])
-        site_quat = np.roll(site_quat, -1, axis=1).astype(np.float32)
-        for row, name in enumerate(index.site_names):
-            out[f"{name}/pos"] = site_pos[row]
-            out[f"{name}/quat"] = site_quat[row]
+        out.update(zip(index.site_pos_keys, data.site_xpos[index.site_ids].astype(np.float32), strict=True))
+        site_quat = _mat_to_quat_xyzw(data.site_xmat[index.site_ids].reshape(-1, 3, 3)).astype(np.float32)
+        out.update(zip(index.site_quat_keys, site_quat, strict=True))
 
-    for name, addresses in index.joint_addresses.items():
-        out[f"{name}/joints"] = data.qpos[addresses].astype(np.float32)
+    for key, addresses in index.joint_addresses.items():
+        out[key] = data.qpos[addresses].astype(np.float32)
+    return out
+
+
+def _mat_to_quat_xyzw(mats: np.ndarray) -> np.ndarray:
+    """Rotation matrices [n, 3, 3] -> unit quaternions [n, 4] (x, y, z, w), w >= 0."""
+    m = mats
+    w = np.sqrt(np.maximum(0.0, 1.0 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2])) / 2
+    x = np.sqrt(np.maximum(0.0, 1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2])) / 2
+    y = np.sqrt(np.maximum(0.0, 1.0 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2])) / 2
+    z = np.sqrt(np.maximum(0.0, 1.0 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2])) / 2
+    x = np.copysign(x, m[:, 2, 1] - m[:, 1, 2])
+    y = np.copysign(y, m[:, 0, 2] - m[:, 2, 0])
+    z = np.copysign(z, m[:, 1, 0] - m[:, 0, 1])
+    out = np.stack([x, y, z, w], axis=1)
+    # Near half turns the signs above are ill-conditioned: let MuJoCo do those rows.
+    for row in np.flatnonzero(w < 0.1):
+        wxyz = np.empty(4)
+        mujoco.mju_mat2Quat(wxyz, m[row].reshape(9))
+        out[row] = wxyz[[1, 2, 3, 0]] * (1.0 if wxyz[0] >= 0 else -1.0)
     return out
 
 
@@ -115,16 +131,19 @@ def _build_index(env) -> _Index:
                 continue
             addresses.append(model.jnt_qposadr[joint_id])
         if addresses:
-            joint_addresses[name] = np.array(addresses, dtype=np.int64)
+            joint_addresses[f"{name}/joints"] = np.array(addresses, dtype=np.int64)
 
     for value in constants.values():
         value.setflags(write=False)
     return _Index(
         sim=env.sim,
-        body_names=body_names,
         body_ids=body_ids,
+        body_pos_keys=[f"{name}/pos" for name in body_names],
+        body_quat_keys=[f"{name}/quat" for name in body_names],
         site_names=site_names,
         site_ids=np.array(site_ids, dtype=np.int64),
+        site_pos_keys=[f"{name}/pos" for name in site_names],
+        site_quat_keys=[f"{name}/quat" for name in site_names],
         joint_addresses=joint_addresses,
         constants=constants,
     )

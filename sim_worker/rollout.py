@@ -127,7 +127,8 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit) -> Non
 def _worker_main(worker_id: int, target: str, cfg: RolloutConfig, jobs: mp.Queue, events: mp.Queue) -> None:
     logging.basicConfig(level=logging.WARNING)
     t0 = time.perf_counter()
-    import sim_worker.env  # noqa: F401 - timed: LIBERO and robosuite import cost
+    import sim_worker.env  # noqa: F401 - quiets robosuite before it is imported
+    import libero.libero.envs  # noqa: F401 - timed: LIBERO, robosuite and MuJoCo import cost
 
     import_s = time.perf_counter() - t0
 
@@ -257,7 +258,7 @@ def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wal
             "disturbed": sum(r["disturbed_at"] is not None for r in rows),
         }
     steps = sum(r["steps"] for r in results)
-    busy = sum(r["timings"]["wall_s"] for r in results)
+    busy = sum(r["timings"]["loop_s"] for r in results)  # control loop only: no reset, no settle
     n = len(results)
     return {
         "suite": cfg.suite,
