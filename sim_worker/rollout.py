@@ -127,8 +127,7 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit) -> Non
 def _worker_main(worker_id: int, target: str, cfg: RolloutConfig, jobs: mp.Queue, events: mp.Queue) -> None:
     logging.basicConfig(level=logging.WARNING)
     t0 = time.perf_counter()
-    import sim_worker.env  # noqa: F401 - quiets robosuite before it is imported
-    import libero.libero.envs  # noqa: F401 - timed: LIBERO, robosuite and MuJoCo import cost
+    import libero.libero.envs  # noqa: F401 - timed: LIBERO, robosuite and MuJoCo import (sim_worker.env, imported with this module, quiets robosuite first)
 
     import_s = time.perf_counter() - t0
 
