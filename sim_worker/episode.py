@@ -10,9 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
+from services.supervisor.recovery import ExecutionMode, Pose, Rollback, RollbackConfig
 from sim_worker.disturbance import DisturbanceConfig, DisturbanceSchedule
 from sim_worker.env import LiberoEnv
 from sim_worker.policy import ActionQueue, ActionSource
+from sim_worker.supervision import SupervisorLink
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,11 @@ class EpisodeRecord:
     proprio: np.ndarray  # [T + 1, 16] state before each step, and the last one
     contact: np.ndarray  # [T] bool, force >= threshold after the step
     contact_force: np.ndarray  # [T] newtons, bias removed
+    recovery: np.ndarray | None = None  # [T] bool, step taken by a rollback
+    #: "success", "budget" (step budget ran out) or "reset" (a RESET directive).
+    end_reason: str = ""
+    #: Non-EXECUTE directives carried out, in order (mode, q scores, rollback outcome).
+    decisions: list[dict] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
 
     def summary(self) -> dict:
@@ -62,6 +69,10 @@ class EpisodeRecord:
             "success": self.success,
             "steps": self.steps,
             "disturbed_at": self.disturbed_at,
+            "end_reason": self.end_reason,
+            "recoveries": {m: sum(d["mode"] == m for d in self.decisions) for m in ("RETRY", "REPAIR", "RESET")},
+            "recovery_steps": int(self.recovery.sum()) if self.recovery is not None else 0,
+            "decisions": self.decisions,
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
         }
 
@@ -77,6 +88,7 @@ class EpisodeRecord:
             proprio=self.proprio,
             contact=self.contact,
             contact_force=self.contact_force,
+            recovery=self.recovery if self.recovery is not None else np.zeros(self.steps, dtype=bool),
             success=np.bool_(self.success),
             disturbed_at=np.int64(-1 if self.disturbed_at is None else self.disturbed_at),
             summary=np.array(json.dumps(self.summary())),
@@ -85,32 +97,76 @@ class EpisodeRecord:
 
 
 def run_episode(
-    env: LiberoEnv, source: ActionSource, spec: EpisodeSpec, disturbance: DisturbanceConfig
+    env: LiberoEnv,
+    source: ActionSource,
+    spec: EpisodeSpec,
+    disturbance: DisturbanceConfig,
+    supervisor: SupervisorLink | None = None,
+    rollback: RollbackConfig | None = None,
 ) -> EpisodeRecord:
-    """Run one episode to success or the step budget. Recovery is not part of this loop."""
+    """Run one episode to success, the step budget or a RESET directive.
+
+    With a supervisor, every control step is streamed to it and its directives are carried
+    out: RETRY/REPAIR servo the end-effector to the target pose with the gripper open (these
+    recovery steps count toward the budget but not as nominal steps), after which the queued
+    low-level actions are dropped and the action server's episode is Reset; RESET ends the
+    episode as a failure. The disturbance applies at its control steps, whatever runs then.
+    """
     t_start = time.perf_counter()
     obs, info = env.reset(seed=spec.seed, options={"init_state": spec.init_state, "episode_id": spec.episode_id})
     source.reset(spec.episode_id, spec.task_id, spec.seed)
     schedule = DisturbanceSchedule(disturbance, env.cfg.max_steps, spec.seed)
     queue = ActionQueue(source)
+    stream = None
+    if supervisor is not None:
+        stream = supervisor.open(spec.episode_id, spec.task_id, source.metadata().backend, spec.seed)
+    rollback_cfg = rollback or RollbackConfig()
+    servo: Rollback | None = None
+    decisions: list[dict] = []
     t_loop = time.perf_counter()
-    actions, policy_actions, proprio, contact, force = [], [], [obs.state], [], []
+    actions, policy_actions, proprio, contact, force, recovery = [], [], [obs.state], [], [], []
     env_ms = 0.0
-    success = False
-    while True:
-        policy_action = queue.next(obs)
-        action, _ = schedule.apply(env.step_count, policy_action)
-        t0 = time.perf_counter()
-        obs, _, terminated, truncated, info = env.step(action)
-        env_ms += (time.perf_counter() - t0) * 1e3
-        actions.append(action)
-        policy_actions.append(policy_action)
-        proprio.append(obs.state)
-        contact.append(info["contact"])
-        force.append(info["contact_force"])
-        if terminated or truncated:
-            success = bool(info["success"])
-            break
+    reason = "budget"
+    try:
+        while True:
+            servo_action = servo.next_action(_pose(obs)) if servo is not None else None
+            if servo is not None and servo_action is None:
+                decisions[-1].update(rollback=servo.outcome, rollback_steps=servo.steps)
+                servo = None
+            in_recovery = servo_action is not None
+            policy_action = servo_action if in_recovery else queue.next(obs)
+            action, _ = schedule.apply(env.step_count, policy_action)
+            t0 = time.perf_counter()
+            obs, _, terminated, truncated, info = env.step(action)
+            env_ms += (time.perf_counter() - t0) * 1e3
+            actions.append(action)
+            policy_actions.append(policy_action)
+            proprio.append(obs.state)
+            contact.append(info["contact"])
+            force.append(info["contact_force"])
+            recovery.append(in_recovery)
+            if terminated or truncated:
+                reason = "success" if info["success"] else "budget"
+                break
+            if stream is None:
+                continue
+            directive = stream.step(env.step_count - 1, obs.state, action, info["contact"], in_recovery)
+            if directive is None or directive.mode is ExecutionMode.EXECUTE:
+                continue
+            decisions.append(_decision_row(directive))
+            if directive.mode is ExecutionMode.RESET:
+                reason = "reset"
+                break
+            # Queued actions were planned for a state the robot is about to leave.
+            queue.drop()
+            source.reset(spec.episode_id, spec.task_id, spec.seed)
+            servo = Rollback(directive.target, rollback_cfg)
+    except BaseException:
+        if stream is not None:
+            stream.cancel()
+        raise
+    if stream is not None:
+        stream.end(reason == "success", reason)
     steps = len(actions)
     infer = np.array(queue.infer_ms or [0.0])
     timings = {
@@ -125,7 +181,7 @@ def run_episode(
     }
     return EpisodeRecord(
         spec=spec,
-        success=success,
+        success=reason == "success",
         steps=steps,
         disturbed_at=schedule.start if schedule.start is not None and schedule.start < steps else None,
         actions=np.asarray(actions, dtype=np.float32),
@@ -133,5 +189,26 @@ def run_episode(
         proprio=np.asarray(proprio, dtype=np.float32),
         contact=np.asarray(contact, dtype=bool),
         contact_force=np.asarray(force, dtype=np.float32),
+        recovery=np.asarray(recovery, dtype=bool),
+        end_reason=reason,
+        decisions=decisions,
         timings=timings,
     )
+
+
+def _pose(obs) -> Pose:
+    return Pose.of(obs.part("eef_pos"), obs.part("eef_quat_xyzw"))
+
+
+def _decision_row(directive) -> dict:
+    row = {
+        "nominal_step": directive.nominal_step,
+        "step": directive.step,
+        "mode": directive.mode.name,
+        "q_local": round(directive.q_local, 4),
+        "q_global": round(directive.q_global, 4),
+        "policy_version": directive.policy_version,
+    }
+    if directive.target is not None:
+        row["target_pos"] = [round(float(v), 4) for v in directive.target.pos]
+    return row

@@ -16,6 +16,8 @@ rest of the observation):
 - `"<object>/joints"` [n]: positions of the non-free joints of articulated objects and
   fixtures (drawer slides, door and knob hinges), in the order `env.get_object(name).joints`
   lists them; absent for rigid objects.
+- `"robot0_base/pos"` [3]: the robot's base (constant); grasp choices avoid folding the
+  arm onto it.
 - `"<site>/pos"` [3], `"<site>/quat"` [4], `"<site>/size"` [3]: every region site of the
   task (`env.object_sites_dict`: placement regions, `basket_1_contain_region`,
   `flat_stove_1_cook_region`, drawer regions ...); size is the half-extent LIBERO's `In`/`On`
@@ -110,6 +112,10 @@ def _build_index(env) -> _Index:
     constants: dict[str, np.ndarray] = {}
     for name, body_id in zip(body_names, body_ids, strict=True):
         constants[f"{name}/bbox"] = _body_frame_bbox(model, data, int(body_id))
+
+    base_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "robot0_base")
+    if base_id >= 0:
+        constants["robot0_base/pos"] = data.xpos[base_id].astype(np.float32)
 
     site_names, site_ids = [], []
     for name, site_object in getattr(env, "object_sites_dict", {}).items():
