@@ -20,9 +20,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "(config.json, episodes.jsonl, episodes/*.npz, summary.json, success.png).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
+    add_rollout_options(p)
+    p.add_argument("--episodes", type=int, default=5, help="episodes per task (initial states 0, 1, ...)")
+    return p
+
+
+def add_rollout_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by every command that runs episodes."""
     p.add_argument("--suite", default="libero_spatial", choices=SUITES, help="LIBERO suite")
     p.add_argument("--tasks", default="0-9", help="task indices: '0-9', '0,3,7' or 'all'")
-    p.add_argument("--episodes", type=int, default=5, help="episodes per task (initial states 0, 1, ...)")
     p.add_argument("--disturb", action="store_true", help="inject one 5-step U(-3,3) action disturbance per episode")
     p.add_argument(
         "--disturb-window",
@@ -42,39 +48,48 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "--option", action="append", default=[], metavar="KEY=VALUE", help="backend option, repeatable (e.g. noise=0)"
     )
     p.add_argument("--seed", type=int, default=0, help="base seed of disturbances and policy noise")
-    p.add_argument("--run-dir", type=Path, help="output directory (default runs/<time>-rollout-<suite>)")
+    p.add_argument("--run-dir", type=Path, help="output directory (default runs/<time>-<command>-<suite>)")
     p.add_argument("--call-timeout", type=float, default=10.0, help="deadline of each action-server call, seconds")
     p.add_argument("--max-steps", type=int, help="step budget per episode (default: the suite's, e.g. 220)")
     p.add_argument("--no-save-episodes", action="store_true", help="skip the per-episode .npz files")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p
+
+
+def rollout_config_from_args(args, default_name: str = "rollout"):
+    """A RolloutConfig from parsed options; raises ValueError (TaskSelectionError) on bad input."""
+    from datetime import datetime
+
+    from services.action_server.cli import parse_options
+    from sim_worker.rollout import RolloutConfig
+
+    start, _, end = args.disturb_window.partition(",")
+    run_dir = args.run_dir or Path("runs") / f"{datetime.now():%Y%m%d-%H%M%S}-{default_name}-{args.suite}"
+    return RolloutConfig(
+        suite=args.suite,
+        tasks=parse_task_range(args.tasks),
+        episodes=getattr(args, "episodes", 1),
+        disturbance=DisturbanceConfig(enabled=args.disturb, window=(float(start), float(end or 1.0))),
+        workers=args.workers,
+        policy_server=args.policy_server,
+        backend=args.backend,
+        backend_options=parse_options(args.option),
+        seed=args.seed,
+        run_dir=run_dir,
+        call_timeout_s=args.call_timeout,
+        save_episodes=not args.no_save_episodes,
+        max_steps=args.max_steps,
+    )
 
 
 def run(args) -> int:
     from rich.console import Console
 
-    from services.action_server.cli import parse_options
     from sim_worker.report import plot_success, print_report
-    from sim_worker.rollout import RolloutConfig, RolloutError, run_rollout
+    from sim_worker.rollout import RolloutError, run_rollout
 
     console = Console(stderr=True)
     try:
-        start, _, end = args.disturb_window.partition(",")
-        cfg = RolloutConfig(
-            suite=args.suite,
-            tasks=parse_task_range(args.tasks),
-            episodes=args.episodes,
-            disturbance=DisturbanceConfig(enabled=args.disturb, window=(float(start), float(end or 1.0))),
-            workers=args.workers,
-            policy_server=args.policy_server,
-            backend=args.backend,
-            backend_options=parse_options(args.option),
-            seed=args.seed,
-            run_dir=args.run_dir,
-            call_timeout_s=args.call_timeout,
-            save_episodes=not args.no_save_episodes,
-            max_steps=args.max_steps,
-        )
+        cfg = rollout_config_from_args(args)
     except (ValueError, TaskSelectionError) as exc:
         console.print(f"[red]error:[/red] {exc}")
         return 2

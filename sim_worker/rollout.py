@@ -49,6 +49,8 @@ class RolloutConfig:
     save_episodes: bool = True
     #: Step budget override (smoke tests); None = the suite's budget.
     max_steps: int | None = None
+    #: Index of the first episode of each task (later rounds of collect-references go on from here).
+    first_episode: int = 0
 
     def __post_init__(self):
         check_suite(self.suite)
@@ -78,7 +80,7 @@ def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
     for task in cfg.tasks:
         specs = [
             EpisodeSpec(cfg.suite, task, e % 50, episode_seed(cfg.seed, cfg.suite, task, e))
-            for e in range(cfg.episodes)
+            for e in range(cfg.first_episode, cfg.first_episode + cfg.episodes)
         ]
         size = math.ceil(len(specs) / splits)
         jobs.extend(specs[i : i + size] for i in range(0, len(specs), size))

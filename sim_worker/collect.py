@@ -1,0 +1,178 @@
+"""`agentic-exec collect-references`: successful episodes of the frozen policy -> one reference
+library file per policy x suite x task (SPEC 1.1).
+
+Episodes run in rounds through the ordinary rollout (same action server, workers, run
+directory layout) until each task has `successes` successful episodes or `max_episodes` were
+tried; only successes enter a library.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from sim_worker.rollout import RolloutConfig, RolloutError, run_rollout
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CollectConfig:
+    """A reference collection. `rollout` sets suite, tasks, backend, workers and the run dir."""
+
+    rollout: RolloutConfig
+    successes: int = 50
+    #: Give up on a task after this many episodes; None = 4 x successes.
+    max_episodes: int | None = None
+    out_dir: Path = Path("references")
+    quality_overrides: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.successes < 2:
+            raise ValueError(f"--successes must be >= 2 (alpha is calibrated leave-one-out), got {self.successes}")
+        if self.max_episodes is None:
+            self.max_episodes = 4 * self.successes
+        if self.max_episodes < self.successes:
+            raise ValueError("--max-episodes must be >= --successes")
+        self.out_dir = Path(self.out_dir)
+
+
+def _successful_episodes(run_dir: Path, task: int) -> list[Path]:
+    rows = []
+    for sub in sorted(run_dir.glob("round*")):
+        log_path = sub / "episodes.jsonl"
+        if not log_path.exists():
+            continue
+        for line in log_path.read_text().splitlines():
+            row = json.loads(line)
+            if row["task_index"] == task and row["success"]:
+                s = row
+                rows.append(sub / "episodes" / f"{s['suite']}_t{task:02d}_i{s['init_state']:02d}_s{s['seed']}.npz")
+    return rows
+
+
+def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
+    """Run the rounds and write the libraries; returns one report row per task."""
+    from services.action_server.client import ActionClient
+    from services.action_server.server import ServerConfig, start_server
+    from services.supervisor.quality import QualityConfig
+    from services.supervisor.references import ReferenceLibrary
+
+    base = cfg.rollout
+    server, target = None, base.policy_server
+    if target is None:
+        server = start_server(ServerConfig(port=0, backend=base.backend, backend_options=base.backend_options))
+        target = f"127.0.0.1:{server.port}"
+    try:
+        with ActionClient(target, timeout_s=base.call_timeout_s) as client:
+            meta = client.metadata()
+        attempted = dict.fromkeys(base.tasks, 0)
+        found = dict.fromkeys(base.tasks, 0)
+        round_index = 0
+        while True:
+            pending = [t for t in base.tasks if found[t] < cfg.successes and attempted[t] < cfg.max_episodes]
+            if not pending:
+                break
+            # Ask for what is missing, inflated by the observed failure rate (at least 1 more).
+            batch = {}
+            for t in pending:
+                rate = found[t] / attempted[t] if attempted[t] else 1.0
+                want = math.ceil((cfg.successes - found[t]) / max(rate, 0.25))
+                batch[t] = max(1, min(want, cfg.max_episodes - attempted[t]))
+            for t in pending:
+                round_cfg = replace(
+                    base,
+                    tasks=[t],
+                    episodes=batch[t],
+                    first_episode=attempted[t],
+                    policy_server=target,
+                    run_dir=base.run_dir / f"round{round_index:02d}",
+                )
+                round_index += 1
+                row = run_rollout(round_cfg, progress=progress)["per_task"].get(str(t), {"episodes": 0, "successes": 0})
+                attempted[t] += row["episodes"]
+                found[t] += row["successes"]
+        quality = QualityConfig(**cfg.quality_overrides)
+        report = []
+        for t in base.tasks:
+            episodes = _successful_episodes(base.run_dir, t)[: cfg.successes]
+            row = {"task": t, "attempted": attempted[t], "successes": found[t], "library": None}
+            if len(episodes) >= cfg.successes:
+                lib = ReferenceLibrary.build(
+                    episodes,
+                    policy=meta.backend,
+                    suite=base.suite,
+                    task_index=t,
+                    policy_version=meta.version,
+                    config=quality,
+                )
+                lib.meta["policy_settings"] = dict(meta.settings)
+                path = lib.save(cfg.out_dir)
+                row.update(library=str(path), c=lib.c, alpha=lib.alpha, mean_length=lib.mean_length)
+            report.append(row)
+        return report
+    finally:
+        if server is not None:
+            server.stop()
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    from sim_worker.cli import add_rollout_options
+
+    p = subparsers.add_parser(
+        "collect-references",
+        help="build reference libraries from successful episodes of the frozen policy",
+        description="Drive the frozen policy through the action server, keep successful episodes only, and write "
+        "one versioned reference library per policy x suite x task (see docs/quality.md).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    add_rollout_options(p)
+    p.add_argument("--successes", type=int, default=50, help="successful episodes per task (the paper's N)")
+    p.add_argument("--max-episodes", type=int, help="episodes per task before giving up (default 4 x --successes)")
+    p.add_argument("--out", type=Path, default=Path("references"), help="directory of the library files")
+    return p
+
+
+def run(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from sim_worker.cli import rollout_config_from_args
+
+    console = Console(stderr=True)
+    try:
+        rollout = rollout_config_from_args(args, default_name="collect")
+        cfg = CollectConfig(rollout=rollout, successes=args.successes, max_episodes=args.max_episodes, out_dir=args.out)
+    except ValueError as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        return 2
+    try:
+        report = collect_references(cfg, progress=not args.no_progress)
+    except (RolloutError, ValueError) as exc:
+        console.print(f"[red]collect-references failed:[/red] {exc}")
+        return 1
+    table = Table(title=f"reference libraries, {rollout.suite}")
+    for name in ("task", "tried", "successes", "mean length", "c", "alpha", "file"):
+        table.add_column(name)
+    for row in report:
+        lib = row["library"]
+        table.add_row(
+            str(row["task"]),
+            str(row["attempted"]),
+            str(row["successes"]),
+            f"{row['mean_length']:.0f}" if lib else "-",
+            f"{row['c']:.3f}" if lib else "-",
+            f"{row['alpha']:.3f}" if lib else "-",
+            os.path.basename(lib) if lib else f"[red]too few successes (< {cfg.successes})[/red]",
+        )
+    out = Console() if sys.stdout.isatty() else Console(width=160)
+    out.print(table)
+    out.print(f"libraries in {cfg.out_dir}; episodes in {rollout.run_dir}")
+    missing = [r["task"] for r in report if not r["library"]]
+    return 1 if missing else 0

@@ -1,0 +1,42 @@
+"""`agentic-exec collect-references` through a real action server and real LIBERO episodes."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from services.supervisor.references import ReferenceLibrary
+from sim_worker.collect import CollectConfig, collect_references
+from sim_worker.rollout import RolloutConfig
+
+pytestmark = pytest.mark.slow
+
+
+def test_successful_expert_episodes_become_a_loadable_library(tmp_path):
+    rollout = RolloutConfig(
+        tasks=[0], workers=0, backend="scripted", backend_options={"noise": 0.0}, run_dir=tmp_path / "run"
+    )
+    (row,) = collect_references(CollectConfig(rollout=rollout, successes=2, out_dir=tmp_path / "refs"), progress=False)
+    assert row["successes"] >= 2 and row["library"]
+    lib = ReferenceLibrary.find(tmp_path / "refs", "scripted", "libero_spatial", 0)
+    assert len(lib.lengths) == 2 and lib.c > 0 and lib.alpha > 0
+    assert lib.meta["policy_settings"]["noise"] in ("0.0", "0")
+    assert np.isclose(np.exp(-lib.alpha * lib.median_distance), 0.8)
+
+
+def test_a_policy_that_never_succeeds_writes_no_library(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "agentic_exec.cli", "collect-references", "--backend", "constant", "--tasks", "1",
+         "--successes", "2", "--max-episodes", "2", "--max-steps", "5", "--workers", "0", "--no-progress",
+         "--run-dir", str(tmp_path / "run"), "--out", str(tmp_path / "refs")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 1, result.stderr
+    assert "too few successes" in result.stdout and "Traceback" not in result.stderr
+    assert not (tmp_path / "refs").exists() or not list((tmp_path / "refs").iterdir())
+
+
+def test_bad_settings_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="successes must be >= 2"):
+        CollectConfig(rollout=RolloutConfig(run_dir=tmp_path), successes=1)
