@@ -16,6 +16,7 @@ from agentic_exec import __version__
 COMMANDS = {
     "serve": "services.action_server.cli",
     "rollout": "sim_worker.cli",
+    "supervise": "services.supervisor.cli",
     "collect-references": "sim_worker.collect",
 }
 

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Debian packages LIBERO needs at import time (MuJoCo loads an OpenGL/EGL library even when
-# nothing is rendered). Installs what is missing when run as root; otherwise says what to install.
+# nothing is rendered), and chromium, which the live-page test of the supervisor's REST API drives
+# headless. Installs what is missing when run as root; otherwise says what to install.
 set -euo pipefail
-packages=(libegl1 libgl1 libglib2.0-0)
+packages=(libegl1 libgl1 libglib2.0-0 chromium)
 command -v dpkg >/dev/null || exit 0
 missing=()
 for p in "${packages[@]}"; do

@@ -1,0 +1,515 @@
+"""Agentic policies (paper §III-D, SPEC §1.3): what picks EXECUTE / RETRY / REPAIR / RESET from
+the actor observation, behind one interface, plus the thread-safe holder that hot-swaps them.
+
+- `AlwaysExecutePolicy`: never intervenes (the paper's "w/o agentic" baseline).
+- `ThresholdPolicy`: a hand-tuned rule on q_agg read from the observation's newest row.
+- `LearnedPolicy`: the PPO actor-critic `ActorCritic` (torch MLPs), loaded from a safetensors
+  checkpoint with a JSON header (`save_checkpoint` / `load_checkpoint`).
+
+Observation layout (shared with `session.py`): L rows of D = 25 float32, oldest first, flattened;
+row = [proprio (16), action (7), q_local, q_global] of one nominal step. Before L nominal steps
+exist, the missing oldest rows are zeros.
+
+Policies are immutable after construction and may be called from many threads at once. Per-session
+memory (only ThresholdPolicy has any) lives in the object `new_state()` returns, which the caller
+keeps per session and passes back to `act`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import math
+import os
+import threading
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import safetensors
+import safetensors.torch
+import torch
+from torch import nn
+
+from services.supervisor.recovery import ExecutionMode
+
+log = logging.getLogger(__name__)
+
+PROPRIO_DIM, ACTION_DIM = 16, 7
+#: Entries per history row: proprio, action, q_local, q_global.
+ROW_DIM = PROPRIO_DIM + ACTION_DIM + 2
+Q_LOCAL, Q_GLOBAL = ROW_DIM - 2, ROW_DIM - 1
+N_MODES = len(ExecutionMode)
+
+
+class AgenticPolicy:
+    """The contract every agentic policy keeps.
+
+    `act(obs, explore, rng, state=None, privileged=None) -> (mode, log_prob, value)`: obs is the
+    flattened actor observation float32 [L * ROW_DIM]; `explore` samples the mode (training),
+    otherwise the most likely one is taken; `rng` is the session's np.random.Generator; `state`
+    what `new_state()` returned for this session; `privileged` the critic's extra input (training
+    only). log_prob is that of the returned mode under the policy's distribution (0.0 for a
+    deterministic rule); value the critic's estimate (0.0 without a critic).
+    """
+
+    #: "always-execute", "threshold" or "learned" (SupervisorConfig.policy).
+    kind: str = "abstract"
+    #: Version published with every decision; 0 for the fixed rules.
+    version: int = 0
+
+    def new_state(self) -> Any:
+        """Per-session memory; None for a memoryless policy."""
+        return None
+
+    def act(
+        self, obs: np.ndarray, explore: bool, rng: np.random.Generator, state: Any = None, privileged=None
+    ) -> tuple[ExecutionMode, float, float]:
+        raise NotImplementedError
+
+    def describe(self) -> dict:
+        """JSON-able description for people and tools."""
+        return {"kind": self.kind, "version": self.version}
+
+
+class AlwaysExecutePolicy(AgenticPolicy):
+    """EXECUTE at every decision: the frozen policy runs unregulated."""
+
+    kind = "always-execute"
+
+    def act(self, obs, explore, rng, state=None, privileged=None):
+        return ExecutionMode.EXECUTE, 0.0, 0.0
+
+
+# --- the hand-tuned rule ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ThresholdConfig:
+    """Constants of `ThresholdPolicy`. Reference points (docs/quality.md): nominal execution sits
+    near q_local 0.88 / q_global 0.8 (q_agg ~ 0.84; ~0.94 without a library, where q_global = 1);
+    a stalled arm's q_local falls toward 0.27 within ~2-3 decision intervals."""
+
+    lam: float = 0.5
+    """lambda of q_agg; the supervisor sets it to QualityConfig.lam so the rule ranks as rollback does."""
+    retry_below: float = 0.65
+    """t1: q_agg under this is degraded. Between nominal (~0.84) and a stall whose pose still
+    matches the references (0.5 x 0.27 + 0.5 x 0.8 ~ 0.54). Without a library q_agg >= 0.5 and
+    this needs q_local < 0.3 (a long stall); raise it to ~0.7 when running without libraries."""
+    repair_below: float = 0.45
+    """t2: q_agg under this is severe, both scores low (needs a library): roll back further, out of contact."""
+    min_command: float = 0.1
+    """Degradation only counts while the frozen policy commands motion: mean |a[:3]| over the last
+    K rows >= this (0.1 = 5 mm/step). A policy closing the gripper commands no translation and its
+    q_local falls as for a stall; that is not a reason to roll back. 0 disables the check."""
+    command_rows: int = 5
+    """Rows (nominal steps) averaged for min_command: one decision interval."""
+    cooldown: int = 1
+    """Decisions after a RETRY/REPAIR that always EXECUTE: the W = 10-step window (2 decisions)
+    must refill with post-rollback steps before quality says anything about the rollback."""
+    memory: int = 4
+    """A RETRY within this many past decisions that did not help escalates the next one to REPAIR."""
+    min_gain: float = 0.05
+    """q_agg gain over the value at that RETRY that counts as "it helped"."""
+    reset_after: int = 3
+    """RESET once this many recoveries in a row left q_agg under t1 (the episode is a failure)."""
+
+    def __post_init__(self) -> None:
+        problems = []
+        if not 0.0 <= self.lam <= 1.0:
+            problems.append(f"lam={self.lam} must be in [0, 1]")
+        if not 0.0 <= self.repair_below <= self.retry_below <= 1.0:
+            problems.append(f"need 0 <= repair_below ({self.repair_below}) <= retry_below ({self.retry_below}) <= 1")
+        if self.min_command < 0 or self.command_rows < 1:
+            problems.append(f"min_command={self.min_command} must be >= 0 and command_rows={self.command_rows} >= 1")
+        if self.cooldown < 0 or self.memory < 1 or self.reset_after < 1:
+            problems.append(
+                f"cooldown={self.cooldown} must be >= 0, memory={self.memory} and reset_after={self.reset_after} >= 1"
+            )
+        if problems:
+            raise ValueError("invalid ThresholdConfig: " + "; ".join(problems))
+
+
+@dataclass
+class ThresholdState:
+    """One session's memory for the rule: recent (mode, q_agg) and the recovery streak."""
+
+    recent: deque = field(default_factory=lambda: deque(maxlen=16))
+    since_recovery: int = 1 << 30
+    failed_recoveries: int = 0
+
+
+class ThresholdPolicy(AgenticPolicy):
+    """At each decision, with q = q_agg of the newest row:
+
+    1. q >= t1: EXECUTE (and the recovery streak is over).
+    2. within `cooldown` decisions of the last rollback, or the frozen policy commands (almost)
+       no translation: EXECUTE (let the window refill; low q_local is then no evidence).
+    3. `reset_after` recoveries in a row have not brought q back over t1: RESET.
+    4. q < t2, or a RETRY in the last `memory` decisions left q within `min_gain` of its value
+       then: REPAIR.
+    5. otherwise RETRY.
+
+    Deterministic: `explore` is ignored and log_prob is 0 (probability 1). Needs the state from
+    `new_state()`; without one it behaves as if each decision were the session's first.
+    """
+
+    kind = "threshold"
+
+    def __init__(self, config: ThresholdConfig | None = None):
+        self.config = config or ThresholdConfig()
+
+    def new_state(self) -> ThresholdState:
+        return ThresholdState(recent=deque(maxlen=self.config.memory))
+
+    def act(self, obs, explore, rng, state=None, privileged=None):
+        cfg = self.config
+        state = state if state is not None else self.new_state()
+        rows = np.asarray(obs, dtype=np.float32).reshape(-1, ROW_DIM)
+        q = cfg.lam * float(rows[-1, Q_LOCAL]) + (1.0 - cfg.lam) * float(rows[-1, Q_GLOBAL])
+        recent = rows[-cfg.command_rows :, PROPRIO_DIM : PROPRIO_DIM + 3]
+        commanding = float(np.linalg.norm(recent, axis=1).mean()) >= cfg.min_command
+        mode = self._choose(q, commanding, state)
+        state.recent.append((mode, q))
+        if mode in (ExecutionMode.RETRY, ExecutionMode.REPAIR):
+            state.since_recovery, state.failed_recoveries = 0, state.failed_recoveries + 1
+        else:
+            state.since_recovery += 1
+        return mode, 0.0, 0.0
+
+    def _choose(self, q: float, commanding: bool, state: ThresholdState) -> ExecutionMode:
+        cfg = self.config
+        if q >= cfg.retry_below:
+            state.failed_recoveries = 0
+            return ExecutionMode.EXECUTE
+        if state.since_recovery < cfg.cooldown or not commanding:
+            return ExecutionMode.EXECUTE
+        if state.failed_recoveries >= cfg.reset_after:
+            return ExecutionMode.RESET
+        retry_failed = any(m == ExecutionMode.RETRY and q < q_then + cfg.min_gain for m, q_then in state.recent)
+        if q < cfg.repair_below or retry_failed:
+            return ExecutionMode.REPAIR
+        return ExecutionMode.RETRY
+
+    def describe(self) -> dict:
+        return {**super().describe(), "config": asdict(self.config)}
+
+
+# --- the learned policy -------------------------------------------------------------------------
+
+FORMAT_NAME = "agentic-exec/agentic-policy"
+FORMAT_VERSION = 1
+_METADATA_KEY = "agentic_exec"
+
+
+class CheckpointError(ValueError):
+    """A file is not a policy checkpoint this code reads, or does not fit this supervisor."""
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Sizes of the actor-critic. Defaults: 2 x 256 tanh for both, as CleanRL's PPO uses for
+    vector observations (our 500-entry observation needs no wider); orthogonal init."""
+
+    obs_dim: int = 20 * ROW_DIM
+    """Actor input L x ROW_DIM (L = 20 nominal steps)."""
+    privileged_dim: int = 0
+    """Extra critic input (privileged simulator state); 0: the critic sees the observation only."""
+    actor_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (256, 256)
+    activation: str = "tanh"
+    """"tanh" or "relu"; tanh keeps the unnormalised but unit-scale inputs bounded."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "actor_hidden", tuple(int(h) for h in self.actor_hidden))
+        object.__setattr__(self, "critic_hidden", tuple(int(h) for h in self.critic_hidden))
+        problems = []
+        if self.obs_dim < 1 or self.privileged_dim < 0:
+            problems.append(f"obs_dim={self.obs_dim} must be >= 1 and privileged_dim={self.privileged_dim} >= 0")
+        if any(h < 1 for h in self.actor_hidden + self.critic_hidden):
+            problems.append(f"hidden sizes {self.actor_hidden}, {self.critic_hidden} must be >= 1")
+        if self.activation not in _ACTIVATIONS:
+            problems.append(f"activation={self.activation!r} must be one of {sorted(_ACTIVATIONS)}")
+        if problems:
+            raise ValueError("invalid NetworkConfig: " + "; ".join(problems))
+
+
+_ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
+
+
+def _mlp(sizes: list[int], activation: str, out_gain: float, generator: torch.Generator | None) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
+        linear = nn.Linear(n_in, n_out)
+        last = i == len(sizes) - 2
+        nn.init.orthogonal_(linear.weight, out_gain if last else math.sqrt(2.0), generator=generator)
+        nn.init.zeros_(linear.bias)
+        layers.append(linear)
+        if not last:
+            layers.append(_ACTIVATIONS[activation]())
+    return nn.Sequential(*layers)
+
+
+class ActorCritic(nn.Module):
+    """Actor: obs [B, obs_dim] -> logits [B, 4] (categorical over ExecutionMode). Critic:
+    [obs, privileged] [B, obs_dim + privileged_dim] -> value [B]. The actor never sees the
+    privileged part. Output gains 0.01 (actor: near-uniform start) and 1.0 (critic), as CleanRL."""
+
+    def __init__(self, config: NetworkConfig, seed: int | None = None):
+        super().__init__()
+        self.config = config
+        # a private generator: seeding must not reset the process's global torch RNG
+        gen = None if seed is None else torch.Generator().manual_seed(seed)
+        self.actor = _mlp([config.obs_dim, *config.actor_hidden, N_MODES], config.activation, 0.01, gen)
+        self.critic = _mlp(
+            [config.obs_dim + config.privileged_dim, *config.critic_hidden, 1], config.activation, 1.0, gen
+        )
+
+    def logits(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs)
+
+    def distribution(self, obs: torch.Tensor) -> torch.distributions.Categorical:
+        return torch.distributions.Categorical(logits=self.actor(obs))
+
+    def value(self, obs: torch.Tensor, privileged: torch.Tensor | None = None) -> torch.Tensor:
+        if self.config.privileged_dim:
+            if privileged is None:
+                raise ValueError(f"the critic needs a privileged input of {self.config.privileged_dim}")
+            obs = torch.cat([obs, privileged], dim=-1)
+        return self.critic(obs).squeeze(-1)
+
+    def evaluate(self, obs, modes, privileged=None):
+        """PPO's (log_prob of `modes`, entropy, value) for a batch."""
+        dist = self.distribution(obs)
+        return dist.log_prob(modes), dist.entropy(), self.value(obs, privileged)
+
+
+@dataclass(frozen=True)
+class CheckpointMeta:
+    """The JSON header of a checkpoint (safetensors `__metadata__["agentic_exec"]`)."""
+
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    policy_version: int = 0
+    decision_interval: int = 5
+    history_length: int = 20
+    row_dim: int = ROW_DIM
+    created: float = field(default_factory=time.time)
+    """Unix time the checkpoint was made."""
+    notes: dict = field(default_factory=dict)
+    """Free-form JSON-able extras (trainer step, task, seed)."""
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["network"]["actor_hidden"] = list(self.network.actor_hidden)
+        out["network"]["critic_hidden"] = list(self.network.critic_hidden)
+        return {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **out}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> CheckpointMeta:
+        data = dict(data)
+        data.pop("format", None), data.pop("format_version", None)
+        data["network"] = NetworkConfig(**data["network"])
+        return cls(**data)
+
+
+def save_checkpoint(network: ActorCritic, meta: CheckpointMeta, path: str | Path) -> Path:
+    """Write weights + metadata as safetensors; atomic (temp file + rename), so a supervisor
+    loading `path` while a trainer publishes never reads half a file."""
+    if network.config != meta.network:
+        raise ValueError(f"network config {network.config} differs from the metadata's {meta.network}")
+    if meta.network.obs_dim != meta.history_length * meta.row_dim:
+        raise ValueError(f"obs_dim {meta.network.obs_dim} != history_length {meta.history_length} x {meta.row_dim}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in network.state_dict().items()}
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    safetensors.torch.save_file(tensors, str(tmp), metadata={_METADATA_KEY: json.dumps(meta.to_dict())})
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(
+    path: str | Path,
+    *,
+    obs_dim: int | None = None,
+    decision_interval: int | None = None,
+    history_length: int | None = None,
+) -> tuple[ActorCritic, CheckpointMeta]:
+    """Read a checkpoint written by `save_checkpoint`. Raises FileNotFoundError, or CheckpointError
+    for a file that is not one (or of another format version), weights that do not fit the header,
+    or a header that differs from the given expectations."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no policy checkpoint at {path}")
+    try:
+        with safetensors.safe_open(str(path), framework="pt") as f:
+            header = (f.metadata() or {}).get(_METADATA_KEY)
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not a dict)
+    except Exception as exc:  # safetensors raises its own error types for foreign files
+        raise CheckpointError(f"{path}: not a safetensors file: {exc}") from exc
+    if header is None:
+        raise CheckpointError(f"{path}: safetensors file without an {_METADATA_KEY!r} header; not a policy checkpoint")
+    try:
+        raw = json.loads(header)
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{path}: header is not JSON: {exc}") from exc
+    if raw.get("format") != FORMAT_NAME or raw.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: format {raw.get('format')!r} version {raw.get('format_version')!r}; "
+            f"this code reads {FORMAT_NAME!r} version {FORMAT_VERSION}"
+        )
+    try:
+        meta = CheckpointMeta.from_dict(raw)
+    except (TypeError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"{path}: bad header: {exc}") from exc
+    wanted = {
+        "obs_dim": (obs_dim, meta.network.obs_dim),
+        "decision_interval": (decision_interval, meta.decision_interval),
+        "history_length": (history_length, meta.history_length),
+    }
+    wrong = [
+        f"{k} is {have}, this supervisor needs {want}" for k, (want, have) in wanted.items() if want not in (None, have)
+    ]
+    if wrong:
+        raise CheckpointError(f"{path}: checkpoint does not fit: " + "; ".join(wrong))
+    network = ActorCritic(meta.network)
+    try:
+        network.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:  # missing/unexpected keys, wrong shapes
+        raise CheckpointError(f"{path}: weights do not match the header's network {meta.network}: {exc}") from exc
+    return network.eval(), meta
+
+
+class LearnedPolicy(AgenticPolicy):
+    """An `ActorCritic` for inference (eval mode, no autograd).
+
+    The critic runs when it can: always when privileged_dim is 0, else only when a privileged
+    vector is given; otherwise value is 0.0 (deployment has no privileged state)."""
+
+    kind = "learned"
+
+    def __init__(self, network: ActorCritic, meta: CheckpointMeta, source: str | None = None):
+        self.network = network.eval()
+        self.meta = meta
+        self.version = meta.policy_version
+        self.source = source
+
+    @classmethod
+    def random(cls, config: NetworkConfig | None = None, *, seed: int = 0, **meta_fields) -> LearnedPolicy:
+        """Freshly initialised weights (tests; the trainer's version 0). `meta_fields` go to CheckpointMeta."""
+        config = config or NetworkConfig()
+        return cls(ActorCritic(config, seed=seed), CheckpointMeta(network=config, **meta_fields))
+
+    @classmethod
+    def load_checkpoint(cls, path: str | Path, **expect) -> LearnedPolicy:
+        """`load_checkpoint(path, **expect)` wrapped as a policy."""
+        network, meta = load_checkpoint(path, **expect)
+        return cls(network, meta, source=str(path))
+
+    def save_checkpoint(self, path: str | Path) -> Path:
+        return save_checkpoint(self.network, self.meta, path)
+
+    def act(self, obs, explore, rng, state=None, privileged=None):
+        cfg = self.meta.network
+        obs = np.asarray(obs, dtype=np.float32).reshape(-1)
+        if obs.shape[0] != cfg.obs_dim:
+            raise ValueError(f"observation has {obs.shape[0]} entries, the policy expects {cfg.obs_dim}")
+        priv = None
+        if cfg.privileged_dim and privileged is not None:
+            priv = np.asarray(privileged, dtype=np.float32).reshape(-1)
+            if priv.shape[0] != cfg.privileged_dim:
+                raise ValueError(
+                    f"privileged vector has {priv.shape[0]} entries, the critic expects {cfg.privileged_dim}"
+                )
+        with torch.inference_mode():
+            x = torch.from_numpy(obs.copy()).unsqueeze(0)
+            # float32 log_softmax, as torch's Categorical computes it, so the trainer's recomputed
+            # log-probabilities match these (PPO's first ratio is 1)
+            log_probs = torch.log_softmax(self.network.logits(x)[0], dim=-1).numpy().astype(np.float64)
+            value = 0.0
+            if cfg.privileged_dim == 0 or priv is not None:
+                p = None if priv is None else torch.from_numpy(priv.copy()).unsqueeze(0)
+                value = float(self.network.value(x, p)[0])
+        if explore:
+            cdf = np.cumsum(np.exp(log_probs))
+            # inverse CDF with one uniform from the session's generator (reproducible per seed)
+            mode = int(min(np.searchsorted(cdf, rng.random() * cdf[-1], side="right"), N_MODES - 1))
+        else:
+            mode = int(np.argmax(log_probs))
+        return ExecutionMode(mode), float(log_probs[mode]), value
+
+    def describe(self) -> dict:
+        return {**super().describe(), "source": self.source, **self.meta.to_dict()}
+
+
+# --- factory and holder ---------------------------------------------------------------------------
+
+#: The fixed policies by name; anything else given to make_policy must be a checkpoint path.
+POLICIES: dict[str, type[AgenticPolicy]] = {"always-execute": AlwaysExecutePolicy, "threshold": ThresholdPolicy}
+
+
+def make_policy(spec: str, *, threshold: ThresholdConfig | None = None, **expect) -> AgenticPolicy:
+    """ "always-execute", "threshold" (with `threshold`'s constants) or the path of a learned
+    checkpoint (checked against `expect`: obs_dim, decision_interval, history_length). Raises
+    ValueError naming the known policies for anything else, CheckpointError for a bad file."""
+    if spec == "threshold":
+        return ThresholdPolicy(threshold)
+    if spec in POLICIES:
+        return POLICIES[spec]()
+    if Path(spec).is_file():
+        return LearnedPolicy.load_checkpoint(spec, **expect)
+    raise ValueError(f"unknown policy {spec!r}: use one of {', '.join(sorted(POLICIES))} or a checkpoint file path")
+
+
+class PolicyHolder:
+    """The supervisor's current policy and its version; thread-safe.
+
+    Sessions call `current()` at each decision, so a swap takes effect at the next decision of
+    every live session without interrupting any. `expect` (obs_dim, decision_interval,
+    history_length) is what every checkpoint loaded here must match."""
+
+    def __init__(self, policy: AgenticPolicy, **expect):
+        self._lock = threading.Lock()
+        self._expect = expect
+        self._policy = policy
+        self._loaded_at = time.time()
+        self._swaps = 0
+
+    def current(self) -> tuple[AgenticPolicy, int]:
+        """(policy, version), read together."""
+        with self._lock:
+            return self._policy, self._policy.version
+
+    @property
+    def name(self) -> str:
+        return self.current()[0].kind
+
+    @property
+    def version(self) -> int:
+        return self.current()[1]
+
+    def set_policy(self, policy: AgenticPolicy) -> int:
+        """Swap in `policy`; returns its version."""
+        with self._lock:
+            previous = self._policy
+            self._policy, self._loaded_at, self._swaps = policy, time.time(), self._swaps + 1
+        if policy.kind == previous.kind == "learned" and policy.version < previous.version:
+            log.warning("policy version went back from %d to %d", previous.version, policy.version)
+        log.info("agentic policy now %s version %d", policy.kind, policy.version)
+        return policy.version
+
+    def load_checkpoint(self, path: str | Path) -> int:
+        """Load a learned checkpoint and swap it in; returns its version. On any error (raised:
+        CheckpointError, OSError) the current policy stays."""
+        return self.set_policy(LearnedPolicy.load_checkpoint(path, **self._expect))
+
+    def describe(self) -> dict:
+        with self._lock:
+            policy, loaded_at, swaps = self._policy, self._loaded_at, self._swaps
+        info = policy.describe()
+        info.update(name=policy.kind, loaded_at=loaded_at, swaps=swaps)
+        return info
