@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -22,6 +23,17 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     add_rollout_options(p)
     p.add_argument("--episodes", type=int, default=5, help="episodes per task (initial states 0, 1, ...)")
+    p.add_argument(
+        "--supervisor",
+        metavar="POLICY",
+        help="supervise execution with an agentic policy: always-execute, threshold or a checkpoint path",
+    )
+    p.add_argument("--supervisor-server", metavar="HOST:PORT", help="use a running supervisor (with --supervisor)")
+    p.add_argument(
+        "--references",
+        type=Path,
+        help="reference libraries for q_global (default ./references when it exists)",
+    )
     return p
 
 
@@ -78,7 +90,20 @@ def rollout_config_from_args(args, default_name: str = "rollout"):
         call_timeout_s=args.call_timeout,
         save_episodes=not args.no_save_episodes,
         max_steps=args.max_steps,
+        supervisor=getattr(args, "supervisor", None),
+        supervisor_server=getattr(args, "supervisor_server", None),
+        references_dir=_references_dir(args),
     )
+
+
+def _references_dir(args) -> Path | None:
+    given = getattr(args, "references", None)
+    if given is not None:
+        if not given.is_dir():
+            raise ValueError(f"--references {given}: no such directory")
+        return given
+    default = Path("references")
+    return default if getattr(args, "supervisor", None) and default.is_dir() else None
 
 
 def run(args) -> int:
@@ -103,5 +128,6 @@ def run(args) -> int:
         return 130
     plot_success(summary, cfg.run_dir / "success.png")
     # Off a terminal rich assumes 80 columns; the instructions read better on one line.
-    print_report(summary, Console() if sys.stdout.isatty() else Console(width=160))
+    episodes = [json.loads(line) for line in (cfg.run_dir / "episodes.jsonl").read_text().splitlines()]
+    print_report(summary, Console() if sys.stdout.isatty() else Console(width=160), episodes)
     return 0 if summary["episodes"] else 1

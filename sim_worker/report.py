@@ -11,8 +11,12 @@ from sim_worker.suites import task_info
 
 
 def success_table(summary: dict) -> Table:
-    """Per-task success table; the last row is the whole run."""
-    table = Table(title=f"{summary['suite']} - success per task (budget {summary['budget']} steps)")
+    """Per-task success table; the last row is the whole run. Supervised runs add recoveries."""
+    supervised = bool(summary.get("supervisor"))
+    title = f"{summary['suite']} - success per task (budget {summary['budget']} steps)"
+    if supervised:
+        title += f", supervisor {summary['supervisor']}"
+    table = Table(title=title)
     for name, justify in [
         ("task", "right"),
         ("instruction", "left"),
@@ -23,26 +27,41 @@ def success_table(summary: dict) -> Table:
         ("disturbed", "right"),
     ]:
         table.add_column(name, justify=justify)
+    if supervised:
+        table.add_column("retry/repair/reset", justify="right")
     for task, row in summary["per_task"].items():
         instruction = task_info(summary["suite"], int(task)).instruction
-        table.add_row(
-            task,
-            instruction,
-            str(row["episodes"]),
-            str(row["successes"]),
-            f"{row['success_rate']:.0%}",
-            f"{row['mean_steps']:.0f}",
-            str(row["disturbed"]),
-        )
+        cells = [task, instruction, str(row["episodes"]), str(row["successes"]), f"{row['success_rate']:.0%}",
+                 f"{row['mean_steps']:.0f}", str(row["disturbed"])]  # fmt: skip
+        table.add_row(*cells, *([_recoveries(row["recoveries"])] if supervised else []))
     table.add_section()
-    table.add_row(
-        "all", "", str(summary["episodes"]), str(summary["successes"]), f"{summary['success_rate']:.0%}", "", ""
-    )
+    cells = ["all", "", str(summary["episodes"]), str(summary["successes"]), f"{summary['success_rate']:.0%}", "", ""]
+    table.add_row(*cells, *([_recoveries(summary["recoveries"])] if supervised else []))
     return table
 
 
-def print_report(summary: dict, console: Console | None = None) -> None:
+def _recoveries(counts: dict) -> str:
+    return f"{counts['RETRY']}/{counts['REPAIR']}/{counts['RESET']}"
+
+
+def episode_table(episodes: list[dict]) -> Table:
+    """One row per supervised episode: outcome, length, disturbance and the recoveries carried out."""
+    table = Table(title="episodes")
+    for name in ("task", "init", "success", "end", "steps", "disturbed at", "recovery steps", "decisions"):
+        table.add_column(name, justify="left" if name == "decisions" else "right")
+    for r in sorted(episodes, key=lambda r: (r["task_index"], r["init_state"])):
+        decisions = ", ".join(f"{d['mode']}@{d['step']}" for d in r["decisions"]) or "-"
+        disturbed = "-" if r["disturbed_at"] is None else str(r["disturbed_at"])
+        table.add_row(str(r["task_index"]), str(r["init_state"]), "yes" if r["success"] else "no", r["end_reason"],
+                      str(r["steps"]), disturbed, str(r["recovery_steps"]), decisions)  # fmt: skip
+    return table
+
+
+def print_report(summary: dict, console: Console | None = None, episodes: list[dict] | None = None) -> None:
+    """Print the tables; supervised runs of at most 40 episodes also list every episode."""
     console = console or Console()
+    if summary.get("supervisor") and episodes and len(episodes) <= 40:
+        console.print(episode_table(episodes))
     console.print(success_table(summary))
     startup = summary.get("worker_startup") or []
     if startup:

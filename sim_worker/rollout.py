@@ -51,6 +51,13 @@ class RolloutConfig:
     max_steps: int | None = None
     #: Index of the first episode of each task (later rounds of collect-references go on from here).
     first_episode: int = 0
+    #: Agentic policy supervising execution: "always-execute", "threshold" or a checkpoint path;
+    #: None runs the frozen policy alone. A supervisor is started here unless supervisor_server.
+    supervisor: str | None = None
+    #: HOST:PORT of a running supervisor.
+    supervisor_server: str | None = None
+    #: Reference libraries for q_global (collect-references writes them); None: q_global stays 1.
+    references_dir: Path | None = None
 
     def __post_init__(self):
         check_suite(self.suite)
@@ -93,13 +100,15 @@ def _connect(target: str, timeout_s: float):
     return RemoteActionSource(target, timeout_s=timeout_s)
 
 
-def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit) -> None:
+def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, supervisor_target: str | None = None) -> None:
     """Run jobs one after another, emitting ("startup"|"episode", payload) events."""
     from sim_worker.env import LiberoEnv, LiberoEnvConfig
+    from sim_worker.supervision import SupervisorLink
 
     t0 = time.perf_counter()
     source = _connect(target, cfg.call_timeout_s)
     meta = source.metadata()
+    link = SupervisorLink(supervisor_target, cfg.call_timeout_s) if supervisor_target else None
     connect_s = time.perf_counter() - t0
     env, env_task = None, None
     for job in jobs:
@@ -118,15 +127,19 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit) -> Non
                 )
                 env_task = spec.task_index
                 emit("startup", {"worker": worker_id, "connect_s": connect_s, **env.timings})
-            record = run_episode(env, source, spec, cfg.disturbance)
+            record = run_episode(env, source, spec, cfg.disturbance, supervisor=link)
             if cfg.save_episodes:
                 record.save(cfg.run_dir / "episodes")
             emit("episode", record.summary())
     if env is not None:
         env.close()
+    if link is not None:
+        link.close()
 
 
-def _worker_main(worker_id: int, target: str, cfg: RolloutConfig, jobs: mp.Queue, events: mp.Queue) -> None:
+def _worker_main(
+    worker_id: int, target: str, supervisor_target: str | None, cfg: RolloutConfig, jobs: mp.Queue, events: mp.Queue
+) -> None:
     logging.basicConfig(level=logging.WARNING)
     t0 = time.perf_counter()
     import libero.libero.envs  # noqa: F401 - timed: LIBERO, robosuite and MuJoCo import (sim_worker.env, imported with this module, quiets robosuite first)
@@ -144,7 +157,7 @@ def _worker_main(worker_id: int, target: str, cfg: RolloutConfig, jobs: mp.Queue
                 job = jobs.get_nowait()
             except queue.Empty:
                 break
-            run_jobs(worker_id, target, [job], cfg, emit)
+            run_jobs(worker_id, target, [job], cfg, emit, supervisor_target)
     except BaseException as exc:  # reported to the coordinator, which stops the run
         events.put(
             ("error", {"worker": worker_id, "error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc()})
@@ -169,10 +182,28 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True) -> dict:
 
         server = start_server(ServerConfig(port=0, backend=cfg.backend, backend_options=cfg.backend_options))
         target = f"127.0.0.1:{server.port}"
+    supervisor = None
+    supervisor_target = cfg.supervisor_server
+    if cfg.supervisor is not None and supervisor_target is None:
+        from services.supervisor.server import SupervisorSettings, start_supervisor
+
+        try:
+            supervisor = start_supervisor(
+                SupervisorSettings(port=0, rest_port=0, policy=cfg.supervisor, references_dir=cfg.references_dir)
+            )
+        except Exception:
+            if server is not None:
+                server.stop()
+            raise
+        supervisor_target = f"127.0.0.1:{supervisor.port}"
+        log.warning("supervisor (%s) live page: %s/", cfg.supervisor, supervisor.rest.url)
     jobs = plan_jobs(cfg)
     total = sum(len(j) for j in jobs)
     results, startups = [], []
-    _write_json(cfg.run_dir / "config.json", {**_jsonable(asdict(cfg)), "policy_server": target})
+    _write_json(
+        cfg.run_dir / "config.json",
+        {**_jsonable(asdict(cfg)), "policy_server": target, "supervisor_server": supervisor_target},
+    )
     episodes_log = (cfg.run_dir / "episodes.jsonl").open("w")
     bar = tqdm(total=total, desc=f"{cfg.suite} rollout", unit="ep", disable=not progress, dynamic_ncols=True)
     t0 = time.perf_counter()
@@ -190,29 +221,34 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True) -> dict:
     try:
         if cfg.workers == 0:
             try:
-                run_jobs(0, target, jobs, cfg, on_event)
+                run_jobs(0, target, jobs, cfg, on_event, supervisor_target)
             except Exception as exc:  # the same report a worker process gives
                 raise RolloutError(f"{type(exc).__name__}: {exc} (action server {target})") from exc
         else:
-            _run_parallel(cfg, target, jobs, on_event)
+            _run_parallel(cfg, target, supervisor_target, jobs, on_event)
     finally:
         bar.close()
         episodes_log.close()
         if server is not None:
             server.stop()
+        if supervisor is not None:
+            supervisor.stop()
     summary = summarize(cfg, results, startups, time.perf_counter() - t0)
     _write_json(cfg.run_dir / "summary.json", summary)
     return summary
 
 
-def _run_parallel(cfg: RolloutConfig, target: str, jobs, on_event) -> None:
+def _run_parallel(cfg: RolloutConfig, target: str, supervisor_target: str | None, jobs, on_event) -> None:
     # spawn, not fork: the parent holds gRPC threads, which do not survive a fork.
     ctx = mp.get_context("spawn")
     job_queue, events = ctx.Queue(), ctx.Queue()
     for job in jobs:
         job_queue.put(job)
     n = min(cfg.workers, len(jobs))
-    procs = [ctx.Process(target=_worker_main, args=(i, target, cfg, job_queue, events), daemon=True) for i in range(n)]
+    procs = [
+        ctx.Process(target=_worker_main, args=(i, target, supervisor_target, cfg, job_queue, events), daemon=True)
+        for i in range(n)
+    ]
     for p in procs:
         p.start()
     done, error = 0, None
@@ -257,6 +293,7 @@ def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wal
             "success_rate": sum(r["success"] for r in rows) / len(rows),
             "mean_steps": sum(r["steps"] for r in rows) / len(rows),
             "disturbed": sum(r["disturbed_at"] is not None for r in rows),
+            "recoveries": {m: sum(r["recoveries"][m] for r in rows) for m in ("RETRY", "REPAIR", "RESET")},
         }
     steps = sum(r["steps"] for r in results)
     busy = sum(r["timings"]["loop_s"] for r in results)  # control loop only: no reset, no settle
@@ -268,6 +305,8 @@ def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wal
         "successes": sum(r["success"] for r in results),
         "success_rate": sum(r["success"] for r in results) / n if n else 0.0,
         "per_task": per_task,
+        "supervisor": cfg.supervisor or cfg.supervisor_server,
+        "recoveries": {m: sum(r["recoveries"][m] for r in results) for m in ("RETRY", "REPAIR", "RESET")},
         "wall_s": wall_s,
         "steps_per_s_per_worker": steps / busy if busy else 0.0,
         "steps_per_s_total": steps / wall_s if wall_s else 0.0,
