@@ -8,8 +8,8 @@ import os
 import sys
 from pathlib import Path
 
+from agentic_exec.suites import SUITES, TaskSelectionError, parse_task_range
 from sim_worker.disturbance import DisturbanceConfig
-from sim_worker.suites import SUITES, TaskSelectionError, parse_task_range
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

@@ -17,8 +17,8 @@ import gymnasium as gym
 import numpy as np
 
 from agentic_exec.observation import Observation
+from agentic_exec.suites import SETTLE_STEPS, STEP_BUDGETS, TaskSelectionError, init_states, task_info
 from sim_worker.contact import DEFAULT_THRESHOLD_N, ContactSensor
-from sim_worker.suites import SETTLE_STEPS, STEP_BUDGETS, TaskSelectionError, init_states, task_info
 
 log = logging.getLogger(__name__)
 

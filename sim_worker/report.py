@@ -7,7 +7,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from sim_worker.suites import task_info
+from agentic_exec.suites import task_info
 
 
 def success_table(summary: dict) -> Table:

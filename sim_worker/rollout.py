@@ -19,10 +19,10 @@ from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from pathlib import Path
 
+from agentic_exec.suites import STEP_BUDGETS, check_suite
 from services.action_server.backend import known_backends
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.episode import EpisodeSpec, episode_seed, run_episode
-from sim_worker.suites import STEP_BUDGETS, check_suite
 
 log = logging.getLogger(__name__)
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from agentic_exec.suites import TaskSelectionError
 from sim_worker.env import LiberoEnv, LiberoEnvConfig
-from sim_worker.suites import TaskSelectionError
 
 pytestmark = pytest.mark.slow
 

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
+from agentic_exec.suites import TaskSelectionError, parse_task_id, parse_task_range
 from sim_worker.episode import episode_seed
 from sim_worker.policy import ActionQueue
 from sim_worker.rollout import RolloutConfig, plan_jobs
-from sim_worker.suites import TaskSelectionError, parse_task_id, parse_task_range
 
 
 def test_task_range_forms():

@@ -1,0 +1,171 @@
+"""`ScriptedBackend`: a closed-loop, state-based LIBERO expert behind the PolicyBackend contract.
+
+It stands in for a visuomotor policy on CPU machines. It reads the task's goal from its
+BDDL file (`goals.py`), object poses from `Observation.privileged` (`sim_worker.privileged`),
+decides its phase from the state it finds (`phases.py`) and emits OSC_POSE deltas
+(`control.py`). It is fallible by design: a perception-noise model (`noise.py`) with one
+setting, `noise`, misplaces its grasp and place estimates.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agentic_exec.observation import Observation
+from services.action_server.backend import BackendError, BackendMetadata, PolicyBackend
+
+from .control import action_for
+from .goals import SUPPORTED, GoalError, TaskGoal, load_goal
+from .grasps import choose_grasp_angle, grasp_kind
+from .noise import PerceptionNoise
+from .phases import Percept, Phase, Plan, active_subgoal, decide, finished
+from .scene import Scene, SceneError, quat_to_mat
+
+VERSION = "0.1.0"
+#: Default perception noise (m): measured 64% success on libero_object and about 55-60% on
+#: libero_spatial (5 initial states x 10 tasks each); see scripts/eval_expert.py.
+DEFAULT_NOISE = 0.025
+#: Episodes remembered at once; the oldest is forgotten first (there is no end-of-episode call).
+MAX_EPISODES = 4096
+
+
+@dataclass
+class _Episode:
+    """Per-episode memory: the goal, the current plan, and last step's finger width and
+    hand height (the only quantities read across steps: to tell closing from opening, and
+    a hand that stopped sinking)."""
+
+    task_id: str
+    goal: TaskGoal
+    noise: PerceptionNoise
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    plan: Plan | None = None
+    last_phase: Phase | None = None
+    last_width: float | None = None
+    last_height: float = 0.0
+    last_step: int | None = None
+    replans: int = 0
+
+
+class ScriptedBackend(PolicyBackend):
+    """The `scripted` backend.
+
+    Options: `noise` (m, >= 0; the standard deviation of its grasp and place estimates,
+    see `noise.py`) and `chunk_size` (>= 1; the action is repeated over the chunk, so keep 1
+    for closed-loop control). Thread safe: episodes are independent and each has its own lock.
+    """
+
+    def __init__(self, noise: float = DEFAULT_NOISE, chunk_size: int = 1):
+        noise = float(noise)
+        if not np.isfinite(noise) or noise < 0:
+            raise BackendError(f"scripted backend: noise must be a finite number >= 0, got {noise!r}")
+        if int(chunk_size) < 1:
+            raise BackendError(f"scripted backend: chunk_size must be >= 1, got {chunk_size!r}")
+        self.noise = noise
+        self.chunk_size = int(chunk_size)
+        self._episodes: OrderedDict[str, _Episode] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def metadata(self) -> BackendMetadata:
+        return BackendMetadata(
+            backend="scripted",
+            version=VERSION,
+            chunk_size=self.chunk_size,
+            requires_privileged_state=True,
+            description=(
+                "Scripted closed-loop LIBERO expert that uses privileged object state (poses from the simulator) "
+                "and stands in for a visuomotor policy; fallible by design through Gaussian perception noise on "
+                f"its grasp and place estimates. Supports {SUPPORTED}."
+            ),
+            settings={"noise": f"{self.noise:g}", "chunk_size": str(self.chunk_size)},
+        )
+
+    def reset(self, episode_id: str, task_id: str, seed: int = 0) -> None:
+        """Start (or restart) an episode; an unsupported or unknown task raises BackendError."""
+        if not episode_id:
+            raise BackendError("scripted backend: episode_id is empty")
+        try:
+            goal = load_goal(task_id)
+        except GoalError as error:
+            raise BackendError(f"scripted backend: {error}") from None
+        episode = _Episode(task_id, goal, PerceptionNoise(self.noise, np.random.default_rng(seed)))
+        with self._lock:
+            self._episodes[episode_id] = episode
+            self._episodes.move_to_end(episode_id)
+            while len(self._episodes) > MAX_EPISODES:
+                self._episodes.popitem(last=False)
+
+    def infer(self, obs: Observation) -> np.ndarray:
+        with self._lock:
+            episode = self._episodes.get(obs.episode_id)
+        if episode is None:
+            raise BackendError(f"scripted backend: unknown episode {obs.episode_id!r}; call reset first")
+        if obs.task_id and obs.task_id != episode.task_id:
+            raise BackendError(
+                f"scripted backend: episode {obs.episode_id!r} was reset for {episode.task_id}, got {obs.task_id}"
+            )
+        if not obs.privileged:
+            raise BackendError("scripted backend requires privileged state (Observation.privileged is empty)")
+        with episode.lock:
+            try:
+                action = self._step(episode, obs)
+            except SceneError as error:
+                raise BackendError(f"scripted backend: {error.args[0]}") from None
+        return np.repeat(action[None, :], self.chunk_size, axis=0)
+
+    def debug_state(self, episode_id: str) -> dict:
+        """The last phase, plan and replan count of an episode (for tests and tuning)."""
+        with self._lock:
+            episode = self._episodes[episode_id]
+        return {
+            "phase": episode.last_phase,
+            "plan": episode.plan,
+            "replans": episode.replans,
+        }
+
+    def _step(self, episode: _Episode, obs: Observation) -> np.ndarray:
+        qpos = obs.part("gripper_qpos")
+        width = float(qpos[0] - qpos[1])
+        contiguous = episode.last_step is not None and obs.step == episode.last_step + 1
+        width_change = width - episode.last_width if contiguous and episode.last_width is not None else 0.0
+        percept = Percept(
+            eef_pos=np.asarray(obs.part("eef_pos"), dtype=float),
+            eef_rot=quat_to_mat(obs.part("eef_quat_xyzw")),
+            width=width,
+            width_change=width_change,
+            height_change=float(obs.part("eef_pos")[2] - episode.last_height) if contiguous else None,
+            wrist=float(obs.part("joint_pos")[6]),
+        )
+        episode.last_width, episode.last_height, episode.last_step = width, float(obs.part("eef_pos")[2]), obs.step
+        scene = Scene(obs.privileged)
+
+        subgoal = active_subgoal(scene, episode.goal, percept)
+        if subgoal is None:  # everything achieved
+            decision = finished(percept)
+            episode.last_phase = decision.phase
+            return action_for(decision, percept)
+        if episode.plan is None or episode.plan.subgoal != subgoal:
+            episode.plan = self._new_plan(episode, scene, subgoal)
+            episode.last_phase = None
+        decision = decide(percept, scene, episode.goal, episode.plan)
+        if episode.last_phase is not None and decision.phase < min(episode.last_phase, Phase.CLOSE):
+            # The phase regressed to reaching (a slip, a miss, a rollback): re-plan with a
+            # fresh noise draw. Moves within carrying (LIFT <-> TRANSPORT) are not re-plans.
+            episode.plan = self._new_plan(episode, scene, subgoal)
+            episode.replans += 1
+            decision = decide(percept, scene, episode.goal, episode.plan)
+        episode.last_phase = decision.phase
+        return action_for(decision, percept)
+
+    def _new_plan(self, episode: _Episode, scene: Scene, subgoal: int) -> Plan:
+        goal = episode.goal
+        obj_name = goal.subgoals[subgoal].obj
+        obj = scene.body(obj_name)
+        others = [body for body in scene.bodies({obj_name}) if "table" not in body.name and "floor" not in body.name]
+        kind = grasp_kind(goal.categories.get(obj_name, obj_name))
+        angle = choose_grasp_angle(kind, obj, others, scene.robot_base)
+        return Plan(subgoal=subgoal, noise=episode.noise.draw(), grasp_angle=angle)

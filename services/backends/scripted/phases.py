@@ -1,0 +1,219 @@
+"""The expert's phase logic: from the state it finds to a phase and an end-effector target.
+
+`decide` is a pure function of one step's percept (end-effector pose, finger width and its
+change since the previous step), the scene (privileged object poses) and the current plan
+(subgoal, rim side, noise draw). It never looks at elapsed time, so after a rollback to any
+earlier pose the expert carries on from wherever the robot is.
+
+Pick and place, as decided each step:
+
+    fingers open, not at the grasp  -> APPROACH (rise to a safe height, then move above it)
+    fingers open, above the grasp   -> DESCEND, then CLOSE at the grasp point
+    fingers closing at the grasp    -> CLOSE
+    fingers still, object in hand   -> LIFT, TRANSPORT over the target, LOWER, RELEASE
+    fingers opening                 -> RELEASE (over the target) or REOPEN
+    fingers closed on nothing       -> REOPEN (open in place, then approach again)
+    subgoal achieved, fingers open  -> next subgoal, or RETREAT when all are done
+
+`control.py` turns the Decision into an OSC_POSE action.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .goals import PlaceGoal, TaskGoal
+from .grasps import Grasp, grasp_kind, plan_grasp
+from .noise import NoiseDraw
+from .scene import Body, Scene, subgoal_satisfied, target_point
+
+#: Finger width (m) above which the gripper counts as open; fully open is about 0.078.
+OPEN_WIDTH = 0.07
+#: Width change per step (m) below which the fingers count as still.
+STILL_WIDTH = 0.0015
+#: End-effector clearance (m) over obstacles when moving sideways.
+CLEARANCE = 0.06
+#: Clearance (m) of the object's bottom over obstacles and the target while carried.
+CARRY_CLEARANCE = 0.05
+
+
+class Phase(enum.IntEnum):
+    """Phases in the order a successful pick and place goes through them (the rank)."""
+
+    REOPEN = 0
+    APPROACH = 1
+    DESCEND = 2
+    CLOSE = 3
+    LIFT = 4
+    TRANSPORT = 5
+    LOWER = 6
+    RELEASE = 7
+    RETREAT = 8
+
+
+@dataclass(frozen=True)
+class Percept:
+    """The proprioceptive part of one step: grip-site position, rotation, finger width, and
+    the width and height changes since the previous step (None when unknown, e.g. right
+    after a rollback; the width change then counts as 0)."""
+
+    eef_pos: np.ndarray
+    eef_rot: np.ndarray
+    width: float
+    width_change: float = 0.0
+    height_change: float | None = None
+    #: Joint 7 position (rad), to keep wrist turns within its range; None if unknown.
+    wrist: float | None = None
+
+    @property
+    def yaw(self) -> float:
+        """Yaw about world z, 0 in LIBERO's home orientation (gripper pointing down)."""
+        return float(np.arctan2(self.eef_rot[1, 0], self.eef_rot[0, 0]))
+
+
+@dataclass
+class Plan:
+    """What stays fixed during one attempt: the subgoal, the grasp angle (rim side or turn
+    of the closing axis, see `grasps.plan_grasp`) and the noise draw."""
+
+    subgoal: int
+    noise: NoiseDraw = field(default_factory=NoiseDraw)
+    grasp_angle: float = 0.0
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The phase and what to do: grip-site target, gripper yaw target (None: keep the
+    current yaw), gripper command (-1 open, +1 close), and the speed limit in [0, 1]."""
+
+    phase: Phase
+    subgoal: int
+    target: np.ndarray
+    yaw: float | None
+    gripper: float
+    speed: float = 1.0
+
+
+def active_subgoal(scene: Scene, goal: TaskGoal, percept: Percept) -> int | None:
+    """Index of the subgoal to work on: the one whose object is in the hand, else the first
+    not yet achieved; None when all are achieved."""
+    pending = [k for k, sub in enumerate(goal.subgoals) if not subgoal_satisfied(scene, sub)]
+    for k in pending:
+        if object_in_hand(scene.body(goal.subgoals[k].obj), percept):
+            return k
+    return pending[0] if pending else None
+
+
+def finished(percept: Percept) -> Decision:
+    """All subgoals achieved: let go where the hand is, then back off upwards."""
+    if percept.width < OPEN_WIDTH:
+        return Decision(Phase.RELEASE, -1, percept.eef_pos.copy(), None, -1.0, speed=0.0)
+    return Decision(Phase.RETREAT, -1, percept.eef_pos + np.array([0.0, 0.0, 0.05]), None, -1.0, speed=0.5)
+
+
+def object_in_hand(obj: Body, percept: Percept, margin: float = 0.015) -> bool:
+    """Whether the grip site is inside the object's world box (grown by `margin`)."""
+    return bool(np.all(percept.eef_pos > obj.lo - margin) and np.all(percept.eef_pos < obj.hi + margin))
+
+
+def noisy_grasp(scene: Scene, goal: TaskGoal, plan: Plan) -> tuple[Grasp, float]:
+    """The grasp the expert believes in for the plan's subgoal, and its yaw."""
+    sub = goal.subgoals[plan.subgoal]
+    obj = scene.body(sub.obj)
+    grasp = plan_grasp(grasp_kind(goal.categories.get(sub.obj, sub.obj)), obj, plan.grasp_angle)
+    point = grasp.point + plan.noise.grasp_offset
+    return Grasp(point, grasp.closing_xy, grasp.width), grasp.yaw + plan.noise.grasp_yaw
+
+
+def decide(percept: Percept, scene: Scene, goal: TaskGoal, plan: Plan) -> Decision:
+    """The phase for this step and its end-effector target (see the module docstring)."""
+    p = percept.eef_pos
+    sub = goal.subgoals[plan.subgoal]
+    obj = scene.body(sub.obj)
+    in_hand = object_in_hand(obj, percept)
+    closed = percept.width < OPEN_WIDTH
+
+    def stay(phase: Phase, gripper: float) -> Decision:
+        return Decision(phase, plan.subgoal, p.copy(), None, gripper, speed=0.0)
+
+    if subgoal_satisfied(scene, sub) and not (closed and in_hand and abs(percept.width_change) < STILL_WIDTH):
+        if closed:
+            return stay(Phase.RELEASE, -1.0)
+        return Decision(Phase.RETREAT, plan.subgoal, p + np.array([0.0, 0.0, 0.05]), None, -1.0, speed=0.5)
+
+    if closed:
+        if percept.width_change > STILL_WIDTH / 3:  # opening: finish it where we are
+            return stay(Phase.RELEASE if in_hand else Phase.REOPEN, -1.0)
+        grasp, yaw = noisy_grasp(scene, goal, plan)
+        at_grasp = np.linalg.norm(p[:2] - grasp.point[:2]) < 0.025 and abs(p[2] - grasp.point[2]) < 0.025
+        closing = percept.width_change < -STILL_WIDTH / 3
+        if (closing and at_grasp) or (in_hand and percept.width_change < -STILL_WIDTH):
+            return stay(Phase.CLOSE, 1.0)
+        if in_hand and percept.width > 0.001:
+            return _carry(percept, scene, sub, obj, plan)
+        return stay(Phase.REOPEN, -1.0)
+
+    return _reach(percept, scene, goal, plan, obj)
+
+
+def _reach(percept: Percept, scene: Scene, goal: TaskGoal, plan: Plan, obj: Body) -> Decision:
+    """Fingers open: go to the grasp point from above and close there."""
+    p = percept.eef_pos
+    grasp, yaw = noisy_grasp(scene, goal, plan)
+    safe_z = max(_obstacle_top(scene, p[:2], grasp.point[:2], exclude=set()) + CLEARANCE, grasp.point[2] + 0.08)
+    xy_error = float(np.linalg.norm(p[:2] - grasp.point[:2]))
+    descending = p[2] < safe_z - 0.02
+    if xy_error < 0.006 or (descending and xy_error < 0.015):
+        if p[2] - grasp.point[2] > 0.012:
+            target = np.array([*grasp.point[:2], grasp.point[2]])
+            speed = 1.0 if p[2] - grasp.point[2] > 0.06 else 0.4
+            return Decision(Phase.DESCEND, plan.subgoal, target, yaw, -1.0, speed=speed)
+        return Decision(Phase.CLOSE, plan.subgoal, grasp.point.copy(), yaw, 1.0, speed=0.3)
+    if descending:  # low and off to the side: rise first, correcting xy only when close
+        xy = grasp.point[:2] if xy_error < 0.03 else p[:2]
+        return Decision(Phase.APPROACH, plan.subgoal, np.array([*xy, safe_z]), yaw, -1.0, speed=0.6)
+    return Decision(Phase.APPROACH, plan.subgoal, np.array([*grasp.point[:2], safe_z]), yaw, -1.0)
+
+
+def _carry(percept: Percept, scene: Scene, sub: PlaceGoal, obj: Body, plan: Plan) -> Decision:
+    """Object in hand: lift, carry over the target, lower and release."""
+    p = percept.eef_pos
+    goal_xy, support, tolerance = target_point(scene, sub)
+    goal_xy = goal_xy + plan.noise.place_offset
+    hand_offset = obj.pos[:2] - p[:2]  # measured, so a sloppy grasp is compensated
+    xy_error = float(np.linalg.norm(obj.pos[:2] - goal_xy))
+    carry_bottom = max(_obstacle_top(scene, obj.pos[:2], goal_xy, exclude={sub.obj}), support) + CARRY_CLEARANCE
+    release_bottom = support + (0.01 if sub.relation == "on" else 0.03)
+    lowering = obj.bottom < carry_bottom - 0.025  # below the carry height, with hysteresis
+    eef_xy = goal_xy - hand_offset
+    # Set down on something higher than expected: the hand stopped sinking near the target.
+    stalled = (
+        percept.height_change is not None and abs(percept.height_change) < 0.0005 and obj.bottom < release_bottom + 0.03
+    )
+    if xy_error < tolerance or (lowering and xy_error < 2.5 * tolerance):
+        if obj.bottom > release_bottom + 0.005 and not stalled:
+            target = np.array([*eef_xy, p[2] + release_bottom - obj.bottom])
+            speed = 0.8 if obj.bottom - release_bottom > 0.05 else 0.35
+            return Decision(Phase.LOWER, plan.subgoal, target, None, 1.0, speed=speed)
+        return Decision(Phase.RELEASE, plan.subgoal, p.copy(), None, -1.0, speed=0.0)
+    if lowering:
+        return Decision(Phase.LIFT, plan.subgoal, np.array([*p[:2], p[2] + carry_bottom - obj.bottom]), None, 1.0, 0.6)
+    target = np.array([*eef_xy, p[2] + max(0.0, carry_bottom - obj.bottom)])
+    return Decision(Phase.TRANSPORT, plan.subgoal, target, None, 1.0, speed=1.0)
+
+
+def _obstacle_top(scene: Scene, start: np.ndarray, end: np.ndarray, exclude: set[str], margin: float = 0.05) -> float:
+    """The highest top among bodies whose footprint comes within `margin` of the segment
+    start-end (tables and floors are not obstacles); -inf when none."""
+    samples = start + np.linspace(0.0, 1.0, 12)[:, None] * (end - start)
+    top = -np.inf
+    for body in scene.bodies(exclude):
+        if "table" in body.name or "floor" in body.name:
+            continue
+        lo, hi = body.lo[:2] - margin, body.hi[:2] + margin
+        if np.any(np.all((samples >= lo) & (samples <= hi), axis=1)):
+            top = max(top, body.top)
+    return top

@@ -1,0 +1,192 @@
+"""The scene as the scripted expert sees it: object poses and region sites read from the
+privileged state (keys documented in `sim_worker.privileged`), with the geometry the
+phase logic needs (world bounding boxes, resting checks that mirror LIBERO's `On`/`In`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from .goals import PlaceGoal
+
+# Quaternions everywhere are (x, y, z, w), as in the observation.
+_CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (0, 1) for sy in (0, 1) for sz in (0, 1)], dtype=float)
+
+
+class SceneError(KeyError):
+    """The privileged state lacks an entry the expert needs."""
+
+
+def quat_to_mat(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion (x, y, z, w)."""
+    x, y, z, w = np.asarray(quat_xyzw, dtype=float) / max(np.linalg.norm(quat_xyzw), 1e-12)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+@dataclass(frozen=True)
+class Body:
+    """An object or fixture: pose plus its body-frame collision box (min xyz, max xyz)."""
+
+    name: str
+    pos: np.ndarray
+    rot: np.ndarray
+    bbox: np.ndarray
+
+    @cached_property
+    def corners(self) -> np.ndarray:
+        """The 8 corners of the body-frame box, in the world."""
+        lo, hi = self.bbox[:3], self.bbox[3:]
+        local = lo + _CORNER_SIGNS * (hi - lo)
+        return self.pos + local @ self.rot.T
+
+    @property
+    def lo(self) -> np.ndarray:
+        """World axis-aligned box, lower corner."""
+        return self.corners.min(axis=0)
+
+    @property
+    def hi(self) -> np.ndarray:
+        return self.corners.max(axis=0)
+
+    @property
+    def center(self) -> np.ndarray:
+        """World centre of the collision box (not the body origin)."""
+        return self.pos + self.rot @ ((self.bbox[:3] + self.bbox[3:]) / 2)
+
+    @property
+    def bottom(self) -> float:
+        return float(self.lo[2])
+
+    @property
+    def top(self) -> float:
+        return float(self.hi[2])
+
+    def horizontal_axes(self) -> list[tuple[np.ndarray, float]]:
+        """The body's two most horizontal box axes as (unit xy direction, half extent)."""
+        half = (self.bbox[3:] - self.bbox[:3]) / 2
+        axes = []
+        for k in range(3):
+            direction = self.rot[:, k]
+            axes.append((np.linalg.norm(direction[:2]), k, direction))
+        axes.sort(key=lambda item: -item[0])
+        out = []
+        for _, k, direction in axes[:2]:
+            xy = direction[:2] / max(np.linalg.norm(direction[:2]), 1e-9)
+            out.append((xy, float(half[k])))
+        return out
+
+
+@dataclass(frozen=True)
+class Site:
+    """A region site: pose and half-extent, as LIBERO's region checks use them."""
+
+    name: str
+    pos: np.ndarray
+    rot: np.ndarray
+    size: np.ndarray
+
+    @property
+    def top(self) -> float:
+        return float(self.pos[2] + abs(self.rot @ self.size)[2])
+
+    @property
+    def bottom(self) -> float:
+        return float(self.pos[2] - abs(self.rot @ self.size)[2])
+
+
+class Scene:
+    """Typed access to one step's privileged state."""
+
+    def __init__(self, privileged: dict[str, np.ndarray]):
+        self._raw = privileged
+        self.body_names = sorted({key[: -len("/bbox")] for key in privileged if key.endswith("/bbox")})
+
+    @property
+    def robot_base(self) -> np.ndarray | None:
+        """The robot base position, when the privileged state has it."""
+        base = self._raw.get("robot0_base/pos")
+        return None if base is None else np.asarray(base, dtype=float)
+
+    def has_body(self, name: str) -> bool:
+        return f"{name}/bbox" in self._raw
+
+    def has_site(self, name: str) -> bool:
+        return f"{name}/size" in self._raw
+
+    def body(self, name: str) -> Body:
+        try:
+            return Body(
+                name,
+                np.asarray(self._raw[f"{name}/pos"], dtype=float),
+                quat_to_mat(self._raw[f"{name}/quat"]),
+                np.asarray(self._raw[f"{name}/bbox"], dtype=float),
+            )
+        except KeyError as error:
+            raise SceneError(f"privileged state lacks {error.args[0]!r} (has {len(self._raw)} keys)") from None
+
+    def site(self, name: str) -> Site:
+        try:
+            return Site(
+                name,
+                np.asarray(self._raw[f"{name}/pos"], dtype=float),
+                quat_to_mat(self._raw[f"{name}/quat"]),
+                np.asarray(self._raw[f"{name}/size"], dtype=float),
+            )
+        except KeyError as error:
+            raise SceneError(f"privileged state lacks {error.args[0]!r} (has {len(self._raw)} keys)") from None
+
+    def bodies(self, exclude: set[str] = frozenset()) -> list[Body]:
+        return [self.body(name) for name in self.body_names if name not in exclude]
+
+
+def subgoal_satisfied(scene: Scene, goal: PlaceGoal) -> bool:
+    """Whether `goal` looks achieved, by LIBERO's geometric tests without the contact test.
+
+    On(obj, body): obj centre within 3 cm of the body's in xy and resting on it;
+    On(obj, site): obj in the column above the site, as `SiteObject.under`;
+    In(obj, site): obj origin inside the site box, as `SiteObject.in_box`.
+    """
+    obj = scene.body(goal.obj)
+    if not goal.target_is_site:
+        target = scene.body(goal.target)
+        close = np.linalg.norm(obj.pos[:2] - target.pos[:2]) < 0.03
+        resting = obj.pos[2] >= target.pos[2] and obj.bottom - target.top < 0.006
+        return bool(close and resting)
+    site = scene.site(goal.target)
+    if goal.relation == "in":
+        half = np.abs(site.rot @ site.size)
+        lower = site.pos - half - np.array([0.0, 0.0, 0.01])
+        return bool(np.all(obj.pos > lower) and np.all(obj.pos < site.pos + half))
+    delta = site.rot @ (obj.pos - site.pos)
+    return bool(site.size[2] - 0.005 < delta[2] < site.size[2] + 0.10 and np.all(np.abs(delta[:2]) < site.size[:2]))
+
+
+def target_point(scene: Scene, goal: PlaceGoal) -> tuple[np.ndarray, float, float]:
+    """(xy the object's origin should reach, support height, xy tolerance) for a subgoal.
+
+    The support height is where the object's bottom comes to rest: the target's top for
+    On, the region's floor for In.
+    """
+    if not goal.target_is_site:
+        target = scene.body(goal.target)
+        return target.pos[:2].copy(), target.top, 0.008
+    site = scene.site(goal.target)
+    half = np.abs(site.rot @ site.size)
+    if goal.relation == "in":
+        return site.pos[:2].copy(), site.bottom, float(max(0.006, min(half[0], half[1]) * 0.3))
+    # On a fixture's region (a stove's burner, a cabinet's top): the object rests on the
+    # fixture, whose top may stand above the site's own box.
+    support = site.top
+    parents = [name for name in scene.body_names if goal.target.startswith(name + "_")]
+    if parents:
+        support = max(support, scene.body(max(parents, key=len)).top)
+    return site.pos[:2].copy(), support, float(max(0.006, min(site.size[0], site.size[1]) * 0.3))
