@@ -27,7 +27,7 @@ from .scene import Scene, SceneError, quat_to_mat
 
 VERSION = "0.1.0"
 #: Default perception noise (m): measured 64% success on libero_object and about 55-60% on
-#: libero_spatial (5 initial states x 10 tasks each); see scripts/eval_expert.py.
+#: libero_spatial (5 initial states x 10 tasks each); see docs/scripted_expert.md.
 DEFAULT_NOISE = 0.025
 #: Episodes remembered at once; the oldest is forgotten first (there is no end-of-episode call).
 MAX_EPISODES = 4096
