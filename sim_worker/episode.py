@@ -131,7 +131,12 @@ def run_episode(
         while True:
             servo_action = servo.next_action(_pose(obs)) if servo is not None else None
             if servo is not None and servo_action is None:
-                decisions[-1].update(rollback=servo.outcome, rollback_steps=servo.steps)
+                pose = _pose(obs)
+                decisions[-1].update(
+                    rollback=servo.outcome,
+                    rollback_steps=servo.steps,
+                    rollback_error_m=round(float(np.linalg.norm(pose.pos - servo.target.pos)), 4),
+                )
                 servo = None
             in_recovery = servo_action is not None
             policy_action = servo_action if in_recovery else queue.next(obs)
@@ -165,6 +170,8 @@ def run_episode(
         if stream is not None:
             stream.cancel()
         raise
+    if servo is not None:  # the episode ended during a rollback
+        decisions[-1].update(rollback="interrupted", rollback_steps=servo.steps)
     if stream is not None:
         stream.end(reason == "success", reason)
     steps = len(actions)
