@@ -20,9 +20,7 @@ import argparse
 import ctypes
 import ctypes.util
 import os
-import re
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -30,6 +28,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+from _server_process import server_process
 
 from agentic_exec.observation import STATE_DIM, Observation, observation_from_proto, observation_to_proto
 from agentic_exec.v1 import observation_pb2
@@ -86,20 +85,9 @@ def _server(cameras: str, mode: str, env: dict[str, str]) -> Iterator[str]:
         finally:
             running.stop(0)
         return
-    argv = [sys.executable, "-m", "agentic_exec.cli", "serve", "--backend", "constant", "--port", "0"]
-    argv += ["--option", f"cameras={cameras}"] if cameras else []
-    env = {**os.environ, **env, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen(argv, cwd=ROOT, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-    try:
-        for line in proc.stderr:
-            if found := re.search(r"listening on (\S+:\d+)", line):
-                break
-        else:
-            raise SystemExit(f"server exited with {proc.wait()} before reporting its address")
-        yield found.group(1)
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+    camera_args = ["--option", f"cameras={cameras}"] if cameras else []
+    with server_process("serve", "--backend", "constant", "--port", "0", *camera_args, env=env) as address:
+        yield address
 
 
 def _stats(samples: list[float]) -> tuple[float, float, float]:

@@ -1,5 +1,6 @@
 """Control steps per second of LIBERO episodes with the policy called in process vs. through
-the gRPC action server running in its own process (target: gRPC >= 0.90 of in process).
+the gRPC action server running in its own process (target: >= 0.90 of in process), and the full
+loop with a gRPC supervisor (always-execute, so the episodes stay identical; target >= 0.85).
 
 Both arms run the same episodes (same task, initial states and seeds) on one env, alternating
 arm by arm so machine noise hits both alike. Prints figures and the ratio; asserts nothing.
@@ -11,26 +12,24 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _server_process import server_process
 
-from _server_process import launch  # noqa: E402
+from services.action_server.backend import create_backend
+from sim_worker.disturbance import DisturbanceConfig
+from sim_worker.env import LiberoEnv, LiberoEnvConfig
+from sim_worker.episode import EpisodeSpec, run_episode
+from sim_worker.policy import LocalActionSource, RemoteActionSource
+from sim_worker.supervision import SupervisorLink
 
-from services.action_server.backend import create_backend  # noqa: E402
-from sim_worker.disturbance import DisturbanceConfig  # noqa: E402
-from sim_worker.env import LiberoEnv, LiberoEnvConfig  # noqa: E402
-from sim_worker.episode import EpisodeSpec, run_episode  # noqa: E402
-from sim_worker.policy import LocalActionSource, RemoteActionSource  # noqa: E402
 
-
-def run_arm(env, source, specs) -> tuple[int, float]:
+def run_arm(env, source, specs, supervisor=None) -> tuple[int, float]:
     steps, busy = 0, 0.0
     for spec in specs:
         t0 = time.perf_counter()
-        record = run_episode(env, source, spec, DisturbanceConfig())
+        record = run_episode(env, source, spec, DisturbanceConfig(), supervisor=supervisor)
         busy += time.perf_counter() - t0
         steps += record.steps
     return steps, busy
@@ -51,33 +50,34 @@ def main() -> int:
     env = LiberoEnv(
         LiberoEnvConfig(args.suite, args.task, cameras=dict(meta.cameras), privileged=meta.requires_privileged_state)
     )
-    proc, target = launch(args.backend)
-    try:
+    with (
+        server_process("serve", "--backend", args.backend, "--port", "0") as target,
+        server_process("supervise", "--policy", "always-execute", "--port", "0", "--no-rest") as supervised,
+    ):
         local, remote = LocalActionSource(backend), RemoteActionSource(target)
+        link = SupervisorLink(supervised)
+        arms = {"in-process": (local, None), "gRPC": (remote, None), "gRPC+supervisor": (remote, link)}
         specs = [EpisodeSpec(args.suite, args.task, i, 1000 + i) for i in range(args.episodes)]
-        run_arm(env, local, specs[:1])  # warm-up: numba JIT and first-call costs
-        run_arm(env, remote, specs[:1])
-        totals = {"in-process": [0, 0.0], "gRPC": [0, 0.0]}
+        for source, supervisor in arms.values():  # warm-up: numba JIT and first-call costs
+            run_arm(env, source, specs[:1], supervisor)
+        totals = {name: [0, 0.0] for name in arms}
         for _ in range(args.rounds):
-            for name, source in (("in-process", local), ("gRPC", remote)):
-                steps, busy = run_arm(env, source, specs)
+            for name, (source, supervisor) in arms.items():
+                steps, busy = run_arm(env, source, specs, supervisor)
                 totals[name][0] += steps
                 totals[name][1] += busy
         remote.close()
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
-        env.close()
+        link.close()
+    env.close()
     rate = {name: steps / busy for name, (steps, busy) in totals.items()}
     print(
         f"\nsteps/s, {args.suite} task {args.task}, backend {args.backend}, "
         f"{args.rounds}x{args.episodes} episodes per arm"
     )
-    print(f"{'arm':<12}{'steps':>8}{'seconds':>10}{'steps/s':>10}")
+    print(f"{'arm':<18}{'steps':>8}{'seconds':>10}{'steps/s':>10}{'ratio':>8}")
     for name, (steps, busy) in totals.items():
-        print(f"{name:<12}{steps:>8}{busy:>10.2f}{rate[name]:>10.1f}")
-    ratio = rate["gRPC"] / rate["in-process"]
-    print(f"ratio gRPC / in-process: {ratio:.3f} (target >= 0.90)")
+        print(f"{name:<18}{steps:>8}{busy:>10.2f}{rate[name]:>10.1f}{rate[name] / rate['in-process']:>8.3f}")
+    print("targets: gRPC / in-process >= 0.90; gRPC+supervisor / in-process >= 0.85")
     return 0
 
 

@@ -20,41 +20,23 @@ import argparse
 import multiprocessing as mp
 import os
 import queue
-import re
-import subprocess
 import sys
 import tempfile
 import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+from _server_process import server_process
 
 ROOT = Path(__file__).resolve().parents[1]
 K = 5
 _DONE = object()
 
 
-@contextmanager
 def supervisor_process(policy: str):
     """`agentic-exec supervise` in a child process; yields its address."""
-    argv = [sys.executable, "-m", "agentic_exec.cli", "supervise", "--policy", policy, "--port", "0", "--no-rest"]
-    argv += ["--decision-interval", str(K)]
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen(argv, cwd=ROOT, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-    try:
-        for line in proc.stderr:
-            if found := re.search(r"listening on (\S+:\d+)", line):
-                break
-        else:
-            raise SystemExit(f"supervisor exited with {proc.wait()} before reporting its address")
-        # keep draining its log so a full pipe never blocks the server
-        threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True).start()
-        yield found.group(1)
-    finally:
-        proc.terminate()
-        proc.wait(timeout=20)
+    return server_process("supervise", "--policy", policy, "--port", "0", "--no-rest", "--decision-interval", str(K))
 
 
 def _messages(worker: int, step: int, phase_len: int = 60):
