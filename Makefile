@@ -37,6 +37,7 @@ protos: setup
 bench: setup
 	$(PY) benchmarks/bench_action_server.py
 	$(PY) benchmarks/bench_steps_per_second.py
+	$(PY) benchmarks/bench_supervisor.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
