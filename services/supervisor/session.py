@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.supervisor.policies import ACTION_DIM, PROPRIO_DIM, ROW_DIM, PolicyHolder
+from services.supervisor.network import ACTION_DIM, PROPRIO_DIM, ROW_DIM
+from services.supervisor.policies import PolicyHolder
 from services.supervisor.quality import QualityConfig, QualityMonitor
 from services.supervisor.recovery import ExecutionMode, NominalHistory, RecoveryConfig, RecoveryTarget, select_target
 from services.supervisor.references import LibraryFormatError, LibraryMismatchError, ReferenceLibrary

@@ -16,7 +16,8 @@ import httpx
 import numpy as np
 import pytest
 
-from services.supervisor.policies import LearnedPolicy, NetworkConfig, PolicyHolder, ThresholdConfig, ThresholdPolicy
+from services.supervisor.network import NetworkConfig
+from services.supervisor.policies import LearnedPolicy, PolicyHolder, ThresholdConfig, ThresholdPolicy
 from services.supervisor.recovery import ExecutionMode
 from services.supervisor.rest import RestServer, create_app, start_rest_server
 from services.supervisor.server import SupervisorSettings

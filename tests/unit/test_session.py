@@ -11,17 +11,14 @@ import pytest
 import safetensors.torch
 import torch
 
+from services.supervisor.network import ROW_DIM, CheckpointError, NetworkConfig, load_checkpoint
 from services.supervisor.policies import (
-    ROW_DIM,
     AgenticPolicy,
     AlwaysExecutePolicy,
-    CheckpointError,
     LearnedPolicy,
-    NetworkConfig,
     PolicyHolder,
     ThresholdConfig,
     ThresholdPolicy,
-    load_checkpoint,
     make_policy,
 )
 from services.supervisor.recovery import ExecutionMode
