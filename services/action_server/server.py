@@ -8,21 +8,19 @@ NOT_SERVING on the health service, drains in-flight calls for `grace_s` and clos
 from __future__ import annotations
 
 import logging
-import signal
-import threading
 from concurrent import futures
 from dataclasses import dataclass, field
 from typing import Any
 
 import grpc
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
+from grpc_health.v1 import health
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from agentic_exec.v1 import action_server_pb2_grpc
 from services.action_server.backend import BackendError, PolicyBackend, create_backend
 from services.action_server.client import DEFAULT_MAX_MESSAGE_BYTES
 from services.action_server.servicer import SERVICE_NAME, ActionServerServicer
+from services.grpc_serving import add_standard_services, bind, format_address, run_until_signal
 
 log = logging.getLogger(__name__)
 
@@ -62,13 +60,6 @@ class ServerConfig(BaseModel):
             ("grpc.max_send_message_length", self.max_message_bytes),
             ("grpc.max_receive_message_length", self.max_message_bytes),
         ]
-
-
-def format_address(host: str, port: int) -> str:
-    """host:port, with IPv6 literals bracketed."""
-    if ":" in host and not host.startswith("["):
-        host = f"[{host}]"
-    return f"{host}:{port}"
 
 
 def backend_from_config(cfg: ServerConfig) -> PolicyBackend:
@@ -127,18 +118,8 @@ def start_server(cfg: ServerConfig, backend: PolicyBackend | None = None) -> Run
         servicer = ActionServerServicer(backend, max_episodes=cfg.max_episodes)
         server = grpc.server(futures.ThreadPoolExecutor(max_workers=cfg.max_workers), options=cfg.grpc_options())
         action_server_pb2_grpc.add_ActionServerServicer_to_server(servicer, server)
-        health_servicer = health.HealthServicer()
-        health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-        for service in ("", SERVICE_NAME):
-            health_servicer.set(service, health_pb2.HealthCheckResponse.SERVING)
-        reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
-        address = format_address(cfg.host, cfg.port)
-        try:
-            port = server.add_insecure_port(address)
-        except RuntimeError as exc:  # recent grpcio raises; older ones return 0
-            raise RuntimeError(f"cannot bind {address}: {exc}") from exc
-        if port == 0:
-            raise RuntimeError(f"cannot bind {address}")
+        health_servicer = add_standard_services(server, SERVICE_NAME)
+        port = bind(server, cfg.host, cfg.port)
         server.start()
     except BaseException:
         if owns_backend:
@@ -162,20 +143,4 @@ def serve(cfg: ServerConfig, backend: PolicyBackend | None = None) -> int:
     Must be called from the main thread (signal handlers are installed there).
     """
     running = start_server(cfg, backend)
-    stop = threading.Event()
-
-    def _on_signal(signum: int, _frame) -> None:
-        log.info("received %s; draining for up to %.1f s", signal.Signals(signum).name, cfg.grace_s)
-        stop.set()
-
-    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        # A timed wait keeps the main thread responsive to signals on every platform.
-        while not stop.wait(0.5):
-            pass
-    finally:
-        # Back to the default handlers: a second signal during the drain ends the process.
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        running.stop()
-    return 0
+    return run_until_signal(running.stop, cfg.grace_s)

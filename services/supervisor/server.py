@@ -12,8 +12,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import signal
-import threading
 from collections.abc import Mapping
 from concurrent import futures
 from dataclasses import dataclass, field
@@ -21,11 +19,11 @@ from pathlib import Path
 from typing import Any
 
 import grpc
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
+from grpc_health.v1 import health
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 
 from agentic_exec.v1 import supervisor_pb2_grpc
+from services.grpc_serving import add_standard_services, bind, format_address, run_until_signal
 from services.supervisor.policies import PolicyHolder, ThresholdConfig, make_policy
 from services.supervisor.quality import QualityConfig
 from services.supervisor.recovery import RecoveryConfig
@@ -131,13 +129,6 @@ class SupervisorSettings(BaseModel):
         )
 
 
-def format_address(host: str, port: int) -> str:
-    """host:port, with IPv6 literals bracketed."""
-    if ":" in host and not host.startswith("["):
-        host = f"[{host}]"
-    return f"{host}:{port}"
-
-
 @dataclass
 class RunningSupervisor:
     """A started supervisor. `port` is the port bound; `stop()` is graceful and idempotent."""
@@ -193,18 +184,8 @@ def start_supervisor(settings: SupervisorSettings, holder: PolicyHolder | None =
     servicer = SupervisorServicer(registry)
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=settings.max_workers))
     supervisor_pb2_grpc.add_SupervisorServicer_to_server(servicer, server)
-    health_servicer = health.HealthServicer()
-    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    for service in ("", SERVICE_NAME):
-        health_servicer.set(service, health_pb2.HealthCheckResponse.SERVING)
-    reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
-    address = format_address(settings.host, settings.port)
-    try:
-        port = server.add_insecure_port(address)
-    except RuntimeError as exc:  # recent grpcio raises; older ones return 0
-        raise RuntimeError(f"cannot bind {address}: {exc}") from exc
-    if port == 0:
-        raise RuntimeError(f"cannot bind {address}")
+    health_servicer = add_standard_services(server, SERVICE_NAME)
+    port = bind(server, settings.host, settings.port)
     server.start()
     running = RunningSupervisor(server, port, settings, registry, holder, servicer, health_servicer)
     if settings.rest_port is not None:
@@ -233,18 +214,4 @@ def serve(settings: SupervisorSettings) -> int:
 
     Must be called from the main thread (signal handlers are installed there)."""
     running = start_supervisor(settings)
-    stop = threading.Event()
-
-    def _on_signal(signum: int, _frame) -> None:
-        log.info("received %s; draining for up to %.1f s", signal.Signals(signum).name, settings.grace_s)
-        stop.set()
-
-    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        while not stop.wait(0.5):  # a timed wait keeps the main thread responsive to signals
-            pass
-    finally:
-        for sig, handler in previous.items():  # a second signal during the drain ends the process
-            signal.signal(sig, handler)
-        running.stop()
-    return 0
+    return run_until_signal(running.stop, settings.grace_s)

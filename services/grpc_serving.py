@@ -1,0 +1,66 @@
+"""What every agentic-exec gRPC server does the same way: standard health and reflection
+services, binding with a clear error, and running until SIGTERM/SIGINT with a graceful drain."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from collections.abc import Callable
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+log = logging.getLogger(__name__)
+
+
+def format_address(host: str, port: int) -> str:
+    """host:port, with IPv6 literals bracketed."""
+    if ":" in host and not host.startswith("["):
+        host = f"[{host}]"
+    return f"{host}:{port}"
+
+
+def add_standard_services(server: grpc.Server, service_name: str) -> health.HealthServicer:
+    """Register grpc.health.v1 (SERVING for "" and `service_name`) and server reflection."""
+    health_servicer = health.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    for service in ("", service_name):
+        health_servicer.set(service, health_pb2.HealthCheckResponse.SERVING)
+    reflection.enable_server_reflection((service_name, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
+    return health_servicer
+
+
+def bind(server: grpc.Server, host: str, port: int) -> int:
+    """Bind host:port (0: a free port) and return the port bound; RuntimeError when it cannot."""
+    address = format_address(host, port)
+    try:
+        bound = server.add_insecure_port(address)
+    except RuntimeError as exc:  # recent grpcio raises; older ones return 0
+        raise RuntimeError(f"cannot bind {address}: {exc}") from exc
+    if bound == 0:
+        raise RuntimeError(f"cannot bind {address}")
+    return bound
+
+
+def run_until_signal(stop: Callable[[], None], grace_s: float) -> int:
+    """Block until SIGTERM or SIGINT, then call `stop()` (which drains); returns exit code 0.
+
+    Must be called from the main thread (signal handlers are installed there).
+    """
+    stopping = threading.Event()
+
+    def _on_signal(signum: int, _frame) -> None:
+        log.info("received %s; draining for up to %.1f s", signal.Signals(signum).name, grace_s)
+        stopping.set()
+
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        while not stopping.wait(0.5):  # a timed wait keeps the main thread responsive to signals
+            pass
+    finally:
+        for sig, handler in previous.items():  # a second signal during the drain ends the process
+            signal.signal(sig, handler)
+        stop()
+    return 0
