@@ -22,7 +22,11 @@ COMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="agentic-exec", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="agentic-exec",
+        description="Make frozen robot-manipulation policies robust at execution time (LIBERO, gRPC services).",
+        epilog="Run `agentic-exec COMMAND --help` for the options of a command.",
+    )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module_name in COMMANDS.values():
