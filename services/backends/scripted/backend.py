@@ -26,9 +26,9 @@ from .phases import Percept, Phase, Plan, active_subgoal, decide, finished
 from .scene import Scene, SceneError, quat_to_mat
 
 VERSION = "0.1.0"
-#: Default perception noise (m): measured 64% success on libero_object and about 55-60% on
-#: libero_spatial (5 initial states x 10 tasks each); see docs/scripted_expert.md.
-DEFAULT_NOISE = 0.025
+#: Default perception noise (m): through `agentic-exec rollout` (5 initial states x 10 tasks)
+#: it gave 52% success on libero_spatial and 64% on libero_object; 0.025 gave 44% and 46%.
+DEFAULT_NOISE = 0.02
 #: Episodes remembered at once; the oldest is forgotten first (there is no end-of-episode call).
 MAX_EPISODES = 4096
 
