@@ -135,6 +135,7 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, superv
         env.close()
     if link is not None:
         link.close()
+    source.close()
 
 
 def _worker_main(
@@ -151,13 +152,16 @@ def _worker_main(
             payload["import_s"] = import_s
         events.put((kind, payload))
 
-    try:
+    def pending():
         while True:
             try:
-                job = jobs.get_nowait()
+                yield jobs.get_nowait()
             except queue.Empty:
-                break
-            run_jobs(worker_id, target, [job], cfg, emit, supervisor_target)
+                return
+
+    try:
+        # One connection and one env per task for the worker's whole life, not per job.
+        run_jobs(worker_id, target, pending(), cfg, emit, supervisor_target)
     except BaseException as exc:  # reported to the coordinator, which stops the run
         events.put(
             ("error", {"worker": worker_id, "error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc()})
