@@ -7,12 +7,24 @@ import logging
 import signal
 import threading
 from collections.abc import Callable
+from typing import Annotated
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
+from pydantic import AfterValidator
 
 log = logging.getLogger(__name__)
+
+
+def _host(value: str) -> str:
+    if not value.strip():
+        raise ValueError("host is empty")
+    return value.strip()
+
+
+#: A settings field holding the interface to bind: surrounding blanks dropped, empty refused.
+Host = Annotated[str, AfterValidator(_host)]
 
 
 def format_address(host: str, port: int) -> str:

@@ -14,13 +14,13 @@ from typing import Any
 
 import grpc
 from grpc_health.v1 import health
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from agentic_exec.v1 import action_server_pb2_grpc
 from services.action_server.backend import BackendError, PolicyBackend, create_backend
 from services.action_server.client import DEFAULT_MAX_MESSAGE_BYTES
 from services.action_server.servicer import SERVICE_NAME, ActionServerServicer
-from services.grpc_serving import add_standard_services, bind, format_address, run_until_signal
+from services.grpc_serving import Host, add_standard_services, bind, format_address, run_until_signal
 
 log = logging.getLogger(__name__)
 
@@ -31,7 +31,7 @@ class ServerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     #: Interface to bind; the default keeps the server private to this machine.
-    host: str = "127.0.0.1"
+    host: Host = "127.0.0.1"
     #: TCP port; 0 binds a free one (RunningServer.port says which).
     port: int = Field(default=50051, ge=0, le=65535)
     #: Backend name in the registry (services.action_server.backend.known_backends()); no
@@ -47,13 +47,6 @@ class ServerConfig(BaseModel):
     grace_s: float = Field(default=5.0, ge=0.0)
     #: Episodes remembered between Reset and Infer (least recently used evicted first).
     max_episodes: int = Field(default=4096, ge=1)
-
-    @field_validator("host")
-    @classmethod
-    def _host_not_blank(cls, value: str) -> str:
-        if not value.strip():
-            raise ValueError("host is empty")
-        return value.strip()
 
     def grpc_options(self) -> list[tuple[str, int]]:
         return [

@@ -20,10 +20,10 @@ from typing import Any
 
 import grpc
 from grpc_health.v1 import health
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, model_validator
 
 from agentic_exec.v1 import supervisor_pb2_grpc
-from services.grpc_serving import add_standard_services, bind, format_address, run_until_signal
+from services.grpc_serving import Host, add_standard_services, bind, format_address, run_until_signal
 from services.supervisor.policies import PolicyHolder, ThresholdConfig, make_policy
 from services.supervisor.quality import QualityConfig
 from services.supervisor.recovery import RecoveryConfig
@@ -46,7 +46,7 @@ class SupervisorSettings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     #: Interface to bind; the default keeps the supervisor private to this machine.
-    host: str = "127.0.0.1"
+    host: Host = "127.0.0.1"
     #: gRPC port; 0 binds a free one (RunningSupervisor.port says which).
     port: int = Field(default=DEFAULT_PORT, ge=0, le=65535)
     #: "always-execute" (the default: supervision that never intervenes), "threshold", or the
@@ -79,13 +79,6 @@ class SupervisorSettings(BaseModel):
     rest_port: int | None = Field(default=8052, ge=0, le=65535)
     #: Bearer token the REST API requires for changes (checkpoint loading); None: none required.
     api_token: SecretStr | None = None
-
-    @field_validator("host")
-    @classmethod
-    def _host_not_blank(cls, value: str) -> str:
-        if not value.strip():
-            raise ValueError("host is empty")
-        return value.strip()
 
     @model_validator(mode="after")
     def _sub_configs_valid(self) -> SupervisorSettings:
