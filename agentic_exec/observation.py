@@ -1,7 +1,6 @@
 """The Observation domain object and its wire form (`agentic_exec.v1.Observation`).
 
-State layout is fixed for LIBERO's Panda (see STATE_LAYOUT); quaternions are (x, y, z, w)
-as robosuite reports them.
+The state layout is `agentic_exec.contract.STATE_LAYOUT` (re-exported here).
 """
 
 from __future__ import annotations
@@ -10,27 +9,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agentic_exec.contract import STATE, STATE_DIM, STATE_LAYOUT, state_slices
 from agentic_exec.tensor import TensorError, decode_tensor, encode_tensor
 from agentic_exec.v1 import observation_pb2
 
-#: (name, size) of each slice of Observation.state, in order.
-STATE_LAYOUT: tuple[tuple[str, int], ...] = (
-    ("eef_pos", 3),
-    ("eef_quat_xyzw", 4),
-    ("gripper_qpos", 2),
-    ("joint_pos", 7),
-)
-STATE_DIM = sum(size for _, size in STATE_LAYOUT)
-
-
-def state_slices() -> dict[str, slice]:
-    """Name -> slice into the state vector, following STATE_LAYOUT."""
-    out, start = {}, 0
-    for name, size in STATE_LAYOUT:
-        out[name] = slice(start, start + size)
-        start += size
-    return out
-
+__all__ = ["STATE_DIM", "STATE_LAYOUT", "Observation", "observation_from_proto", "observation_to_proto", "state_slices"]
 
 @dataclass
 class Observation:
@@ -46,7 +29,7 @@ class Observation:
 
     def part(self, name: str) -> np.ndarray:
         """A named slice of the state vector, e.g. obs.part("eef_pos")."""
-        return self.state[state_slices()[name]]
+        return self.state[STATE[name]]
 
 
 def observation_to_proto(obs: Observation) -> observation_pb2.Observation:

@@ -112,7 +112,7 @@ def in_process(policy: str, decisions: int, warmup: int) -> list[float]:
     """The same decisions through SupervisionSession.step in this process: the method's own cost."""
     import torch
 
-    from services.supervisor.policies import PolicyHolder, make_policy
+    from agentic_exec.method.policies import PolicyHolder, make_policy
     from services.supervisor.servicer import step_from_proto
     from services.supervisor.session import EpisodeInfo, SessionConfig, SupervisionSession
 
@@ -151,7 +151,7 @@ def unary_floor(address: str, n: int, step_ms: float) -> list[float]:
 
 def learned_checkpoint(directory: Path) -> str:
     """A random 2 x 256 tanh actor-critic (the default size), written as a real checkpoint."""
-    from services.supervisor.policies import LearnedPolicy
+    from agentic_exec.method.policies import LearnedPolicy
 
     return str(LearnedPolicy.random(seed=0, policy_version=1).save_checkpoint(directory / "bench.safetensors"))
 

@@ -59,10 +59,10 @@ def _successful_episodes(run_dir: Path, task: int) -> list[Path]:
 
 def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
     """Run the rounds and write the libraries; returns one report row per task."""
+    from agentic_exec.method.quality import QualityConfig
+    from agentic_exec.method.references import ReferenceLibrary
     from services.action_server.client import ActionClient
     from services.action_server.server import ServerConfig, start_server
-    from services.supervisor.quality import QualityConfig
-    from services.supervisor.references import ReferenceLibrary
 
     base = cfg.rollout
     server, target = None, base.policy_server

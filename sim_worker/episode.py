@@ -10,10 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from services.supervisor.recovery import ExecutionMode, Pose, Rollback, RollbackConfig
+from agentic_exec.contract import RECOVERY_MODE_NAMES, ExecutionMode, Pose
 from sim_worker.disturbance import DisturbanceConfig, DisturbanceSchedule
 from sim_worker.env import LiberoEnv
 from sim_worker.policy import ActionQueue, ActionSource
+from sim_worker.rollback import Rollback, RollbackConfig
 from sim_worker.supervision import SupervisorLink
 
 
@@ -70,7 +71,7 @@ class EpisodeRecord:
             "steps": self.steps,
             "disturbed_at": self.disturbed_at,
             "end_reason": self.end_reason,
-            "recoveries": {m: sum(d["mode"] == m for d in self.decisions) for m in ("RETRY", "REPAIR", "RESET")},
+            "recoveries": {m: sum(d["mode"] == m for d in self.decisions) for m in RECOVERY_MODE_NAMES},
             "recovery_steps": int(self.recovery.sum()) if self.recovery is not None else 0,
             "decisions": self.decisions,
             "timings": {k: round(v, 4) for k, v in self.timings.items()},

@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from pathlib import Path
 
+from agentic_exec.contract import RECOVERY_MODE_NAMES
 from agentic_exec.suites import STEP_BUDGETS, check_suite
 from services.action_server.backend import known_backends
 from sim_worker.disturbance import DisturbanceConfig
@@ -297,7 +298,7 @@ def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wal
             "success_rate": sum(r["success"] for r in rows) / len(rows),
             "mean_steps": sum(r["steps"] for r in rows) / len(rows),
             "disturbed": sum(r["disturbed_at"] is not None for r in rows),
-            "recoveries": {m: sum(r["recoveries"][m] for r in rows) for m in ("RETRY", "REPAIR", "RESET")},
+            "recoveries": {m: sum(r["recoveries"][m] for r in rows) for m in RECOVERY_MODE_NAMES},
         }
     steps = sum(r["steps"] for r in results)
     busy = sum(r["timings"]["loop_s"] for r in results)  # control loop only: no reset, no settle
@@ -310,7 +311,7 @@ def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wal
         "success_rate": sum(r["success"] for r in results) / n if n else 0.0,
         "per_task": per_task,
         "supervisor": cfg.supervisor or cfg.supervisor_server,
-        "recoveries": {m: sum(r["recoveries"][m] for r in results) for m in ("RETRY", "REPAIR", "RESET")},
+        "recoveries": {m: sum(r["recoveries"][m] for r in results) for m in RECOVERY_MODE_NAMES},
         "wall_s": wall_s,
         "steps_per_s_per_worker": steps / busy if busy else 0.0,
         "steps_per_s_total": steps / wall_s if wall_s else 0.0,

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import grpc
 import numpy as np
 
+from agentic_exec.contract import ExecutionMode, Pose
 from agentic_exec.tensor import decode_tensor, encode_tensor
 from agentic_exec.v1 import supervisor_pb2, supervisor_pb2_grpc
-from services.supervisor.recovery import ExecutionMode, Pose
 
 _END = object()
 

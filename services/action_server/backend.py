@@ -10,35 +10,15 @@ from __future__ import annotations
 import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from agentic_exec.observation import STATE_LAYOUT, Observation
+from agentic_exec.contract import BackendMetadata
+from agentic_exec.observation import Observation
 
 
 class BackendError(ValueError):
     """A backend refuses an input (unknown task, unknown episode); the message says why."""
-
-
-@dataclass(frozen=True)
-class BackendMetadata:
-    """What a backend needs and produces; mirrors `agentic_exec.v1.PolicyMetadata`."""
-
-    backend: str
-    version: str
-    action_dim: int = 7
-    chunk_size: int = 1
-    #: camera name -> (height, width); empty means state only.
-    cameras: dict[str, tuple[int, int]] = field(default_factory=dict)
-    state_layout: tuple[tuple[str, int], ...] = STATE_LAYOUT
-    requires_privileged_state: bool = False
-    description: str = ""
-    settings: dict[str, str] = field(default_factory=dict)
-
-    @property
-    def state_dim(self) -> int:
-        return sum(size for _, size in self.state_layout)
 
 
 class PolicyBackend(ABC):

@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     # Imported here so `agentic-exec --help` stays fast and does not import torch or gRPC.
     from pydantic import ValidationError
 
-    from services.supervisor.network import CheckpointError
+    from agentic_exec.method.network import CheckpointError
     from services.supervisor.server import SupervisorSettings, serve
 
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

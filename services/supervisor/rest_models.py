@@ -12,7 +12,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field, field_validator
 
-from services.supervisor.recovery import ExecutionMode
+from agentic_exec.contract import ExecutionMode
 
 MODE_NAMES = [m.name for m in ExecutionMode]
 RECOVERY_MODE_NAMES = [m.name for m in ExecutionMode if m is not ExecutionMode.EXECUTE]

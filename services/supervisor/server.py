@@ -22,11 +22,11 @@ import grpc
 from grpc_health.v1 import health
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, model_validator
 
+from agentic_exec.method.policies import PolicyHolder, ThresholdConfig, make_policy
+from agentic_exec.method.quality import QualityConfig
+from agentic_exec.method.recovery import RecoveryConfig
 from agentic_exec.v1 import supervisor_pb2_grpc
 from services.grpc_serving import Host, add_standard_services, bind, format_address, run_until_signal
-from services.supervisor.policies import PolicyHolder, ThresholdConfig, make_policy
-from services.supervisor.quality import QualityConfig
-from services.supervisor.recovery import RecoveryConfig
 from services.supervisor.servicer import SERVICE_NAME, SupervisorServicer
 from services.supervisor.session import SessionConfig
 from services.supervisor.sessions import SessionRegistry
@@ -58,7 +58,7 @@ class SupervisorSettings(BaseModel):
     decision_interval: int = Field(default=5, ge=1, le=1000)
     #: L: nominal steps in the actor observation.
     history_length: int = Field(default=20, ge=1, le=1000)
-    #: QualityConfig fields to override (services/supervisor/quality.py, docs/quality.md).
+    #: QualityConfig fields to override (agentic_exec/method/features.py, docs/quality.md).
     quality: dict[str, Any] = Field(default_factory=dict)
     #: c used for tasks without a reference library (SessionConfig.c_without_library).
     c_without_library: float = Field(default=0.5, gt=0)

@@ -25,11 +25,21 @@ from pathlib import Path
 
 import numpy as np
 
-from services.supervisor.network import ACTION_DIM, PROPRIO_DIM, ROW_DIM
-from services.supervisor.policies import PolicyHolder
-from services.supervisor.quality import QualityConfig, QualityMonitor
-from services.supervisor.recovery import ExecutionMode, NominalHistory, RecoveryConfig, RecoveryTarget, select_target
-from services.supervisor.references import LibraryFormatError, LibraryMismatchError, ReferenceLibrary
+from agentic_exec.contract import (
+    ACTION_DIM,
+    PROPRIO_DIM,
+    ROW_ACTION,
+    ROW_DIM,
+    ROW_PROPRIO,
+    ROW_Q_GLOBAL,
+    ROW_Q_LOCAL,
+    STATE,
+    ExecutionMode,
+)
+from agentic_exec.method.policies import PolicyHolder
+from agentic_exec.method.quality import QualityConfig, QualityMonitor
+from agentic_exec.method.recovery import NominalHistory, RecoveryConfig, RecoveryTarget, select_target
+from agentic_exec.method.references import LibraryFormatError, LibraryMismatchError, ReferenceLibrary
 
 log = logging.getLogger(__name__)
 
@@ -217,11 +227,12 @@ class SupervisionSession:
             self.last_step, self.steps = record.step, self.steps + 1
             if record.recovery:
                 return None  # SPEC 1.2: recovery steps are not execution history
-            sample = self.monitor.update(proprio[0:3], proprio[3:7], proprio[7:9], action)
-            self.history.append(record.step, proprio[0:3], proprio[3:7], sample.q_agg, record.contact)
+            pos, quat = proprio[STATE["eef_pos"]], proprio[STATE["eef_quat_xyzw"]]
+            sample = self.monitor.update(pos, quat, proprio[STATE["gripper_qpos"]], action)
+            self.history.append(record.step, pos, quat, sample.q_agg, record.contact)
             row = self._rows[self._head]
-            row[:PROPRIO_DIM], row[PROPRIO_DIM : PROPRIO_DIM + ACTION_DIM] = proprio, action
-            row[-2], row[-1] = sample.q_local, sample.q_global
+            row[ROW_PROPRIO], row[ROW_ACTION] = proprio, action
+            row[ROW_Q_LOCAL], row[ROW_Q_GLOBAL] = sample.q_local, sample.q_global
             self._head = (self._head + 1) % self.config.history_length
             self.nominal_steps += 1
             self.series.append((record.step, sample.q_local, sample.q_global))

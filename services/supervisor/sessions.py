@@ -12,8 +12,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from services.supervisor.policies import PolicyHolder
-from services.supervisor.recovery import ExecutionMode
+from agentic_exec.contract import ExecutionMode
+from agentic_exec.method.policies import PolicyHolder
 from services.supervisor.session import EpisodeInfo, ReferenceCache, SessionConfig, SessionError, SupervisionSession
 
 RECOVERY_MODES = (ExecutionMode.RETRY, ExecutionMode.REPAIR, ExecutionMode.RESET)

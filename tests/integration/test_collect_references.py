@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from services.supervisor.references import ReferenceLibrary
+from agentic_exec.method.references import ReferenceLibrary
 from sim_worker.collect import CollectConfig, collect_references
 from sim_worker.rollout import RolloutConfig
 

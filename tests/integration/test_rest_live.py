@@ -16,9 +16,9 @@ import httpx
 import numpy as np
 import pytest
 
-from services.supervisor.network import NetworkConfig
-from services.supervisor.policies import LearnedPolicy, PolicyHolder, ThresholdConfig, ThresholdPolicy
-from services.supervisor.recovery import ExecutionMode
+from agentic_exec.contract import ExecutionMode
+from agentic_exec.method.network import NetworkConfig
+from agentic_exec.method.policies import LearnedPolicy, PolicyHolder, ThresholdConfig, ThresholdPolicy
 from services.supervisor.rest import RestServer, create_app, start_rest_server
 from services.supervisor.server import SupervisorSettings
 from services.supervisor.session import EpisodeInfo, SessionConfig, StepRecord, SupervisionSession

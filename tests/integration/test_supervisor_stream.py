@@ -21,11 +21,11 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
+from agentic_exec.method.network import NetworkConfig
+from agentic_exec.method.policies import LearnedPolicy
 from agentic_exec.tensor import decode_tensor, encode_tensor
 from agentic_exec.v1 import supervisor_pb2 as pb
 from agentic_exec.v1 import supervisor_pb2_grpc
-from services.supervisor.network import NetworkConfig
-from services.supervisor.policies import LearnedPolicy
 from services.supervisor.server import RunningSupervisor, SupervisorSettings, start_supervisor
 from services.supervisor.servicer import SERVICE_NAME
 

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from services.supervisor.quality import (
+from agentic_exec.method.quality import (
     FEATURE_DIM,
     QualityConfig,
     QualityMonitor,
@@ -14,7 +14,7 @@ from services.supervisor.quality import (
     sigmoid,
     window_features,
 )
-from services.supervisor.references import ReferenceLibrary, Trajectory
+from agentic_exec.method.references import ReferenceLibrary, Trajectory
 
 HOME = (1.0, 0.0, 0.0, 0.0)  # LIBERO's gripper-down orientation, (x, y, z, w)
 

@@ -3,18 +3,9 @@ import math
 import numpy as np
 import pytest
 
-from services.supervisor.recovery import (
-    ExecutionMode,
-    NominalHistory,
-    Pose,
-    RecoveryConfig,
-    Rollback,
-    RollbackConfig,
-    reached,
-    rotation_error,
-    select_target,
-    servo_action,
-)
+from agentic_exec.contract import ExecutionMode, Pose
+from agentic_exec.method.recovery import NominalHistory, RecoveryConfig, select_target
+from sim_worker.rollback import Rollback, RollbackConfig, reached, rotation_error, servo_action
 
 HOME = np.array([1.0, 0.0, 0.0, 0.0])  # gripper down, (x, y, z, w)
 

@@ -5,8 +5,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from services.supervisor.quality import QualityConfig, motion_effectiveness
-from services.supervisor.references import (
+from agentic_exec.method.quality import QualityConfig, motion_effectiveness
+from agentic_exec.method.references import (
     FORMAT_VERSION,
     LibraryFormatError,
     LibraryMismatchError,

@@ -11,8 +11,9 @@ import pytest
 import safetensors.torch
 import torch
 
-from services.supervisor.network import ROW_DIM, CheckpointError, NetworkConfig, load_checkpoint
-from services.supervisor.policies import (
+from agentic_exec.contract import ExecutionMode
+from agentic_exec.method.network import ROW_DIM, CheckpointError, NetworkConfig, load_checkpoint
+from agentic_exec.method.policies import (
     AgenticPolicy,
     AlwaysExecutePolicy,
     LearnedPolicy,
@@ -21,8 +22,7 @@ from services.supervisor.policies import (
     ThresholdPolicy,
     make_policy,
 )
-from services.supervisor.recovery import ExecutionMode
-from services.supervisor.references import ReferenceLibrary, Trajectory
+from agentic_exec.method.references import ReferenceLibrary, Trajectory
 from services.supervisor.server import SupervisorSettings
 from services.supervisor.session import EpisodeInfo, SessionConfig, SessionError, StepRecord, SupervisionSession
 from services.supervisor.sessions import SessionRegistry

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from services.supervisor.quality import (
+from agentic_exec.method.features import (
     FEATURE_DIM,
     FEATURE_NAMES,
     QualityConfig,

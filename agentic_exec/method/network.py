@@ -1,4 +1,4 @@
-"""The learned agentic policy's network and its checkpoint file (SPEC 1.3).
+"""The learned agentic policy's network and its checkpoint file (docs/method.md, Agentic policy).
 
 `ActorCritic`: torch MLPs; the actor maps the actor observation to a categorical over the 4
 execution modes, the critic maps it (plus an optional privileged vector, training only) to a
@@ -21,12 +21,9 @@ import safetensors.torch
 import torch
 from torch import nn
 
-from services.supervisor.recovery import ExecutionMode
+from agentic_exec.contract import ACTION_DIM, N_MODES, PROPRIO_DIM, ROW_DIM
 
-PROPRIO_DIM, ACTION_DIM = 16, 7
-#: Entries per history row: proprio, action, q_local, q_global.
-ROW_DIM = PROPRIO_DIM + ACTION_DIM + 2
-N_MODES = len(ExecutionMode)
+__all__ = ["ACTION_DIM", "PROPRIO_DIM", "ROW_DIM", "N_MODES"]  # re-exported for callers of the network
 
 FORMAT_NAME = "agentic-exec/agentic-policy"
 FORMAT_VERSION = 1

@@ -28,21 +28,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.supervisor.network import (
-    N_MODES,
-    PROPRIO_DIM,
-    ROW_DIM,
+from agentic_exec.contract import N_MODES, ROW_ACTION, ROW_DIM, ROW_Q_GLOBAL, ROW_Q_LOCAL, ExecutionMode
+from agentic_exec.method.network import (
     ActorCritic,
     CheckpointMeta,
     NetworkConfig,
     load_checkpoint,
     save_checkpoint,
 )
-from services.supervisor.recovery import ExecutionMode
 
 log = logging.getLogger(__name__)
 
-Q_LOCAL, Q_GLOBAL = ROW_DIM - 2, ROW_DIM - 1
 
 
 class AgenticPolicy:
@@ -169,8 +165,8 @@ class ThresholdPolicy(AgenticPolicy):
         cfg = self.config
         state = state if state is not None else self.new_state()
         rows = np.asarray(obs, dtype=np.float32).reshape(-1, ROW_DIM)
-        q = cfg.lam * float(rows[-1, Q_LOCAL]) + (1.0 - cfg.lam) * float(rows[-1, Q_GLOBAL])
-        recent = rows[-cfg.command_rows :, PROPRIO_DIM : PROPRIO_DIM + 3]
+        q = cfg.lam * float(rows[-1, ROW_Q_LOCAL]) + (1.0 - cfg.lam) * float(rows[-1, ROW_Q_GLOBAL])
+        recent = rows[-cfg.command_rows :, ROW_ACTION][:, :3]
         commanding = float(np.linalg.norm(recent, axis=1).mean()) >= cfg.min_command
         mode = self._choose(q, commanding, state)
         state.recent.append((mode, q))

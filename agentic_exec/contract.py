@@ -1,0 +1,104 @@
+"""The types every process of agentic-exec shares, in one place low in the tree.
+
+- The proprioceptive state layout (`STATE_LAYOUT`) that observations, step records and the
+  actor's history rows all use, and the history row layout (`ROW_DIM` and its slices).
+- `ExecutionMode`, the agentic policy's action, whose values are the wire values of the proto
+  enum `agentic_exec.v1.ExecutionMode`, and `RECOVERY_MODE_NAMES`.
+- `Pose`, an end-effector pose as rollback targets and the rollback servo use it.
+- `BackendMetadata`, what a frozen low-level policy needs and produces.
+
+Nothing here imports torch, gRPC or the simulator, so every process can import it cheaply.
+See docs/method.md for how these are used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+#: (name, size) of each slice of the proprioceptive state, in order; quaternions are (x, y, z, w)
+#: as robosuite reports them.
+STATE_LAYOUT: tuple[tuple[str, int], ...] = (
+    ("eef_pos", 3),
+    ("eef_quat_xyzw", 4),
+    ("gripper_qpos", 2),
+    ("joint_pos", 7),
+)
+STATE_DIM = sum(size for _, size in STATE_LAYOUT)
+
+
+def state_slices(layout: tuple[tuple[str, int], ...] = STATE_LAYOUT) -> dict[str, slice]:
+    """Name -> slice into the state vector, following `layout`."""
+    out, start = {}, 0
+    for name, size in layout:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
+
+
+#: Slices of the state vector by name ("eef_pos", "eef_quat_xyzw", "gripper_qpos", "joint_pos").
+STATE = state_slices()
+
+#: The actor's history row: [proprio (16), low-level action (7), q_local, q_global] of one nominal step.
+PROPRIO_DIM = STATE_DIM
+ACTION_DIM = 7
+ROW_DIM = PROPRIO_DIM + ACTION_DIM + 2
+ROW_PROPRIO = slice(0, PROPRIO_DIM)
+ROW_ACTION = slice(PROPRIO_DIM, PROPRIO_DIM + ACTION_DIM)
+ROW_Q_LOCAL = ROW_DIM - 2
+ROW_Q_GLOBAL = ROW_DIM - 1
+
+
+class ExecutionMode(IntEnum):
+    """The agentic policy's action; values are the wire values of the proto enum."""
+
+    EXECUTE = 0
+    RETRY = 1
+    REPAIR = 2
+    RESET = 3
+
+
+N_MODES = len(ExecutionMode)
+#: Modes that intervene, by name, in the order reports list them.
+RECOVERY_MODE_NAMES: tuple[str, ...] = ("RETRY", "REPAIR", "RESET")
+#: Modes that roll the arm back to an earlier pose (and so have a target).
+ROLLBACK_MODES = frozenset({ExecutionMode.RETRY, ExecutionMode.REPAIR})
+
+
+@dataclass(frozen=True)
+class Pose:
+    """End-effector position (m, world) and orientation quaternion (x, y, z, w)."""
+
+    pos: np.ndarray
+    quat: np.ndarray
+
+    @classmethod
+    def of(cls, pos, quat) -> Pose:
+        return cls(np.asarray(pos, dtype=float).copy(), np.asarray(quat, dtype=float).copy())
+
+    @classmethod
+    def from_state(cls, state: np.ndarray) -> Pose:
+        """The pose in a proprioceptive state vector laid out as STATE_LAYOUT."""
+        return cls.of(state[STATE["eef_pos"]], state[STATE["eef_quat_xyzw"]])
+
+
+@dataclass(frozen=True)
+class BackendMetadata:
+    """What a frozen low-level policy needs and produces; mirrors `agentic_exec.v1.PolicyMetadata`."""
+
+    backend: str
+    version: str
+    action_dim: int = ACTION_DIM
+    chunk_size: int = 1
+    #: camera name -> (height, width); empty means state only.
+    cameras: dict[str, tuple[int, int]] = field(default_factory=dict)
+    state_layout: tuple[tuple[str, int], ...] = STATE_LAYOUT
+    requires_privileged_state: bool = False
+    description: str = ""
+    settings: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def state_dim(self) -> int:
+        return sum(size for _, size in self.state_layout)
