@@ -18,10 +18,10 @@ import time
 from _server_process import server_process
 
 from services.action_server.backend import create_backend
+from services.action_server.client import RemoteBackend
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.env import LiberoEnv, LiberoEnvConfig
 from sim_worker.episode import EpisodeSpec, run_episode
-from sim_worker.policy import LocalActionSource, RemoteActionSource
 from sim_worker.supervision import SupervisorLink
 
 
@@ -54,7 +54,7 @@ def main() -> int:
         server_process("serve", "--backend", args.backend, "--port", "0") as target,
         server_process("supervise", "--policy", "always-execute", "--port", "0", "--no-rest") as supervised,
     ):
-        local, remote = LocalActionSource(backend), RemoteActionSource(target)
+        local, remote = backend, RemoteBackend(target)
         link = SupervisorLink(supervised)
         arms = {"in-process": (local, None), "gRPC": (remote, None), "gRPC+supervisor": (remote, link)}
         specs = [EpisodeSpec(args.suite, args.task, i, 1000 + i) for i in range(args.episodes)]

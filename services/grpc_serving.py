@@ -16,6 +16,29 @@ from pydantic import AfterValidator
 
 log = logging.getLogger(__name__)
 
+#: Largest message either end sends or accepts, bytes: two 224x224x3 uint8 images are ~300 KB,
+#: so 64 MiB leaves room for many large cameras (and a policy checkpoint on the trainer's stream).
+DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+
+
+def server_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, int]]:
+    """Channel arguments every agentic-exec server takes: the message-size limits."""
+    return [
+        ("grpc.max_send_message_length", max_message_bytes),
+        ("grpc.max_receive_message_length", max_message_bytes),
+    ]
+
+
+def channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_backoff_s: float = 1.0) -> list:
+    """Channel arguments every agentic-exec client takes: the same message-size limits, and quick
+    reconnects (gRPC's default reconnect backoff starts at 1 s; a server that comes up a moment
+    after the client should be found within the client's retry budget)."""
+    return [
+        *server_options(max_message_bytes),
+        ("grpc.initial_reconnect_backoff_ms", 100),
+        ("grpc.max_reconnect_backoff_ms", int(max(max_backoff_s, 0.1) * 1000)),
+    ]
+
 
 def _host(value: str) -> str:
     if not value.strip():

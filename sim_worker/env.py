@@ -125,6 +125,18 @@ class LiberoEnv(gym.Env):
         info = {"success": success, "contact": contact, "contact_force": force}
         return self._observation(raw_obs), float(success), success, truncated, info
 
+    @property
+    def max_steps(self) -> int:
+        """Control steps after settling before truncation."""
+        return self.cfg.max_steps
+
+    def critic_state(self) -> np.ndarray:
+        """The privileged vector the critic sees in training: object poses and articulated-joint
+        positions (sorted by key) and the contact flag; float32, fixed size per task."""
+        from sim_worker.privileged import critic_vector, privileged_state
+
+        return critic_vector(privileged_state(self.raw), self.contact.in_contact()[0])
+
     def state_of_robot(self) -> np.ndarray:
         """The current proprioceptive state vector (no rendering, no copy of images)."""
         return _proprio(self._raw_obs)

@@ -1,4 +1,10 @@
-"""One LIBERO episode driven by an action source, and the record it leaves behind."""
+"""One episode driven by a frozen policy (any `PolicyBackend`), optionally supervised, and the
+record it leaves behind.
+
+The loop needs only the small `EpisodeEnv` interface (gymnasium-style `reset`/`step` with the
+contact flag and success in `info`), so it runs on LIBERO (`sim_worker.env.LiberoEnv`) and, in
+fast tests, on a fake environment.
+"""
 
 from __future__ import annotations
 
@@ -7,15 +13,40 @@ import time
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 from agentic_exec.contract import RECOVERY_MODE_NAMES, ExecutionMode, Pose
+from agentic_exec.observation import Observation
+from agentic_exec.policy import PolicyBackend
+from sim_worker.action_queue import ActionQueue
 from sim_worker.disturbance import DisturbanceConfig, DisturbanceSchedule
-from sim_worker.env import LiberoEnv
-from sim_worker.policy import ActionQueue, ActionSource
 from sim_worker.rollback import Rollback, RollbackConfig
 from sim_worker.supervision import SupervisorLink
+
+
+class EpisodeEnv(Protocol):
+    """What the episode loop needs of an environment (LiberoEnv has it).
+
+    `reset(seed=, options={"init_state": int, "episode_id": str})` -> (Observation, info);
+    `step(action float[7])` -> (Observation, reward, terminated, truncated, info) with info keys
+    "success" (bool), "contact" (bool, force over threshold) and "contact_force" (N).
+    `step_count` counts control steps since reset; `max_steps` is the step budget; `timings`
+    holds at least "reset_s" and "settle_s" of the last reset; `critic_state()` is the flat
+    privileged vector the critic sees in training (object poses, contact)."""
+
+    step_count: int
+    timings: dict
+
+    @property
+    def max_steps(self) -> int: ...
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Observation, dict]: ...
+
+    def step(self, action) -> tuple[Observation, float, bool, bool, dict]: ...
+
+    def critic_state(self) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -39,6 +70,16 @@ class EpisodeSpec:
 def episode_seed(base_seed: int, suite: str, task_index: int, episode: int) -> int:
     """A stable per-episode seed, independent of which worker runs the episode."""
     return zlib.crc32(f"{base_seed}/{suite}/{task_index}/{episode}".encode())
+
+
+def attempt_seed(seed: int, attempt: int) -> int:
+    """The seed the frozen policy is reset with for `attempt` of an episode: the episode's own seed
+    for the first attempt, a different one derived from it for every attempt after a rollback.
+
+    A rollback must give the frozen policy a fresh attempt: restarting its randomness from the
+    same seed would replay the same mistake (the same perception error, the same sampled noise).
+    Derived, so the whole episode stays reproducible from its seed."""
+    return seed if attempt == 0 else zlib.crc32(f"{seed}/attempt/{attempt}".encode())
 
 
 @dataclass
@@ -98,29 +139,33 @@ class EpisodeRecord:
 
 
 def run_episode(
-    env: LiberoEnv,
-    source: ActionSource,
+    env: EpisodeEnv,
+    policy: PolicyBackend,
     spec: EpisodeSpec,
     disturbance: DisturbanceConfig,
     supervisor: SupervisorLink | None = None,
     rollback: RollbackConfig | None = None,
+    explore: bool = False,
 ) -> EpisodeRecord:
     """Run one episode to success, the step budget or a RESET directive.
 
     With a supervisor, every control step is streamed to it and its directives are carried
     out: RETRY/REPAIR servo the end-effector to the target pose with the gripper open (these
     recovery steps count toward the budget but not as nominal steps), after which the queued
-    low-level actions are dropped and the action server's episode is Reset; RESET ends the
-    episode as a failure. The disturbance applies at its control steps, whatever runs then.
+    low-level actions are dropped and the frozen policy's episode is Reset with a fresh attempt
+    seed (`attempt_seed`); RESET ends the episode as a failure. The disturbance applies at its
+    control steps, whatever runs then. `explore` asks the supervisor to sample modes (training);
+    then the critic's privileged state goes with every step record.
     """
     t_start = time.perf_counter()
     obs, info = env.reset(seed=spec.seed, options={"init_state": spec.init_state, "episode_id": spec.episode_id})
-    source.reset(spec.episode_id, spec.task_id, spec.seed)
-    schedule = DisturbanceSchedule(disturbance, env.cfg.max_steps, spec.seed)
-    queue = ActionQueue(source)
+    policy.reset(spec.episode_id, spec.task_id, attempt_seed(spec.seed, 0))
+    schedule = DisturbanceSchedule(disturbance, env.max_steps, spec.seed)
+    queue = ActionQueue(policy)
     stream = None
     if supervisor is not None:
-        stream = supervisor.open(spec.episode_id, spec.task_id, source.metadata().backend, spec.seed)
+        stream = supervisor.open(spec.episode_id, spec.task_id, policy.metadata().backend, spec.seed, explore)
+    attempt = 0
     rollback_cfg = rollback or RollbackConfig()
     servo: Rollback | None = None
     decisions: list[dict] = []
@@ -156,7 +201,8 @@ def run_episode(
                 break
             if stream is None:
                 continue
-            directive = stream.step(env.step_count - 1, obs.state, action, info["contact"], in_recovery)
+            critic = env.critic_state() if explore else None
+            directive = stream.step(env.step_count - 1, obs.state, action, info["contact"], in_recovery, critic)
             if directive is None or directive.mode is ExecutionMode.EXECUTE:
                 continue
             decisions.append(_decision_row(directive))
@@ -165,7 +211,8 @@ def run_episode(
                 break
             # Queued actions were planned for a state the robot is about to leave.
             queue.drop()
-            source.reset(spec.episode_id, spec.task_id, spec.seed)
+            attempt += 1
+            policy.reset(spec.episode_id, spec.task_id, attempt_seed(spec.seed, attempt))
             servo = Rollback(directive.target, rollback_cfg)
     except BaseException:
         if stream is not None:
@@ -204,8 +251,8 @@ def run_episode(
     )
 
 
-def _pose(obs) -> Pose:
-    return Pose.of(obs.part("eef_pos"), obs.part("eef_quat_xyzw"))
+def _pose(obs: Observation) -> Pose:
+    return Pose.from_state(obs.state)
 
 
 def _decision_row(directive) -> dict:

@@ -96,9 +96,9 @@ def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
 
 
 def _connect(target: str, timeout_s: float):
-    from sim_worker.policy import RemoteActionSource
+    from services.action_server.client import RemoteBackend
 
-    return RemoteActionSource(target, timeout_s=timeout_s)
+    return RemoteBackend(target, timeout_s=timeout_s)
 
 
 def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, supervisor_target: str | None = None) -> None:

@@ -8,8 +8,12 @@ round trip per decision, not per step.
 
 from __future__ import annotations
 
+import itertools
+import os
 import queue
-import threading
+import secrets
+import socket
+import time
 from dataclasses import dataclass
 
 import grpc
@@ -18,8 +22,8 @@ import numpy as np
 from agentic_exec.contract import ExecutionMode, Pose
 from agentic_exec.tensor import decode_tensor, encode_tensor
 from agentic_exec.v1 import supervisor_pb2, supervisor_pb2_grpc
-
-_END = object()
+from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, channel_options
+from services.grpc_streams import BidiStream, StreamEnded
 
 
 class SupervisorError(RuntimeError):
@@ -37,6 +41,7 @@ class Directive:
     q_local: float
     q_global: float
     policy_version: int
+    generation: int = 0
 
 
 def directive_from_proto(message: supervisor_pb2.Directive) -> Directive:
@@ -53,62 +58,91 @@ def directive_from_proto(message: supervisor_pb2.Directive) -> Directive:
         message.q_local,
         message.q_global,
         message.policy_version,
+        message.generation,
     )
 
 
 class SupervisorLink:
-    """A connection to a supervisor; `open(...)` starts one episode's stream."""
+    """A connection to a supervisor at `target`; `open(...)` starts one episode's stream.
 
-    def __init__(self, target: str, timeout_s: float = 10.0):
+    Like the action server's client: messages up to `max_message_bytes`, quick reconnects, and
+    a wait of up to `ready_timeout_s` (default 3 x timeout_s) for the supervisor to answer
+    GetConfig, retried while it is UNAVAILABLE. `worker_id` names this worker process to the
+    trainer (default: host name, process id and a random suffix, unique per process);
+    every opened episode gets the next sequence number."""
+
+    def __init__(
+        self,
+        target: str,
+        timeout_s: float = 10.0,
+        *,
+        worker_id: str | None = None,
+        ready_timeout_s: float | None = None,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ):
         self.target, self.timeout_s = target, timeout_s
-        self._channel = grpc.insecure_channel(target)
+        self.worker_id = worker_id or default_worker_id()
+        self._sequence = itertools.count()
+        self._channel = grpc.insecure_channel(target, options=channel_options(max_message_bytes))
         self._stub = supervisor_pb2_grpc.SupervisorStub(self._channel)
-        try:
-            self.config = self._stub.GetConfig(
-                supervisor_pb2.GetConfigRequest(), timeout=timeout_s, wait_for_ready=True
-            )
-        except grpc.RpcError as exc:
-            raise SupervisorError(f"supervisor {target}: {exc.code().name}: {exc.details()}") from exc
+        deadline = time.monotonic() + (3 * timeout_s if ready_timeout_s is None else ready_timeout_s)
+        while True:
+            try:
+                self.config = self._stub.GetConfig(
+                    supervisor_pb2.GetConfigRequest(),
+                    timeout=max(deadline - time.monotonic(), 0.1),
+                    wait_for_ready=True,
+                )
+                break
+            except grpc.RpcError as exc:
+                if exc.code() not in _RETRIABLE or time.monotonic() >= deadline:
+                    self._channel.close()
+                    raise SupervisorError(f"supervisor {target}: {exc.code().name}: {exc.details()}") from exc
+                time.sleep(0.1)
 
     @property
     def decision_interval(self) -> int:
         return self.config.decision_interval
 
     def open(self, episode_id: str, task_id: str, low_level_policy: str, seed: int, explore: bool = False):
-        return EpisodeStream(self, episode_id, task_id, low_level_policy, seed, explore)
+        return EpisodeStream(self, episode_id, task_id, low_level_policy, seed, explore, next(self._sequence))
 
     def close(self) -> None:
         self._channel.close()
 
 
+_RETRIABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+
+
+def default_worker_id() -> str:
+    """host-pid-random: unique per worker process, also among identical scaled containers."""
+    return f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(3)}"
+
+
 class EpisodeStream:
     """One episode's Supervise stream. `step(...)` returns the Directive at decision steps."""
 
-    def __init__(self, link: SupervisorLink, episode_id, task_id, low_level_policy, seed, explore):
+    def __init__(self, link: SupervisorLink, episode_id, task_id, low_level_policy, seed, explore, sequence=0):
         self.link = link
         self.interval = link.decision_interval
         self.nominal = 0
-        self._requests: queue.SimpleQueue = queue.SimpleQueue()
-        self._replies: queue.SimpleQueue = queue.SimpleQueue()
-        self._call = link._stub.Supervise(iter(self._requests.get, _END))
-        self._reader = threading.Thread(target=self._read, name="supervise-reader", daemon=True)
-        self._reader.start()
+        self._stream = BidiStream(link._stub.Supervise, name="supervise-reader")
         start = supervisor_pb2.EpisodeStart(
-            episode_id=episode_id, task_id=task_id, low_level_policy=low_level_policy, explore=explore, seed=seed
+            episode_id=episode_id,
+            task_id=task_id,
+            low_level_policy=low_level_policy,
+            explore=explore,
+            seed=seed,
+            worker_id=link.worker_id,
+            sequence=sequence,
         )
-        self._requests.put(supervisor_pb2.WorkerMessage(start=start))
+        self._stream.send(supervisor_pb2.WorkerMessage(start=start))
         self._closed = False
 
-    def _read(self) -> None:
-        try:
-            for reply in self._call:
-                self._replies.put(reply)
-        except grpc.RpcError as exc:
-            self._replies.put(exc)
-        self._replies.put(_END)
-
-    def step(self, step: int, proprio, action, contact: bool, recovery: bool) -> Directive | None:
-        """Send one step; after every K-th nominal step, wait for and return its Directive."""
+    def step(self, step: int, proprio, action, contact: bool, recovery: bool, privileged=None) -> Directive | None:
+        """Send one step; after every K-th nominal step, wait for and return its Directive.
+        `privileged` (the critic's vector, training only) is sent with nominal steps that end a
+        decision interval and, as the final state, with every step (the supervisor keeps the last)."""
         record = supervisor_pb2.StepRecord(
             step=step,
             proprio=encode_tensor(np.asarray(proprio, dtype=np.float32)),
@@ -116,22 +150,24 @@ class EpisodeStream:
             contact=bool(contact),
             recovery=bool(recovery),
         )
-        self._requests.put(supervisor_pb2.WorkerMessage(step=record))
+        if privileged is not None:
+            record.privileged.CopyFrom(encode_tensor(np.asarray(privileged, dtype=np.float32)))
+        self._stream.send(supervisor_pb2.WorkerMessage(step=record))
         if recovery:
             return None
         self.nominal += 1
         if self.nominal % self.interval:
             return None
         try:
-            reply = self._replies.get(timeout=self.link.timeout_s)
+            reply = self._stream.receive(timeout=self.link.timeout_s)
         except queue.Empty:
             self.cancel()
             wait = self.link.timeout_s
             raise SupervisorError(f"no directive for nominal step {self.nominal} within {wait} s") from None
-        if reply is _END:
-            raise SupervisorError("supervisor ended the stream")
-        if isinstance(reply, grpc.RpcError):
-            raise SupervisorError(f"supervisor: {reply.code().name}: {reply.details()}")
+        except StreamEnded:
+            raise SupervisorError("supervisor ended the stream") from None
+        except grpc.RpcError as exc:
+            raise SupervisorError(f"supervisor: {exc.code().name}: {exc.details()}") from None
         if reply.nominal_step != self.nominal:
             self.cancel()
             raise SupervisorError(f"directive for nominal step {reply.nominal_step}, expected {self.nominal}")
@@ -141,11 +177,10 @@ class EpisodeStream:
         """Report the outcome and half-close the stream."""
         if self._closed:
             return
-        self._requests.put(supervisor_pb2.WorkerMessage(end=supervisor_pb2.EpisodeEnd(success=success, reason=reason)))
+        self._stream.send(supervisor_pb2.WorkerMessage(end=supervisor_pb2.EpisodeEnd(success=success, reason=reason)))
         self._closed = True
-        self._requests.put(_END)
-        self._reader.join(timeout=self.link.timeout_s)
+        self._stream.close(wait_s=self.link.timeout_s)
 
     def cancel(self) -> None:
         self._closed = True
-        self._call.cancel()
+        self._stream.cancel()

@@ -29,18 +29,22 @@ class WorkerMessage(_message.Message):
     def __init__(self, start: _Optional[_Union[EpisodeStart, _Mapping]] = ..., step: _Optional[_Union[StepRecord, _Mapping]] = ..., end: _Optional[_Union[EpisodeEnd, _Mapping]] = ...) -> None: ...
 
 class EpisodeStart(_message.Message):
-    __slots__ = ("episode_id", "task_id", "low_level_policy", "explore", "seed")
+    __slots__ = ("episode_id", "task_id", "low_level_policy", "explore", "seed", "worker_id", "sequence")
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     TASK_ID_FIELD_NUMBER: _ClassVar[int]
     LOW_LEVEL_POLICY_FIELD_NUMBER: _ClassVar[int]
     EXPLORE_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     episode_id: str
     task_id: str
     low_level_policy: str
     explore: bool
     seed: int
-    def __init__(self, episode_id: _Optional[str] = ..., task_id: _Optional[str] = ..., low_level_policy: _Optional[str] = ..., explore: _Optional[bool] = ..., seed: _Optional[int] = ...) -> None: ...
+    worker_id: str
+    sequence: int
+    def __init__(self, episode_id: _Optional[str] = ..., task_id: _Optional[str] = ..., low_level_policy: _Optional[str] = ..., explore: _Optional[bool] = ..., seed: _Optional[int] = ..., worker_id: _Optional[str] = ..., sequence: _Optional[int] = ...) -> None: ...
 
 class StepRecord(_message.Message):
     __slots__ = ("step", "proprio", "action", "contact", "recovery", "privileged")
@@ -67,7 +71,7 @@ class EpisodeEnd(_message.Message):
     def __init__(self, success: _Optional[bool] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class Directive(_message.Message):
-    __slots__ = ("nominal_step", "step", "mode", "target_pos", "target_quat", "target_fallback", "q_local", "q_global", "policy_version", "actor_observation", "log_prob", "value")
+    __slots__ = ("nominal_step", "step", "mode", "target_pos", "target_quat", "target_fallback", "q_local", "q_global", "policy_version", "generation", "actor_observation", "log_prob", "value")
     NOMINAL_STEP_FIELD_NUMBER: _ClassVar[int]
     STEP_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
@@ -77,6 +81,7 @@ class Directive(_message.Message):
     Q_LOCAL_FIELD_NUMBER: _ClassVar[int]
     Q_GLOBAL_FIELD_NUMBER: _ClassVar[int]
     POLICY_VERSION_FIELD_NUMBER: _ClassVar[int]
+    GENERATION_FIELD_NUMBER: _ClassVar[int]
     ACTOR_OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     LOG_PROB_FIELD_NUMBER: _ClassVar[int]
     VALUE_FIELD_NUMBER: _ClassVar[int]
@@ -89,23 +94,26 @@ class Directive(_message.Message):
     q_local: float
     q_global: float
     policy_version: int
+    generation: int
     actor_observation: _tensor_pb2.Tensor
     log_prob: float
     value: float
-    def __init__(self, nominal_step: _Optional[int] = ..., step: _Optional[int] = ..., mode: _Optional[_Union[ExecutionMode, str]] = ..., target_pos: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_quat: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_fallback: _Optional[bool] = ..., q_local: _Optional[float] = ..., q_global: _Optional[float] = ..., policy_version: _Optional[int] = ..., actor_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., log_prob: _Optional[float] = ..., value: _Optional[float] = ...) -> None: ...
+    def __init__(self, nominal_step: _Optional[int] = ..., step: _Optional[int] = ..., mode: _Optional[_Union[ExecutionMode, str]] = ..., target_pos: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_quat: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_fallback: _Optional[bool] = ..., q_local: _Optional[float] = ..., q_global: _Optional[float] = ..., policy_version: _Optional[int] = ..., generation: _Optional[int] = ..., actor_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., log_prob: _Optional[float] = ..., value: _Optional[float] = ...) -> None: ...
 
 class GetConfigRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
 
 class SupervisorConfig(_message.Message):
-    __slots__ = ("decision_interval", "history_length", "policy", "policy_version")
+    __slots__ = ("decision_interval", "history_length", "policy", "policy_version", "generation")
     DECISION_INTERVAL_FIELD_NUMBER: _ClassVar[int]
     HISTORY_LENGTH_FIELD_NUMBER: _ClassVar[int]
     POLICY_FIELD_NUMBER: _ClassVar[int]
     POLICY_VERSION_FIELD_NUMBER: _ClassVar[int]
+    GENERATION_FIELD_NUMBER: _ClassVar[int]
     decision_interval: int
     history_length: int
     policy: str
     policy_version: int
-    def __init__(self, decision_interval: _Optional[int] = ..., history_length: _Optional[int] = ..., policy: _Optional[str] = ..., policy_version: _Optional[int] = ...) -> None: ...
+    generation: int
+    def __init__(self, decision_interval: _Optional[int] = ..., history_length: _Optional[int] = ..., policy: _Optional[str] = ..., policy_version: _Optional[int] = ..., generation: _Optional[int] = ...) -> None: ...

@@ -1,4 +1,5 @@
-"""Client for the ActionServer: unary calls with deadlines and retries, and a streaming helper.
+"""Client for the ActionServer: unary calls with deadlines and retries, a streaming helper, and
+`RemoteBackend`, the client as a `PolicyBackend` (a remote server used wherever a local backend is).
 
 Retry policy (see ActionClient): every call carries a deadline of `timeout_s`. UNAVAILABLE
 (server not up yet, connection dropped) is retried with exponential backoff for every rpc.
@@ -14,23 +15,24 @@ from __future__ import annotations
 import itertools
 import logging
 import queue
-import threading
 import time
 
 import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from agentic_exec.contract import BackendMetadata
 from agentic_exec.observation import Observation, observation_to_proto
+from agentic_exec.policy import PolicyBackend
 from agentic_exec.tensor import TensorError, decode_tensor
 from agentic_exec.v1 import action_server_pb2, action_server_pb2_grpc, observation_pb2
+from services.action_server.metadata import metadata_from_proto
+from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, channel_options
+from services.grpc_streams import BidiStream, StreamEnded
 
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = action_server_pb2.DESCRIPTOR.services_by_name["ActionServer"].full_name
-#: Largest message either end sends or accepts, bytes (server.py uses this value too): two
-#: 224x224x3 uint8 images are ~300 KB, so 64 MiB leaves room for many large cameras.
-DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 
 ObservationLike = Observation | observation_pb2.Observation
 
@@ -95,17 +97,7 @@ class ActionClient:
             )
         self.target, self.timeout_s, self.retries = target, timeout_s, retries
         self.backoff_s, self.max_backoff_s = backoff_s, max_backoff_s
-        self._channel = grpc.insecure_channel(
-            target,
-            options=[
-                ("grpc.max_send_message_length", max_message_bytes),
-                ("grpc.max_receive_message_length", max_message_bytes),
-                # gRPC's default reconnect backoff starts at 1 s; a server that comes up a moment
-                # after the client should be found within our retry budget.
-                ("grpc.initial_reconnect_backoff_ms", 100),
-                ("grpc.max_reconnect_backoff_ms", int(max(max_backoff_s, 0.1) * 1000)),
-            ],
-        )
+        self._channel = grpc.insecure_channel(target, options=channel_options(max_message_bytes, max_backoff_s))
         self._stub = action_server_pb2_grpc.ActionServerStub(self._channel)
         self._health = health_pb2_grpc.HealthStub(self._channel)
         self._ids = itertools.count(1)
@@ -183,9 +175,6 @@ class ActionClient:
         raise AssertionError("unreachable")
 
 
-_END = object()
-
-
 class InferStreamClient:
     """One InferStream: `infer(obs)` sends a request with the next request_id (1, 2, ...) and
     returns the reply that carries that id.
@@ -199,29 +188,15 @@ class InferStreamClient:
 
     def __init__(self, client: ActionClient, timeout_s: float | None = None) -> None:
         self.timeout_s = client.timeout_s if timeout_s is None else timeout_s
-        self._requests: queue.SimpleQueue = queue.SimpleQueue()
-        self._replies: queue.SimpleQueue = queue.SimpleQueue()
-        # No deadline on the stream itself: it lives for many steps; each infer has its own.
-        self._call = client._stub.InferStream(iter(self._requests.get, _END))
-        self._reader = threading.Thread(target=self._read, name="infer-stream-reader", daemon=True)
-        self._reader.start()
+        self._stream = BidiStream(client._stub.InferStream, name="infer-stream-reader")
         self._ids = itertools.count(1)
         self._abandoned: set[int] = set()
         self._error: ActionServerError | None = None
         self._closed = False
 
-    def _read(self) -> None:
-        # The reader thread turns the blocking reply iterator into a queue so infer can time out.
-        try:
-            for reply in self._call:
-                self._replies.put(reply)
-        except grpc.RpcError as exc:
-            self._replies.put(exc)
-        self._replies.put(_END)
-
     def _fail(self, error: ActionServerError) -> ActionServerError:
         self._error = error
-        self._call.cancel()
+        self._stream.cancel()
         return error
 
     def infer(self, obs: ObservationLike) -> np.ndarray:
@@ -232,11 +207,11 @@ class InferStreamClient:
             raise ActionServerError("InferStream", grpc.StatusCode.CANCELLED, "stream is closed")
         message = _as_proto(obs)
         request_id = next(self._ids)
-        self._requests.put(action_server_pb2.InferRequest(request_id=request_id, observation=message))
+        self._stream.send(action_server_pb2.InferRequest(request_id=request_id, observation=message))
         deadline = time.monotonic() + self.timeout_s
         while True:
             try:
-                reply = self._replies.get(timeout=max(deadline - time.monotonic(), 0.0))
+                reply = self._stream.receive(timeout=max(deadline - time.monotonic(), 0.0))
             except queue.Empty:
                 self._abandoned.add(request_id)
                 raise ActionServerError(
@@ -244,10 +219,12 @@ class InferStreamClient:
                     grpc.StatusCode.DEADLINE_EXCEEDED,
                     f"no reply to request_id {request_id} within {self.timeout_s} s; its late reply will be discarded",
                 ) from None
-            if reply is _END:
-                raise self._fail(ActionServerError("InferStream", grpc.StatusCode.UNAVAILABLE, "stream ended"))
-            if isinstance(reply, grpc.RpcError):
-                raise self._fail(ActionServerError("InferStream", reply.code(), reply.details()))
+            except StreamEnded:
+                raise self._fail(
+                    ActionServerError("InferStream", grpc.StatusCode.UNAVAILABLE, "stream ended")
+                ) from None
+            except grpc.RpcError as exc:
+                raise self._fail(ActionServerError("InferStream", exc.code(), exc.details())) from None
             if reply.request_id in self._abandoned:
                 self._abandoned.discard(reply.request_id)
                 log.info("discarded late reply to abandoned request_id %d", reply.request_id)
@@ -262,14 +239,38 @@ class InferStreamClient:
         if self._closed:
             return
         self._closed = True
-        self._requests.put(_END)
-        self._reader.join(timeout=1.0)
-        if self._reader.is_alive():
-            self._call.cancel()
-            self._reader.join(timeout=1.0)
+        self._stream.close(wait_s=1.0)
 
     def __enter__(self) -> InferStreamClient:
         return self
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+
+class RemoteBackend(PolicyBackend):
+    """An action server at `target` as a PolicyBackend: unary Infer with a deadline per call,
+    retried on UNAVAILABLE (see ActionClient). Waits until the server is SERVING (at most
+    `ready_timeout_s`, default 3 x timeout_s) and reads its metadata once."""
+
+    def __init__(self, target: str, *, timeout_s: float = 10.0, ready_timeout_s: float | None = None, **options):
+        self.target = target
+        self.client = ActionClient(target, timeout_s=timeout_s, **options)
+        try:
+            self.client.wait_ready(timeout_s=3 * timeout_s if ready_timeout_s is None else ready_timeout_s)
+            self._meta = metadata_from_proto(self.client.metadata())
+        except BaseException:
+            self.client.close()
+            raise
+
+    def metadata(self) -> BackendMetadata:
+        return self._meta
+
+    def reset(self, episode_id: str, task_id: str, seed: int = 0) -> None:
+        self.client.reset(episode_id, task_id, seed)
+
+    def infer(self, obs: Observation) -> np.ndarray:
+        return self.client.infer(obs)
+
+    def close(self) -> None:
+        self.client.close()

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from agentic_exec.contract import BackendMetadata
 from agentic_exec.v1 import action_server_pb2
-from services.action_server.backend import BackendMetadata
 
 
 def metadata_to_proto(meta: BackendMetadata) -> action_server_pb2.PolicyMetadata:

@@ -18,9 +18,16 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from agentic_exec.v1 import action_server_pb2_grpc
 from services.action_server.backend import BackendError, PolicyBackend, create_backend
-from services.action_server.client import DEFAULT_MAX_MESSAGE_BYTES
 from services.action_server.servicer import SERVICE_NAME, ActionServerServicer
-from services.grpc_serving import Host, add_standard_services, bind, format_address, run_until_signal
+from services.grpc_serving import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    Host,
+    add_standard_services,
+    bind,
+    format_address,
+    run_until_signal,
+    server_options,
+)
 
 log = logging.getLogger(__name__)
 
@@ -49,10 +56,7 @@ class ServerConfig(BaseModel):
     max_episodes: int = Field(default=4096, ge=1)
 
     def grpc_options(self) -> list[tuple[str, int]]:
-        return [
-            ("grpc.max_send_message_length", self.max_message_bytes),
-            ("grpc.max_receive_message_length", self.max_message_bytes),
-        ]
+        return server_options(self.max_message_bytes)
 
 
 def backend_from_config(cfg: ServerConfig) -> PolicyBackend:

@@ -13,57 +13,21 @@ Neither ends the server: each call fails on its own and the next one is served.
 from __future__ import annotations
 
 import logging
-import threading
 import time
-from collections import OrderedDict
 from collections.abc import Iterator
 
 import grpc
 import numpy as np
 
 from agentic_exec.observation import Observation, observation_from_proto
+from agentic_exec.policy import BackendError, EpisodeTable, PolicyBackend
 from agentic_exec.tensor import TensorError, encode_tensor
 from agentic_exec.v1 import action_server_pb2, action_server_pb2_grpc
-from services.action_server.backend import BackendError, PolicyBackend
 from services.action_server.metadata import metadata_to_proto
 
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = action_server_pb2.DESCRIPTOR.services_by_name["ActionServer"].full_name
-
-
-class EpisodeRegistry:
-    """Episodes announced with Reset, mapped to their task id; bounded, least recently used
-    evicted first so a long-running server does not grow without bound. Thread-safe.
-
-    An evicted episode is unknown again: its next observation is refused until it is Reset.
-    """
-
-    def __init__(self, capacity: int = 4096) -> None:
-        if capacity <= 0:
-            raise ValueError(f"capacity must be positive, got {capacity}")
-        self.capacity = capacity
-        self._tasks: OrderedDict[str, str] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def add(self, episode_id: str, task_id: str) -> None:
-        with self._lock:
-            self._tasks[episode_id] = task_id
-            self._tasks.move_to_end(episode_id)
-            while len(self._tasks) > self.capacity:
-                self._tasks.popitem(last=False)
-
-    def task_of(self, episode_id: str) -> str | None:
-        """The episode's task id (marking it recently used), or None for an unknown episode."""
-        with self._lock:
-            task_id = self._tasks.get(episode_id)
-            if task_id is not None:
-                self._tasks.move_to_end(episode_id)
-            return task_id
-
-    def __len__(self) -> int:
-        with self._lock:
-            return len(self._tasks)
 
 
 class ActionServerServicer(action_server_pb2_grpc.ActionServerServicer):
@@ -73,7 +37,7 @@ class ActionServerServicer(action_server_pb2_grpc.ActionServerServicer):
     def __init__(self, backend: PolicyBackend, max_episodes: int = 4096) -> None:
         self.backend = backend
         self.meta = backend.metadata()
-        self.episodes = EpisodeRegistry(max_episodes)
+        self.episodes: EpisodeTable[None] = EpisodeTable(max_episodes)
         self._metadata_proto = metadata_to_proto(self.meta)
 
     # --- rpcs -------------------------------------------------------------------------------
@@ -107,7 +71,7 @@ class ActionServerServicer(action_server_pb2_grpc.ActionServerServicer):
             log.exception("backend.reset failed for episode %r", request.episode_id)
             context.abort(grpc.StatusCode.INTERNAL, f"reset: backend failed: {type(exc).__name__}: {exc}")
         # Registered only after the backend accepted it, so a refused Reset leaves it unknown.
-        self.episodes.add(request.episode_id, task_id)
+        self.episodes.start(request.episode_id, task_id)
         return action_server_pb2.ResetResponse()
 
     def GetMetadata(self, request: action_server_pb2.GetMetadataRequest, context: grpc.ServicerContext):
@@ -129,17 +93,10 @@ class ActionServerServicer(action_server_pb2_grpc.ActionServerServicer):
                 grpc.StatusCode.INVALID_ARGUMENT,
                 f"observation.privileged is empty, but backend {self.meta.backend!r} requires privileged state",
             )
-        task_id = self.episodes.task_of(obs.episode_id)
-        if task_id is None:
-            context.abort(
-                grpc.StatusCode.INVALID_ARGUMENT, f"unknown episode {obs.episode_id!r}; call Reset before Infer"
-            )
-        if obs.task_id and obs.task_id != task_id:
-            # Catches a client that switched tasks without a Reset.
-            context.abort(
-                grpc.StatusCode.INVALID_ARGUMENT,
-                f"observation.task_id {obs.task_id!r} differs from {task_id!r} given at Reset of {obs.episode_id!r}",
-            )
+        try:
+            self.episodes.get(obs.episode_id, obs.task_id)  # catches a client that switched tasks without a Reset
+        except BackendError as exc:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
         return obs
 
     def _infer(

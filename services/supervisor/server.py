@@ -26,7 +26,15 @@ from agentic_exec.method.policies import PolicyHolder, ThresholdConfig, make_pol
 from agentic_exec.method.quality import QualityConfig
 from agentic_exec.method.recovery import RecoveryConfig
 from agentic_exec.v1 import supervisor_pb2_grpc
-from services.grpc_serving import Host, add_standard_services, bind, format_address, run_until_signal
+from services.grpc_serving import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    Host,
+    add_standard_services,
+    bind,
+    format_address,
+    run_until_signal,
+    server_options,
+)
 from services.supervisor.servicer import SERVICE_NAME, SupervisorServicer
 from services.supervisor.session import SessionConfig
 from services.supervisor.sessions import SessionRegistry
@@ -75,6 +83,8 @@ class SupervisorSettings(BaseModel):
     torch_threads: int = Field(default=1, ge=1)
     #: Seconds open streams get to finish on shutdown before they are cancelled.
     grace_s: float = Field(default=5.0, ge=0.0)
+    #: Largest message accepted or sent, bytes (as the action server).
+    max_message_bytes: int = Field(default=DEFAULT_MAX_MESSAGE_BYTES, ge=1024 * 1024)
     #: Port of the REST API (people and tools); 0 picks a free one; None: no REST API.
     rest_port: int | None = Field(default=8052, ge=0, le=65535)
     #: Bearer token the REST API requires for changes (checkpoint loading); None: none required.
@@ -175,7 +185,9 @@ def start_supervisor(settings: SupervisorSettings, holder: PolicyHolder | None =
         holder = PolicyHolder(make_policy(settings.policy, threshold=threshold, **expect), **expect)
     registry = SessionRegistry(session_config, holder, max_finished=settings.max_finished)
     servicer = SupervisorServicer(registry)
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=settings.max_workers))
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=settings.max_workers), options=server_options(settings.max_message_bytes)
+    )
     supervisor_pb2_grpc.add_SupervisorServicer_to_server(servicer, server)
     health_servicer = add_standard_services(server, SERVICE_NAME)
     port = bind(server, settings.host, settings.port)

@@ -13,7 +13,6 @@ from services.backends.scripted.backend import ScriptedBackend
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.env import LiberoEnv, LiberoEnvConfig
 from sim_worker.episode import EpisodeSpec, run_episode
-from sim_worker.policy import LocalActionSource
 from sim_worker.privileged import privileged_state
 
 pytestmark = pytest.mark.slow
@@ -42,7 +41,7 @@ def test_privileged_state_is_documented_float32_and_matches_the_simulator(spatia
 
 
 def test_noise_free_expert_solves_libero_spatial_task_0(spatial_env):
-    source = LocalActionSource(ScriptedBackend(noise=0.0))
+    source = ScriptedBackend(noise=0.0)
     record = run_episode(spatial_env, source, EpisodeSpec("libero_spatial", 0, 0, seed=0), DisturbanceConfig())
     assert record.success and record.end_reason == "success" and record.steps < 220
     assert np.all(np.abs(record.policy_actions) <= 1.0)

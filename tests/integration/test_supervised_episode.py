@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
+from services.action_server.client import RemoteBackend
 from services.action_server.server import ServerConfig, start_server
 from services.supervisor.server import SupervisorSettings, start_supervisor
 from sim_worker.collect import CollectConfig, collect_references
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.env import LiberoEnv, LiberoEnvConfig
 from sim_worker.episode import EpisodeSpec, run_episode
-from sim_worker.policy import RemoteActionSource
 from sim_worker.rollout import RolloutConfig
 from sim_worker.supervision import SupervisorLink
 
@@ -27,7 +27,7 @@ def loop(tmp_path_factory):
     (row,) = collect_references(CollectConfig(rollout=rollout, successes=3, out_dir=refs), progress=False)
     assert row["library"], row
     env = LiberoEnv(LiberoEnvConfig("libero_spatial", 0, privileged=True))
-    source = RemoteActionSource(target)
+    source = RemoteBackend(target)
     yield env, source, refs
     source.close()
     env.close()

@@ -10,13 +10,12 @@ setting, `noise`, misplaces its grasp and place estimates.
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from agentic_exec.observation import Observation
-from services.action_server.backend import BackendError, BackendMetadata, PolicyBackend
+from agentic_exec.policy import BackendError, BackendMetadata, EpisodeTable, PolicyBackend
 
 from .control import action_for
 from .goals import SUPPORTED, GoalError, TaskGoal, load_goal
@@ -67,8 +66,7 @@ class ScriptedBackend(PolicyBackend):
             raise BackendError(f"scripted backend: chunk_size must be >= 1, got {chunk_size!r}")
         self.noise = noise
         self.chunk_size = int(chunk_size)
-        self._episodes: OrderedDict[str, _Episode] = OrderedDict()
-        self._lock = threading.Lock()
+        self._episodes: EpisodeTable[_Episode] = EpisodeTable(MAX_EPISODES)
 
     def metadata(self) -> BackendMetadata:
         return BackendMetadata(
@@ -92,22 +90,15 @@ class ScriptedBackend(PolicyBackend):
             goal = load_goal(task_id)
         except GoalError as error:
             raise BackendError(f"scripted backend: {error}") from None
-        episode = _Episode(task_id, goal, PerceptionNoise(self.noise, np.random.default_rng(seed)))
-        with self._lock:
-            self._episodes[episode_id] = episode
-            self._episodes.move_to_end(episode_id)
-            while len(self._episodes) > MAX_EPISODES:
-                self._episodes.popitem(last=False)
+        self._episodes.start(
+            episode_id, task_id, _Episode(task_id, goal, PerceptionNoise(self.noise, np.random.default_rng(seed)))
+        )
 
     def infer(self, obs: Observation) -> np.ndarray:
-        with self._lock:
-            episode = self._episodes.get(obs.episode_id)
-        if episode is None:
-            raise BackendError(f"scripted backend: unknown episode {obs.episode_id!r}; call reset first")
-        if obs.task_id and obs.task_id != episode.task_id:
-            raise BackendError(
-                f"scripted backend: episode {obs.episode_id!r} was reset for {episode.task_id}, got {obs.task_id}"
-            )
+        try:
+            episode = self._episodes.get(obs.episode_id, obs.task_id)
+        except BackendError as error:
+            raise BackendError(f"scripted backend: {error}") from None
         if not obs.privileged:
             raise BackendError("scripted backend requires privileged state (Observation.privileged is empty)")
         with episode.lock:
@@ -119,8 +110,7 @@ class ScriptedBackend(PolicyBackend):
 
     def debug_state(self, episode_id: str) -> dict:
         """The last phase, plan and replan count of an episode (for tests and tuning)."""
-        with self._lock:
-            episode = self._episodes[episode_id]
+        episode = self._episodes.get(episode_id)
         return {
             "phase": episode.last_phase,
             "plan": episode.plan,
