@@ -1,0 +1,169 @@
+"""The supervised episode loop on a fake environment: directives, rollback, queue drop, and the
+Reset with a fresh attempt seed after a rollback (no LIBERO, no gRPC)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agentic_exec.contract import STATE, STATE_DIM, BackendMetadata, ExecutionMode, Pose
+from agentic_exec.observation import Observation
+from agentic_exec.policy import PolicyBackend
+from sim_worker.disturbance import DisturbanceConfig
+from sim_worker.episode import EpisodeSpec, attempt_seed, run_episode
+from sim_worker.supervision import Directive
+
+HOME = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+class PointEnv:
+    """The end-effector is a point that moves by action[:3] x 5 cm per step; success once it is
+    `goal_x` metres along x."""
+
+    def __init__(self, max_steps: int = 60, goal_x: float = 10.0):
+        self._max_steps, self.goal_x = max_steps, goal_x
+        self.timings = {"reset_s": 0.0, "settle_s": 0.0}
+        self.step_count = 0
+        self.pos = np.zeros(3)
+
+    @property
+    def max_steps(self) -> int:
+        return self._max_steps
+
+    def _obs(self) -> Observation:
+        state = np.zeros(STATE_DIM, dtype=np.float32)
+        state[STATE["eef_pos"]], state[STATE["eef_quat_xyzw"]] = self.pos, HOME
+        return Observation(state=state, episode_id="ep", task_id="fake/0", step=self.step_count)
+
+    def reset(self, *, seed=None, options=None):
+        self.step_count, self.pos = 0, np.zeros(3)
+        return self._obs(), {"contact": False, "contact_force": 0.0, "success": False}
+
+    def step(self, action):
+        self.pos = self.pos + np.asarray(action[:3], dtype=float) * 0.05
+        self.step_count += 1
+        success = bool(self.pos[0] >= self.goal_x)
+        truncated = not success and self.step_count >= self._max_steps
+        return (
+            self._obs(),
+            float(success),
+            success,
+            truncated,
+            {"success": success, "contact": False, "contact_force": 0.0},
+        )
+
+    def critic_state(self) -> np.ndarray:
+        return self.pos.astype(np.float32)
+
+
+class ChunkPolicy(PolicyBackend):
+    """Moves +x in chunks of 4; records every reset and infer."""
+
+    def __init__(self):
+        self.resets: list[tuple[str, int]] = []
+        self.infers = 0
+
+    def metadata(self):
+        return BackendMetadata(backend="chunky", version="1", chunk_size=4)
+
+    def reset(self, episode_id, task_id, seed=0):
+        self.resets.append((episode_id, seed))
+
+    def infer(self, obs):
+        self.infers += 1
+        return np.tile(np.array([0.2, 0, 0, 0, 0, 0, -1], dtype=np.float32), (4, 1))
+
+
+class ScriptedLink:
+    """A supervisor that answers each K-th nominal step with the next scripted mode."""
+
+    decision_interval = 5
+
+    def __init__(self, modes):
+        self.modes = list(modes)
+        self.streams = []
+
+    def open(self, episode_id, task_id, low_level_policy, seed, explore=False):
+        stream = _Stream(self, explore)
+        self.streams.append(stream)
+        return stream
+
+
+class _Stream:
+    def __init__(self, link, explore):
+        self.link, self.explore = link, explore
+        self.records, self.nominal, self.ended = [], 0, None
+
+    def step(self, step, proprio, action, contact, recovery, privileged=None):
+        self.records.append((step, recovery, privileged))
+        if recovery:
+            return None
+        self.nominal += 1
+        if self.nominal % self.link.decision_interval:
+            return None
+        mode = self.link.modes.pop(0) if self.link.modes else ExecutionMode.EXECUTE
+        target = Pose.of([0.0, 0.0, 0.0], HOME) if mode in (ExecutionMode.RETRY, ExecutionMode.REPAIR) else None
+        return Directive(self.nominal, step, mode, target, 0.5, 0.5, 7)
+
+    def end(self, success, reason):
+        self.ended = (success, reason)
+
+    def cancel(self):
+        self.ended = "cancelled"
+
+
+SPEC = EpisodeSpec("fake", 0, 0, seed=1234)
+
+
+def test_without_decisions_the_policy_runs_to_the_budget():
+    policy = ChunkPolicy()
+    record = run_episode(PointEnv(max_steps=20), policy, SPEC, DisturbanceConfig())
+    assert record.steps == 20 and record.end_reason == "budget" and not record.recovery.any()
+    assert policy.infers == 5 and policy.resets == [(SPEC.episode_id, SPEC.seed)]
+
+
+def test_a_retry_rolls_back_drops_the_queue_and_restarts_the_policy_with_a_fresh_seed():
+    policy, link = ChunkPolicy(), ScriptedLink([ExecutionMode.EXECUTE, ExecutionMode.RETRY])
+    record = run_episode(PointEnv(max_steps=60), policy, SPEC, DisturbanceConfig(), supervisor=link)
+    (decision,) = record.decisions
+    assert decision["mode"] == "RETRY" and decision["step"] == 9 and decision["rollback"] == "reached"
+    # the rollback servo took the arm back toward x = 0 in recovery steps, sent as such
+    rollback = record.recovery.nonzero()[0]
+    assert rollback[0] == 10 and len(rollback) == decision["rollback_steps"] > 0
+    assert record.proprio[rollback[-1] + 1][0] < 0.01
+    stream = link.streams[0]
+    assert [r[1] for r in stream.records].count(True) == len(rollback)
+    # 10 nominal steps = 2.5 chunks: the half-used chunk was dropped, so inference resumed
+    # right after the rollback, from a freshly reset policy with a different, derived seed
+    assert policy.resets == [(SPEC.episode_id, SPEC.seed), (SPEC.episode_id, attempt_seed(SPEC.seed, 1))]
+    assert attempt_seed(SPEC.seed, 1) != SPEC.seed
+    assert policy.infers == 3 + (record.steps - 10 - len(rollback) + 3) // 4
+    assert stream.ended == (False, "budget")
+
+
+def test_every_attempt_gets_its_own_reproducible_seed():
+    seeds = [attempt_seed(99, a) for a in range(4)]
+    assert seeds[0] == 99 and len(set(seeds)) == 4
+    assert seeds == [attempt_seed(99, a) for a in range(4)]
+
+
+def test_reset_ends_the_episode_as_a_failure():
+    link = ScriptedLink([ExecutionMode.RESET])
+    record = run_episode(PointEnv(), ChunkPolicy(), SPEC, DisturbanceConfig(), supervisor=link)
+    assert record.end_reason == "reset" and not record.success and record.steps == 5
+    assert link.streams[0].ended == (False, "reset")
+
+
+def test_training_episodes_send_the_critic_state_with_every_step():
+    link = ScriptedLink([])
+    run_episode(PointEnv(max_steps=10), ChunkPolicy(), SPEC, DisturbanceConfig(), supervisor=link, explore=True)
+    stream = link.streams[0]
+    assert stream.explore and all(r[2] is not None and r[2].shape == (3,) for r in stream.records)
+    link = ScriptedLink([])
+    run_episode(PointEnv(max_steps=10), ChunkPolicy(), SPEC, DisturbanceConfig(), supervisor=link)
+    assert all(r[2] is None for r in link.streams[0].records)
+
+
+def test_success_ends_the_episode_and_reports_it():
+    link = ScriptedLink([])
+    record = run_episode(PointEnv(goal_x=0.3), ChunkPolicy(), SPEC, DisturbanceConfig(), supervisor=link)
+    assert record.success and record.end_reason == "success" and link.streams[0].ended == (True, "success")
