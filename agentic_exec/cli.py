@@ -18,6 +18,7 @@ COMMANDS = {
     "rollout": "sim_worker.cli",
     "supervise": "services.supervisor.cli",
     "collect-references": "sim_worker.collect",
+    "trainer": "trainer.cli",
 }
 
 

@@ -15,6 +15,7 @@ from agentic_exec.v1 import observation_pb2
 
 __all__ = ["STATE_DIM", "STATE_LAYOUT", "Observation", "observation_from_proto", "observation_to_proto", "state_slices"]
 
+
 @dataclass
 class Observation:
     """One control step's observation, as a policy backend receives it."""

@@ -28,9 +28,9 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-from _server_process import server_process
 
 from agentic_exec.observation import STATE_DIM, Observation, observation_from_proto, observation_to_proto
+from agentic_exec.processes import server_process
 from agentic_exec.v1 import observation_pb2
 from services.action_server.client import ActionClient
 from services.action_server.server import ServerConfig, start_server

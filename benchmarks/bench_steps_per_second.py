@@ -15,8 +15,7 @@ import logging
 import sys
 import time
 
-from _server_process import server_process
-
+from agentic_exec.processes import server_process
 from services.action_server.backend import create_backend
 from services.action_server.client import RemoteBackend
 from sim_worker.disturbance import DisturbanceConfig

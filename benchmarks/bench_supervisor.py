@@ -27,7 +27,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _server_process import server_process
+
+from agentic_exec.processes import server_process
 
 ROOT = Path(__file__).resolve().parents[1]
 K = 5

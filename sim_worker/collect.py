@@ -9,7 +9,6 @@ tried; only successes enter a library.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import os
@@ -18,6 +17,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from sim_worker.rollout import RolloutConfig, RolloutError, run_rollout
+from sim_worker.run_dir import RunDir
 
 log = logging.getLogger(__name__)
 
@@ -46,14 +46,10 @@ class CollectConfig:
 def _successful_episodes(run_dir: Path, task: int) -> list[Path]:
     rows = []
     for sub in sorted(run_dir.glob("round*")):
-        log_path = sub / "episodes.jsonl"
-        if not log_path.exists():
-            continue
-        for line in log_path.read_text().splitlines():
-            row = json.loads(line)
-            if row["task_index"] == task and row["success"]:
-                s = row
-                rows.append(sub / "episodes" / f"{s['suite']}_t{task:02d}_i{s['init_state']:02d}_s{s['seed']}.npz")
+        round_dir = RunDir(sub)
+        rows += [
+            round_dir.episode_file(r) for r in round_dir.read_episodes() if r["task_index"] == task and r["success"]
+        ]
     return rows
 
 
@@ -62,14 +58,14 @@ def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
     from agentic_exec.method.quality import QualityConfig
     from agentic_exec.method.references import ReferenceLibrary
     from services.action_server.client import ActionClient
-    from services.action_server.server import ServerConfig, start_server
+    from sim_worker.local_services import local_services
 
     base = cfg.rollout
-    server, target = None, base.policy_server
-    if target is None:
-        server = start_server(ServerConfig(port=0, backend=base.backend, backend_options=base.backend_options))
-        target = f"127.0.0.1:{server.port}"
-    try:
+    services = local_services(
+        policy_server=base.policy_server, backend=base.backend, backend_options=base.backend_options
+    )
+    with services as endpoints:
+        target = endpoints.policy_server
         with ActionClient(target, timeout_s=base.call_timeout_s) as client:
             meta = client.metadata()
         attempted = dict.fromkeys(base.tasks, 0)
@@ -117,9 +113,6 @@ def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
                 row.update(library=str(path), c=lib.c, alpha=lib.alpha, mean_length=lib.mean_length)
             report.append(row)
         return report
-    finally:
-        if server is not None:
-            server.stop()
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

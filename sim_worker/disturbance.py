@@ -1,4 +1,4 @@
-"""Action disturbances (SPEC §1.4): once per episode, at a uniformly random step, the
+"""Action disturbances (docs/method.md, Evaluation): once per episode, at a uniformly random step, the
 low-level action is replaced by noise U(-magnitude, magnitude) on every dimension for
 `duration` consecutive steps. Seeded, so an episode's disturbance is reproducible.
 """
@@ -21,8 +21,13 @@ class DisturbanceConfig:
     #: the first half of the budget: the scripted expert and strong VLAs finish most successful
     #: episodes in about half of it, and a disturbance after the task is done tests nothing.
     window: tuple[float, float] = (0.0, 0.5)
+    #: Fraction of episodes disturbed (drawn per episode from its seed): 1.0 is the disturbance
+    #: setting; 0.5 a training mix of both settings.
+    probability: float = 1.0
 
     def __post_init__(self):
+        if not 0.0 <= self.probability <= 1.0:
+            raise ValueError(f"disturbance probability must be in [0, 1], got {self.probability}")
         lo, hi = self.window
         if not 0.0 <= lo <= hi <= 1.0:
             raise ValueError(f"disturbance window must satisfy 0 <= start <= end <= 1, got {self.window}")
@@ -40,6 +45,13 @@ class DisturbanceSchedule:
         lo = min(int(round(cfg.window[0] * budget)), last)
         hi = max(lo, min(int(round(cfg.window[1] * budget)), last))
         self.start: int | None = int(rng.integers(lo, hi + 1)) if cfg.enabled else None
+        # A separate stream, so the start step of a disturbed episode does not depend on probability.
+        if (
+            self.start is not None
+            and cfg.probability < 1.0
+            and np.random.default_rng([seed, 1]).random() >= cfg.probability
+        ):
+            self.start = None
         self._rng = rng
 
     def active(self, step: int) -> bool:

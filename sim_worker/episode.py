@@ -120,9 +120,11 @@ class EpisodeRecord:
 
     def save(self, directory: Path) -> Path:
         """Write arrays and summary to `<directory>/<suite>_t<task>_i<init>_s<seed>.npz`."""
+        from sim_worker.run_dir import episode_file_name
+
         directory.mkdir(parents=True, exist_ok=True)
         s = self.spec
-        path = directory / f"{s.suite}_t{s.task_index:02d}_i{s.init_state:02d}_s{s.seed}.npz"
+        path = directory / episode_file_name(s.suite, s.task_index, s.init_state, s.seed)
         np.savez_compressed(
             path,
             actions=self.actions,

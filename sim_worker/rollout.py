@@ -11,19 +11,18 @@ import json
 import logging
 import math
 import multiprocessing as mp
-import os
 import queue
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
-from datetime import datetime
 from pathlib import Path
 
 from agentic_exec.contract import RECOVERY_MODE_NAMES
 from agentic_exec.suites import STEP_BUDGETS, check_suite
-from services.action_server.backend import known_backends
+from services.action_server.backend import check_backend
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.episode import EpisodeSpec, episode_seed, run_episode
+from sim_worker.run_dir import RunDir, default_run_dir, jsonable
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +58,10 @@ class RolloutConfig:
     supervisor_server: str | None = None
     #: Reference libraries for q_global (collect-references writes them); None: q_global stays 1.
     references_dir: Path | None = None
+    #: Training episodes: the supervisor samples modes and the critic's privileged state is sent.
+    explore: bool = False
+    #: HOST:PORT of a trainer for the supervisor started here (training).
+    trainer: str | None = None
 
     def __post_init__(self):
         check_suite(self.suite)
@@ -70,11 +73,10 @@ class RolloutConfig:
             raise ValueError(f"--max-steps must be > 0, got {self.max_steps}")
         if self.workers < 0:
             raise ValueError(f"--workers must be >= 0, got {self.workers}")
-        if self.policy_server is None and self.backend not in known_backends():
-            raise ValueError(f"unknown backend {self.backend!r}; known backends: {', '.join(known_backends())}")
+        if self.policy_server is None:
+            check_backend(self.backend)
         if self.run_dir is None:
-            stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-            self.run_dir = Path("runs") / f"{stamp}-rollout-{self.suite}"
+            self.run_dir = default_run_dir("rollout", self.suite)
         self.run_dir = Path(self.run_dir)
 
 
@@ -112,31 +114,34 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, superv
     link = SupervisorLink(supervisor_target, cfg.call_timeout_s) if supervisor_target else None
     connect_s = time.perf_counter() - t0
     env, env_task = None, None
-    for job in jobs:
-        for spec in job:
-            if env_task != spec.task_index:
-                if env is not None:
-                    env.close()
-                env = LiberoEnv(
-                    LiberoEnvConfig(
-                        spec.suite,
-                        spec.task_index,
-                        cameras=dict(meta.cameras),
-                        privileged=meta.requires_privileged_state,
-                        max_steps=cfg.max_steps,
+    try:
+        for job in jobs:
+            for spec in job:
+                if env_task != spec.task_index:
+                    if env is not None:
+                        env.close()
+                    env = LiberoEnv(
+                        LiberoEnvConfig(
+                            spec.suite,
+                            spec.task_index,
+                            cameras=dict(meta.cameras),
+                            privileged=meta.requires_privileged_state,
+                            max_steps=cfg.max_steps,
+                        )
                     )
-                )
-                env_task = spec.task_index
-                emit("startup", {"worker": worker_id, "connect_s": connect_s, **env.timings})
-            record = run_episode(env, source, spec, cfg.disturbance, supervisor=link)
-            if cfg.save_episodes:
-                record.save(cfg.run_dir / "episodes")
-            emit("episode", record.summary())
-    if env is not None:
-        env.close()
-    if link is not None:
-        link.close()
-    source.close()
+                    env_task = spec.task_index
+                    emit("startup", {"worker": worker_id, "connect_s": connect_s, **env.timings})
+                record = run_episode(env, source, spec, cfg.disturbance, supervisor=link, explore=cfg.explore)
+                if cfg.save_episodes:
+                    record.save(RunDir(cfg.run_dir).episodes)
+                if emit("episode", record.summary()):
+                    raise _Stop()
+    finally:
+        if env is not None:
+            env.close()
+        if link is not None:
+            link.close()
+        source.close()
 
 
 def _worker_main(
@@ -175,72 +180,68 @@ class RolloutError(RuntimeError):
     """A worker failed; the message carries its error."""
 
 
-def run_rollout(cfg: RolloutConfig, progress: bool = True) -> dict:
-    """Run every planned episode and write the run directory; returns the summary."""
+def run_rollout(cfg: RolloutConfig, progress: bool = True, until=None) -> dict:
+    """Run every planned episode and write the run directory; returns the summary.
+
+    `until()`, when given, is asked after every finished episode; once it returns True the run
+    stops (workers are stopped; their unfinished episodes are discarded, never counted)."""
     from tqdm import tqdm
 
-    cfg.run_dir.mkdir(parents=True, exist_ok=True)
-    server = None
-    target = cfg.policy_server
-    if target is None:
-        from services.action_server.server import ServerConfig, start_server
+    from sim_worker.local_services import local_services
 
-        server = start_server(ServerConfig(port=0, backend=cfg.backend, backend_options=cfg.backend_options))
-        target = f"127.0.0.1:{server.port}"
-    supervisor = None
-    supervisor_target = cfg.supervisor_server
-    if cfg.supervisor is not None and supervisor_target is None:
-        from services.supervisor.server import SupervisorSettings, start_supervisor
-
-        try:
-            supervisor = start_supervisor(
-                SupervisorSettings(port=0, rest_port=0, policy=cfg.supervisor, references_dir=cfg.references_dir)
-            )
-        except Exception:
-            if server is not None:
-                server.stop()
-            raise
-        supervisor_target = f"127.0.0.1:{supervisor.port}"
-        log.warning("supervisor (%s) live page: %s/", cfg.supervisor, supervisor.rest.url)
+    run_dir = RunDir(cfg.run_dir).create()
     jobs = plan_jobs(cfg)
     total = sum(len(j) for j in jobs)
     results, startups = [], []
-    _write_json(
-        cfg.run_dir / "config.json",
-        {**_jsonable(asdict(cfg)), "policy_server": target, "supervisor_server": supervisor_target},
-    )
-    episodes_log = (cfg.run_dir / "episodes.jsonl").open("w")
-    bar = tqdm(total=total, desc=f"{cfg.suite} rollout", unit="ep", disable=not progress, dynamic_ncols=True)
-    t0 = time.perf_counter()
+    with local_services(
+        policy_server=cfg.policy_server,
+        backend=cfg.backend,
+        backend_options=cfg.backend_options,
+        supervisor=cfg.supervisor,
+        supervisor_server=cfg.supervisor_server,
+        references_dir=cfg.references_dir,
+        trainer=cfg.trainer,
+    ) as endpoints:
+        target, supervisor_target = endpoints.policy_server, endpoints.supervisor_server
+        run_dir.write_json(
+            run_dir.config, {**jsonable(asdict(cfg)), "policy_server": target, "supervisor_server": supervisor_target}
+        )
+        episodes_log = run_dir.episodes_log.open("w")
+        bar = tqdm(total=total, desc=f"{cfg.suite} rollout", unit="ep", disable=not progress, dynamic_ncols=True)
+        t0 = time.perf_counter()
 
-    def on_event(kind, payload):
-        if kind == "startup":
-            startups.append(payload)
-        elif kind == "episode":
-            results.append(payload)
-            episodes_log.write(json.dumps(payload) + "\n")
-            episodes_log.flush()
-            bar.update(1)
-            bar.set_postfix(success=f"{sum(r['success'] for r in results) / len(results):.0%}")
+        def on_event(kind, payload) -> bool:
+            if kind == "startup":
+                startups.append(payload)
+            elif kind == "episode":
+                results.append(payload)
+                episodes_log.write(json.dumps(payload) + "\n")
+                episodes_log.flush()
+                bar.update(1)
+                bar.set_postfix(success=f"{sum(r['success'] for r in results) / len(results):.0%}")
+                return until is not None and until()
+            return False
 
-    try:
-        if cfg.workers == 0:
-            try:
-                run_jobs(0, target, jobs, cfg, on_event, supervisor_target)
-            except Exception as exc:  # the same report a worker process gives
-                raise RolloutError(f"{type(exc).__name__}: {exc} (action server {target})") from exc
-        else:
-            _run_parallel(cfg, target, supervisor_target, jobs, on_event)
-    finally:
-        bar.close()
-        episodes_log.close()
-        if server is not None:
-            server.stop()
-        if supervisor is not None:
-            supervisor.stop()
+        try:
+            if cfg.workers == 0:
+                try:
+                    run_jobs(0, target, jobs, cfg, on_event, supervisor_target)
+                except _Stop:
+                    pass
+                except Exception as exc:  # the same report a worker process gives
+                    raise RolloutError(f"{type(exc).__name__}: {exc} (action server {target})") from exc
+            else:
+                _run_parallel(cfg, target, supervisor_target, jobs, on_event)
+        finally:
+            bar.close()
+            episodes_log.close()
     summary = summarize(cfg, results, startups, time.perf_counter() - t0)
-    _write_json(cfg.run_dir / "summary.json", summary)
+    run_dir.write_json(run_dir.summary, summary)
     return summary
+
+
+class _Stop(Exception):
+    """`until()` said stop (in-process runs)."""
 
 
 def _run_parallel(cfg: RolloutConfig, target: str, supervisor_target: str | None, jobs, on_event) -> None:
@@ -273,8 +274,10 @@ def _run_parallel(cfg: RolloutConfig, target: str, supervisor_target: str | None
                 for p in procs:
                     p.terminate()
                 break
-            else:
-                on_event(kind, payload)
+            elif on_event(kind, payload):
+                for p in procs:
+                    p.terminate()
+                break
     finally:
         for p in procs:
             p.join(timeout=5)
@@ -319,19 +322,3 @@ def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wal
         "worker_startup": startups,
         "run_dir": str(cfg.run_dir),
     }
-
-
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(_jsonable(data), indent=2))
-    os.replace(tmp, path)

@@ -118,6 +118,8 @@ class CheckpointMeta:
 
     network: NetworkConfig = field(default_factory=NetworkConfig)
     policy_version: int = 0
+    generation: int = 0
+    """Generation of the trainer that published it (bumped on every trainer restart)."""
     decision_interval: int = 5
     history_length: int = 20
     row_dim: int = ROW_DIM

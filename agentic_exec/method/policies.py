@@ -277,6 +277,10 @@ def make_policy(spec: str, *, threshold: ThresholdConfig | None = None, **expect
     raise ValueError(f"unknown policy {spec!r}: use one of {', '.join(sorted(POLICIES))} or a checkpoint file path")
 
 
+def _rank(policy: AgenticPolicy) -> tuple[int, int]:
+    return (getattr(getattr(policy, "meta", None), "generation", 0), policy.version)
+
+
 class PolicyHolder:
     """The supervisor's current policy and its version; thread-safe.
 
@@ -313,6 +317,17 @@ class PolicyHolder:
             log.warning("policy version went back from %d to %d", previous.version, policy.version)
         log.info("agentic policy now %s version %d", policy.kind, policy.version)
         return policy.version
+
+    def set_if_newer(self, policy: AgenticPolicy) -> bool:
+        """Swap in a learned `policy` only when its (generation, version) is newer than the current
+        learned policy's (any learned policy replaces a fixed rule); returns whether it swapped.
+        Idempotent: offering the same version twice swaps once, an older one never."""
+        with self._lock:
+            current = self._policy
+            if current.kind == "learned" and _rank(policy) <= _rank(current):
+                return False
+        self.set_policy(policy)
+        return True
 
     def load_checkpoint(self, path: str | Path) -> int:
         """Load a learned checkpoint and swap it in; returns its version. On any error (raised:

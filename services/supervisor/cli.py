@@ -71,6 +71,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     parser.add_argument(
         "--c-without-library", type=float, metavar="C", help="E_norm constant c for tasks with no library (0.5)"
     )
+    parser.add_argument(
+        "--trainer",
+        metavar="HOST:PORT",
+        help="a trainer: training episodes go to it and its new policy versions are swapped in (default: none)",
+    )
     parser.add_argument("--max-workers", type=int, help="threads serving streams = most concurrent episodes (64)")
     parser.add_argument("--max-finished", type=int, help="finished sessions kept for inspection (256)")
     parser.add_argument("--grace", dest="grace_s", type=float, help="seconds open streams get on shutdown (5)")

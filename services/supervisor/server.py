@@ -89,6 +89,9 @@ class SupervisorSettings(BaseModel):
     rest_port: int | None = Field(default=8052, ge=0, le=65535)
     #: Bearer token the REST API requires for changes (checkpoint loading); None: none required.
     api_token: SecretStr | None = None
+    #: HOST:PORT of a trainer: finished training (explore) episodes go to it, and its newest
+    #: policy versions are swapped in as they are published. None: no trainer.
+    trainer: str | None = None
 
     @model_validator(mode="after")
     def _sub_configs_valid(self) -> SupervisorSettings:
@@ -115,7 +118,10 @@ class SupervisorSettings(BaseModel):
                     raw = json.loads(raw)
                 except json.JSONDecodeError as exc:
                     raise ValueError(f"{key} must be a JSON object: {exc}") from exc
-            elif name in ("references_dir", "rest_port", "api_token") and raw.strip().lower() in ("", "none"):
+            elif name in ("references_dir", "rest_port", "api_token", "trainer") and raw.strip().lower() in (
+                "",
+                "none",
+            ):
                 raw = None
             values[name] = raw
         values.update({k: v for k, v in overrides.items() if v is not None})
@@ -145,6 +151,8 @@ class RunningSupervisor:
     health: health.HealthServicer
     #: The REST API (None when settings.rest_port is None).
     rest: Any = None
+    #: The link to the trainer (None when settings.trainer is None).
+    trainer_link: Any = None
     _stopped: bool = field(default=False, repr=False)
 
     @property
@@ -159,6 +167,8 @@ class RunningSupervisor:
         self._stopped = True
         self.health.enter_graceful_shutdown()
         self.server.stop(self.settings.grace_s if grace_s is None else grace_s).wait()
+        if self.trainer_link is not None:
+            self.trainer_link.close()
         if self.rest is not None:
             self.rest.stop()
         log.info("supervisor on %s stopped", self.address)
@@ -184,6 +194,12 @@ def start_supervisor(settings: SupervisorSettings, holder: PolicyHolder | None =
         threshold = ThresholdConfig(**{"lam": session_config.quality.lam, **settings.threshold})
         holder = PolicyHolder(make_policy(settings.policy, threshold=threshold, **expect), **expect)
     registry = SessionRegistry(session_config, holder, max_finished=settings.max_finished)
+    link = None
+    if settings.trainer is not None:
+        from services.supervisor.trainer_link import TrainerLink
+
+        link = TrainerLink(settings.trainer, holder, timeout_s=10.0, expect=expect)
+        registry.episode_sink = link.submit
     servicer = SupervisorServicer(registry)
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=settings.max_workers), options=server_options(settings.max_message_bytes)
@@ -192,7 +208,7 @@ def start_supervisor(settings: SupervisorSettings, holder: PolicyHolder | None =
     health_servicer = add_standard_services(server, SERVICE_NAME)
     port = bind(server, settings.host, settings.port)
     server.start()
-    running = RunningSupervisor(server, port, settings, registry, holder, servicer, health_servicer)
+    running = RunningSupervisor(server, port, settings, registry, holder, servicer, health_servicer, trainer_link=link)
     if settings.rest_port is not None:
         from services.supervisor.rest import start_rest_server
 

@@ -55,6 +55,7 @@ def directive_from_decision(decision: Decision) -> supervisor_pb2.Directive:
         q_local=decision.q_local,
         q_global=decision.q_global,
         policy_version=decision.policy_version,
+        generation=decision.generation,
         actor_observation=encode_tensor(decision.actor_obs.astype(np.float32, copy=False)),
         log_prob=decision.log_prob,
         value=decision.value,
@@ -81,6 +82,7 @@ class SupervisorServicer(supervisor_pb2_grpc.SupervisorServicer):
             history_length=cfg.history_length,
             policy=policy.kind,
             policy_version=version,
+            generation=getattr(getattr(policy, "meta", None), "generation", 0),
         )
 
     def Supervise(
@@ -114,7 +116,13 @@ class SupervisorServicer(supervisor_pb2_grpc.SupervisorServicer):
                         raise SessionError(f"second EpisodeStart on the stream of {session.episode_id!r}")
                     start = message.start
                     info = EpisodeInfo(
-                        start.episode_id, start.task_id, start.low_level_policy, start.explore, start.seed
+                        start.episode_id,
+                        start.task_id,
+                        start.low_level_policy,
+                        start.explore,
+                        start.seed,
+                        start.worker_id,
+                        start.sequence,
                     )
                     session = self.registry.open(info)
                 elif kind == "end":

@@ -87,6 +87,8 @@ class EpisodeInfo:
     low_level_policy: str = ""
     explore: bool = False
     seed: int = 0
+    worker_id: str = ""
+    sequence: int = 0
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,7 @@ class Decision:
     q_local: float
     q_global: float
     policy_version: int
+    generation: int
     actor_obs: np.ndarray
     log_prob: float
     value: float
@@ -119,6 +122,8 @@ class Decision:
     """Unix time of the decision."""
     latency_ms: float
     """From the record's arrival (or the `step` call) to the decision."""
+    privileged: np.ndarray | None = None
+    """The critic's privileged input at the decision (training episodes only)."""
 
 
 class ReferenceCache:
@@ -199,6 +204,12 @@ class SupervisionSession:
         self.series: deque[tuple[int, float, float]] = deque(maxlen=config.max_series)
         self.decisions: deque[Decision] = deque(maxlen=config.max_series)
         self.mode_counts = dict.fromkeys(ExecutionMode, 0)
+        #: Every decision of a training (explore) episode, in order, for the trainer (not bounded
+        #: by max_series: an episode has at most a few hundred).
+        self.training_decisions: list[Decision] = []
+        #: The newest privileged vector a step record carried (the final state, for bootstrapping).
+        self.last_privileged: np.ndarray | None = None
+        self.recovery_steps = 0
 
     @property
     def episode_id(self) -> str:
@@ -225,7 +236,10 @@ class SupervisionSession:
         action = _vector(record.action, ACTION_DIM, "action", record.step)
         with self.lock:
             self.last_step, self.steps = record.step, self.steps + 1
+            if record.privileged is not None:
+                self.last_privileged = record.privileged
             if record.recovery:
+                self.recovery_steps += 1
                 return None  # SPEC 1.2: recovery steps are not execution history
             pos, quat = proprio[STATE["eef_pos"]], proprio[STATE["eef_quat_xyzw"]]
             sample = self.monitor.update(pos, quat, proprio[STATE["gripper_qpos"]], action)
@@ -246,6 +260,7 @@ class SupervisionSession:
 
     def _decide(self, record: StepRecord, t0: float) -> Decision:
         policy, version = self.holder.current()
+        generation = getattr(getattr(policy, "meta", None), "generation", 0)
         if self._policy_state is None or self._policy_state[0] is not policy:
             # first decision, or the holder swapped policies: the new one starts with fresh memory
             self._policy_state = (policy, policy.new_state())
@@ -271,14 +286,18 @@ class SupervisionSession:
             q_local=self.monitor.q_local,
             q_global=self.monitor.q_global,
             policy_version=version,
+            generation=generation,
             actor_obs=obs,
             log_prob=float(log_prob),
             value=float(value),
             time=time.time(),
             latency_ms=(time.perf_counter() - t0) * 1000.0,
+            privileged=record.privileged,
         )
         with self.lock:
             self.decisions.append(decision)
+            if self.info.explore:
+                self.training_decisions.append(decision)
             self.mode_counts[mode] += 1
         return decision
 

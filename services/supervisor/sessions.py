@@ -156,10 +156,14 @@ class SessionRegistry:
         *,
         max_finished: int = 256,
         latency_window: int = 10_000,
+        episode_sink=None,
     ):
         if max_finished < 0 or latency_window < 1:
             raise ValueError(f"max_finished={max_finished} must be >= 0 and latency_window={latency_window} >= 1")
         self.config, self.holder = config, holder
+        #: Called with every finished training (explore) session, e.g. to send it to the trainer;
+        #: must not block (the trainer link queues).
+        self.episode_sink = episode_sink
         self.references = ReferenceCache(config.references_dir, config.quality)
         self._lock = threading.Lock()
         self._live: dict[str, SupervisionSession] = {}
@@ -203,6 +207,8 @@ class SessionRegistry:
             if status == "finished" and success is not None:
                 self._outcomes[bool(success)] += 1
             self._finished.append(session)
+        if status == "finished" and session.info.explore and self.episode_sink is not None:
+            self.episode_sink(session)
 
     # --- readers -------------------------------------------------------------------------------
 

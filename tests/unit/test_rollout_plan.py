@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from agentic_exec.suites import TaskSelectionError, parse_task_id, parse_task_range
-from sim_worker.episode import episode_seed
 from sim_worker.action_queue import ActionQueue
+from sim_worker.episode import episode_seed
 from sim_worker.rollout import RolloutConfig, plan_jobs
 
 

@@ -1,0 +1,77 @@
+"""Command-line options derived from a pydantic settings model, so each setting has one default,
+one check and one help text: the model's field, its default and its docstring.
+
+`add_model_options(parser, Model)` adds `--field-name` for every field (help from the field's
+docstring, default from the model, shown but not applied: unset options stay None so that
+environment variables still apply); `model_overrides(args, Model)` collects the options given.
+Dict and tuple fields take JSON (`--ppo '{"batch_decisions": 512}'`, `--hidden '[64, 64]'`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import typing
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+
+def _json(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from exc
+
+
+def _kind(annotation) -> tuple[type | None, tuple | None]:
+    """(argparse type, choices) for a field annotation."""
+    origin = typing.get_origin(annotation)
+    if origin is typing.Literal:
+        return str, typing.get_args(annotation)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        inner = [a for a in typing.get_args(annotation) if a is not type(None)]
+        return _kind(inner[0]) if len(inner) == 1 else (str, None)
+    if origin in (dict, tuple, list) or annotation in (dict, tuple, list):
+        return _json, None
+    if annotation is typing.Annotated or origin is typing.Annotated:
+        return _kind(typing.get_args(annotation)[0])
+    if annotation in (int, float, str, Path):
+        return annotation, None
+    if annotation is bool:
+        return bool, None
+    return str, None
+
+
+def add_model_options(parser: argparse.ArgumentParser, model: type[BaseModel], skip: tuple[str, ...] = ()) -> None:
+    for name, info in model.model_fields.items():
+        if name in skip:
+            continue
+        flag = "--" + name.replace("_", "-")
+        kind, choices = _kind(info.annotation)
+        default = info.get_default(call_default_factory=True)
+        shown = default.get_secret_value() if hasattr(default, "get_secret_value") else default
+        help_text = (info.description or "").replace("%", "%%") + f" (default: {shown})"
+        if kind is bool:
+            parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        else:
+            parser.add_argument(
+                flag,
+                dest=name,
+                type=kind,
+                choices=choices,
+                default=None,
+                help=help_text,
+                metavar=None if choices else name.upper(),
+            )
+
+
+def model_overrides(args: argparse.Namespace, model: type[BaseModel]) -> dict[str, Any]:
+    """The options of `model` that were given on the command line."""
+    return {k: v for k, v in vars(args).items() if k in model.model_fields and v is not None}
+
+
+def describe_validation_error(exc: ValidationError) -> str:
+    """One line naming every bad field, for CLI error messages."""
+    return "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())
