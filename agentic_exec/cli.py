@@ -19,6 +19,7 @@ COMMANDS = {
     "supervise": "services.supervisor.cli",
     "collect-references": "sim_worker.collect",
     "trainer": "trainer.cli",
+    "train": "trainer.train_cli",
 }
 
 

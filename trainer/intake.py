@@ -133,6 +133,10 @@ class EpisodeIntake:
     def submit(self, message: trainer_pb2.TrainingEpisode, generation: int, version: int) -> Episode:
         """Accept `message` for the current (generation, version); raises EpisodeRefused."""
         try:
+            with self._lock:  # cheapest check first: a retried submission is the common refusal
+                last = self.last_sequence.get(message.worker_id, -1)
+            if message.worker_id and message.sequence <= last:
+                raise EpisodeRefused("duplicate", f"{message.worker_id} #{message.sequence} (last accepted #{last})")
             if any(d.generation != generation for d in message.decisions):
                 raise EpisodeRefused("generation", f"decided under generation {message.decisions[0].generation}")
             oldest = min((d.policy_version for d in message.decisions), default=version)

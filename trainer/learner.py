@@ -7,6 +7,7 @@ episodes and publishes what it produces. Pure Python and torch, no gRPC.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from pathlib import Path
@@ -22,6 +23,9 @@ from trainer.intake import Episode
 from trainer.settings import TrainerSettings
 
 log = logging.getLogger(__name__)
+
+#: One JSON line per update, in the checkpoint directory (what training_curve.png is drawn from).
+METRICS_FILE = "metrics.jsonl"
 
 
 class Learner:
@@ -138,9 +142,15 @@ class Learner:
         return metrics
 
     def log(self, metrics: dict[str, float], dropped: dict[str, int]) -> None:
+        """TensorBoard scalars (when log_dir is set) and one line of checkpoint_dir/metrics.jsonl."""
+        step = self.state.decisions
+        row = {"decisions": step, "version": self.state.version, "generation": self.state.generation}
+        row.update({k: v for k, v in metrics.items() if v is not None and np.isfinite(v)})
+        row.update({f"lag/dropped_{k}": v for k, v in dropped.items()})
+        with (self.settings.checkpoint_dir / METRICS_FILE).open("a") as f:
+            f.write(json.dumps(row) + "\n")
         if self.writer is None:
             return
-        step = self.state.decisions
         for key, value in metrics.items():
             if value is not None and np.isfinite(value):
                 self.writer.add_scalar(key, value, step)

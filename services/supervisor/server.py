@@ -92,6 +92,8 @@ class SupervisorSettings(BaseModel):
     #: HOST:PORT of a trainer: finished training (explore) episodes go to it, and its newest
     #: policy versions are swapped in as they are published. None: no trainer.
     trainer: str | None = None
+    #: Seconds to wait at start for the trainer's current policy.
+    trainer_wait_s: float = Field(default=60.0, gt=0)
 
     @model_validator(mode="after")
     def _sub_configs_valid(self) -> SupervisorSettings:
@@ -199,6 +201,9 @@ def start_supervisor(settings: SupervisorSettings, holder: PolicyHolder | None =
         from services.supervisor.trainer_link import TrainerLink
 
         link = TrainerLink(settings.trainer, holder, timeout_s=10.0, expect=expect)
+        if not link.wait_first_policy(settings.trainer_wait_s):
+            link.close()
+            raise RuntimeError(f"no policy from trainer {settings.trainer} within {settings.trainer_wait_s} s")
         registry.episode_sink = link.submit
     servicer = SupervisorServicer(registry)
     server = grpc.server(

@@ -99,6 +99,9 @@ class TrainerLink:
         self._stub = trainer_pb2_grpc.TrainerStub(self._channel)
         self._queue: queue.Queue = queue.Queue(maxsize=max_queue)
         self._stop = threading.Event()
+        #: Set once the holder runs a policy the trainer published (sessions before that would
+        #: decide with a policy the trainer refuses as another generation).
+        self.first_policy = threading.Event()
         self.sent = 0
         self.refused: dict[str, int] = {}
         self.lost = 0
@@ -173,6 +176,10 @@ class TrainerLink:
         policy.source = f"trainer {self.target}"
         if self.holder.set_if_newer(policy):
             log.info("policy from trainer: generation %d version %d", update.generation, update.policy_version)
+        self.first_policy.set()
+
+    def wait_first_policy(self, timeout_s: float) -> bool:
+        return self.first_policy.wait(timeout_s)
 
     def close(self) -> None:
         self._stop.set()

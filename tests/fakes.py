@@ -1,0 +1,66 @@
+"""Small fakes shared by fast tests: an environment with the episode loop's interface and a
+chunked frozen policy. Real components (servers, supervisor, trainer) are used around them."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agentic_exec.contract import STATE, STATE_DIM, BackendMetadata
+from agentic_exec.observation import Observation
+from agentic_exec.policy import PolicyBackend
+
+HOME = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+class PointEnv:
+    """The end-effector is a point that moves by action[:3] x 5 cm per step; success once it is
+    `goal_x` metres along x. `critic_state()` is its position."""
+
+    def __init__(self, max_steps: int = 60, goal_x: float = 10.0):
+        self._max_steps, self.goal_x = max_steps, goal_x
+        self.timings = {"reset_s": 0.0, "settle_s": 0.0}
+        self.step_count = 0
+        self.pos = np.zeros(3)
+
+    @property
+    def max_steps(self) -> int:
+        return self._max_steps
+
+    def _obs(self) -> Observation:
+        state = np.zeros(STATE_DIM, dtype=np.float32)
+        state[STATE["eef_pos"]], state[STATE["eef_quat_xyzw"]] = self.pos, HOME
+        return Observation(state=state, episode_id="ep", task_id="fake/0", step=self.step_count)
+
+    def reset(self, *, seed=None, options=None):
+        self.step_count, self.pos = 0, np.zeros(3)
+        return self._obs(), {"contact": False, "contact_force": 0.0, "success": False}
+
+    def step(self, action):
+        self.pos = self.pos + np.asarray(action[:3], dtype=float) * 0.05
+        self.step_count += 1
+        success = bool(self.pos[0] >= self.goal_x)
+        truncated = not success and self.step_count >= self._max_steps
+        info = {"success": success, "contact": False, "contact_force": 0.0}
+        return self._obs(), float(success), success, truncated, info
+
+    def critic_state(self) -> np.ndarray:
+        return self.pos.astype(np.float32)
+
+
+class ChunkPolicy(PolicyBackend):
+    """Moves +x in chunks of 4; records every reset and infer."""
+
+    def __init__(self, speed: float = 0.2):
+        self.speed = speed
+        self.resets: list[tuple[str, int]] = []
+        self.infers = 0
+
+    def metadata(self):
+        return BackendMetadata(backend="chunky", version="1", chunk_size=4)
+
+    def reset(self, episode_id, task_id, seed=0):
+        self.resets.append((episode_id, seed))
+
+    def infer(self, obs):
+        self.infers += 1
+        return np.tile(np.array([self.speed, 0, 0, 0, 0, 0, -1], dtype=np.float32), (4, 1))

@@ -1,0 +1,167 @@
+"""Paired evaluation of agentic policies: success rates with 95% confidence intervals, the
+paired difference against always-execute, the table a person reads and the plots.
+
+Paired: every policy runs the same episodes (initial state, disturbance schedule and the frozen
+policy's seed all follow from the run seed), so a difference between two policies is measured
+on the same episodes and its interval comes from the per-episode differences.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate (well-behaved at 0 and n, unlike the normal one)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def paired_difference(a: list[bool], b: list[bool], z: float = Z95) -> tuple[float, float, float]:
+    """Mean of a - b over paired episodes and its 95% interval (normal approximation of the mean
+    per-episode difference; exact pairs, so episode-to-episode variation cancels)."""
+    if len(a) != len(b):
+        raise ValueError(f"paired samples differ in length: {len(a)} vs {len(b)}")
+    if not a:
+        return (0.0, -1.0, 1.0)
+    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    mean = float(d.mean())
+    half = z * float(d.std(ddof=1)) / math.sqrt(len(d)) if len(d) > 1 else 1.0
+    return (mean, mean - half, mean + half)
+
+
+def outcomes_by_episode(episodes: list[dict]) -> dict[str, bool]:
+    """episode_id -> success, from episodes.jsonl rows."""
+    return {r["episode_id"]: bool(r["success"]) for r in episodes}
+
+
+def compare(results: dict[str, dict[str, list[dict]]], baseline: str = "always-execute") -> list[dict]:
+    """Rows (setting, policy, n, successes, rate, ci, delta vs baseline with ci, recoveries) from
+    results[setting][policy] = episode rows. Only episodes every policy of a setting finished count."""
+    rows = []
+    for setting, by_policy in results.items():
+        outcome = {p: outcomes_by_episode(eps) for p, eps in by_policy.items()}
+        common = sorted(set.intersection(*(set(o) for o in outcome.values()))) if outcome else []
+        base = [outcome[baseline][e] for e in common] if baseline in outcome else None
+        for policy, eps in by_policy.items():
+            wins = [outcome[policy][e] for e in common]
+            k, n = sum(wins), len(wins)
+            lo, hi = wilson_interval(k, n)
+            row = {"setting": setting, "policy": policy, "episodes": n, "successes": k, "rate": k / n if n else 0.0}
+            row.update(ci=[lo, hi])
+            if base is not None and policy != baseline:
+                mean, dlo, dhi = paired_difference(wins, base)
+                row.update(delta=mean, delta_ci=[dlo, dhi])
+            kept = [r for r in eps if r["episode_id"] in set(common)]
+            row["recoveries"] = {m: sum(r["recoveries"][m] for r in kept) for m in ("RETRY", "REPAIR", "RESET")}
+            row["mean_steps"] = float(np.mean([r["steps"] for r in kept])) if kept else 0.0
+            rows.append(row)
+    return rows
+
+
+def comparison_table(rows: list[dict], title: str):
+    from rich.table import Table
+
+    table = Table(title=title)
+    for name in (
+        "setting",
+        "policy",
+        "success",
+        "rate [95% CI]",
+        "vs always-execute [95% CI]",
+        "retry/repair/reset",
+        "mean steps",
+    ):
+        table.add_column(name, justify="left" if name in ("setting", "policy") else "right")
+    for r in rows:
+        delta = "-"
+        if "delta" in r:
+            delta = f"{r['delta'] * 100:+.1f} pts [{r['delta_ci'][0] * 100:+.1f}, {r['delta_ci'][1] * 100:+.1f}]"
+        rec = r["recoveries"]
+        table.add_row(
+            r["setting"],
+            r["policy"],
+            f"{r['successes']}/{r['episodes']}",
+            f"{r['rate']:.0%} [{r['ci'][0]:.0%}, {r['ci'][1]:.0%}]",
+            delta,
+            f"{rec['RETRY']}/{rec['REPAIR']}/{rec['RESET']}",
+            f"{r['mean_steps']:.0f}",
+        )
+    return table
+
+
+def plot_comparison(rows: list[dict], path: Path, title: str) -> None:
+    """Grouped bars: success rate per policy in each setting, with 95% intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    settings = list(dict.fromkeys(r["setting"] for r in rows))
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    width = 0.8 / max(len(policies), 1)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, policy in enumerate(policies):
+        xs, ys, err = [], [], [[], []]
+        for j, setting in enumerate(settings):
+            (r,) = [r for r in rows if r["setting"] == setting and r["policy"] == policy] or [None]
+            if r is None:
+                continue
+            xs.append(j + (i - (len(policies) - 1) / 2) * width)
+            ys.append(r["rate"])
+            err[0].append(r["rate"] - r["ci"][0])
+            err[1].append(r["ci"][1] - r["rate"])
+        ax.bar(xs, ys, width, yerr=err, capsize=3, label=policy)
+    ax.set_xticks(range(len(settings)), settings)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_title(title)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_training_curve(metrics_file: Path, path: Path, title: str) -> None:
+    """Success rate and mean episode return of the training episodes per update, against decisions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = (
+        [json.loads(line) for line in metrics_file.read_text().splitlines() if line.strip()]
+        if metrics_file.exists()
+        else []
+    )
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    if rows:
+        x = [r["decisions"] for r in rows]
+        for ax, key, label in (
+            (axes[0], "charts/episode_return", "episode return"),
+            (axes[1], "charts/success_rate", "success rate"),
+        ):
+            y = np.array([r.get(key, np.nan) for r in rows], dtype=float)
+            ax.plot(x, y, alpha=0.35, label="per update")
+            k = max(1, len(y) // 10)
+            smooth = np.convolve(np.nan_to_num(y), np.ones(k) / k, mode="valid")
+            ax.plot(x[k - 1 :], smooth, label=f"mean of {k}")
+            ax.set_xlabel("training decisions")
+            ax.set_ylabel(label)
+            ax.legend(fontsize=8)
+    else:
+        axes[0].text(0.5, 0.5, "no update ran", ha="center")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,234 @@
+"""`agentic-exec train`: the main job. Learn an agentic policy for one LIBERO task and compare it,
+on the same episodes, with always-execute and the threshold rule.
+
+1. Reference libraries for q_global: collected (successful episodes of the frozen policy) when the
+   task has none.
+2. A trainer process (`agentic-exec trainer`, so it can die and be restarted like in a deployment)
+   on <run>/checkpoints, a supervisor that sends it training episodes and swaps in every new
+   policy version, an action server, and simulation workers that run training episodes (modes
+   sampled) until the trainer has consumed `decisions` decisions.
+3. Paired evaluation of the newest checkpoint, always-execute and the threshold rule in the
+   standard and the disturbance setting: the same initial states, disturbance seeds and frozen
+   policy seeds for all three; a table with 95% intervals, success.png and training_curve.png.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+log = logging.getLogger(__name__)
+
+SETTINGS = ("standard", "disturbance")
+BASELINES = ("always-execute", "threshold")
+
+
+class TrainConfig(BaseModel):
+    """One training run; every field is a `train` option of the same name."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+
+    suite: Literal["libero_spatial", "libero_object", "libero_goal", "libero_10"] = "libero_spatial"
+    """LIBERO suite."""
+    task: int = Field(default=0, ge=0, le=9)
+    """Task index within the suite (one agentic policy per task)."""
+    decisions: int = Field(default=3000, ge=1)
+    """Training budget: decisions consumed by PPO updates (the paper trains up to 1,000,000)."""
+    train_setting: Literal["standard", "disturbance", "mix"] = "mix"
+    """Setting of the training episodes; mix disturbs half of them (drawn per episode), so the policy
+    learns both when to recover and when to leave a healthy episode alone."""
+    eval_episodes: int = Field(default=10, ge=1)
+    """Evaluation episodes per setting and policy (initial states 0, 1, ...)."""
+    workers: int = Field(default=2, ge=1)
+    """Simulation worker processes."""
+    backend: str = "scripted"
+    """Frozen low-level policy (an action-server backend)."""
+    backend_options: dict[str, Any] = Field(default_factory=dict)
+    """Its options, e.g. {"noise": 0.02}."""
+    references: Path = Path("references")
+    """Directory of reference libraries; missing ones are collected."""
+    reference_successes: int = Field(default=50, ge=2)
+    """Successful episodes per collected library (the paper's N)."""
+    batch_decisions: int = Field(default=512, ge=8)
+    """Decisions per PPO update (docs/training.md)."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden sizes of actor and critic."""
+    seed: int = 0
+    """Seed of evaluation episodes (training episodes use seed + 1)."""
+    run_dir: Path | None = None
+    """Output directory (default runs/<time>-train-<suite>)."""
+    max_steps: int | None = Field(default=None, ge=1)
+    """Step budget override (smoke tests); None: the suite's."""
+
+
+def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    from agentic_exec.method.references import library_filename
+    from agentic_exec.processes import started_process
+    from sim_worker.collect import CollectConfig, collect_references
+    from sim_worker.disturbance import DisturbanceConfig
+    from sim_worker.rollout import RolloutConfig, run_rollout
+    from sim_worker.run_dir import RunDir, default_run_dir
+    from trainer.evaluation import compare, plot_comparison, plot_training_curve
+    from trainer.learner import METRICS_FILE
+
+    t_start = time.perf_counter()
+    run = RunDir(cfg.run_dir or default_run_dir("train", cfg.suite)).create()
+    run.write_json(run.config, cfg.model_dump(mode="json"))
+    timings: dict[str, float] = {}
+    common = dict(
+        suite=cfg.suite,
+        tasks=[cfg.task],
+        workers=cfg.workers,
+        backend=cfg.backend,
+        backend_options=cfg.backend_options,
+        max_steps=cfg.max_steps,
+    )
+
+    # 1. reference libraries
+    t0 = time.perf_counter()
+    from services.action_server.backend import create_backend
+
+    backend_name = create_backend(cfg.backend, **cfg.backend_options).metadata().backend
+    if not (cfg.references / library_filename(backend_name, cfg.suite, cfg.task)).is_file():
+        log.warning("no reference library for %s / %s task %d: collecting one", backend_name, cfg.suite, cfg.task)
+        rollout = RolloutConfig(**common, run_dir=run.path / "references", seed=cfg.seed + 2, save_episodes=True)
+        (row,) = collect_references(
+            CollectConfig(rollout=rollout, successes=cfg.reference_successes, out_dir=cfg.references), progress=progress
+        )
+        if not row["library"]:
+            raise RuntimeError(f"only {row['successes']} of {row['attempted']} reference episodes succeeded")
+    timings["references_s"] = time.perf_counter() - t0
+
+    # 2. training
+    t0 = time.perf_counter()
+    privileged_dim = _critic_dim(cfg.suite, cfg.task)
+    train_disturbance = {
+        "standard": DisturbanceConfig(),
+        "disturbance": DisturbanceConfig(enabled=True),
+        "mix": DisturbanceConfig(enabled=True, probability=0.5),
+    }[cfg.train_setting]
+    trainer_args = [
+        "trainer",
+        "--port",
+        "0",
+        "--checkpoint-dir",
+        str(run.path / "checkpoints"),
+        "--log-dir",
+        str(run.path / "tensorboard"),
+        "--privileged-dim",
+        str(privileged_dim),
+        "--ppo",
+        json.dumps({"batch_decisions": cfg.batch_decisions}),
+        "--hidden",
+        json.dumps(list(cfg.hidden)),
+        "--task-id",
+        f"{cfg.suite}/{cfg.task}",
+        "--seed",
+        str(cfg.seed),
+    ]
+    with started_process(*trainer_args, log_file=run.path / "trainer.log") as (_, trainer):
+        from trainer.client import TrainerClient
+
+        client = TrainerClient(trainer)
+        bar = tqdm(total=cfg.decisions, desc="training", unit="decision", disable=not progress, dynamic_ncols=True)
+
+        def budget_reached() -> bool:
+            status = client.status()
+            bar.n = min(status.decisions, cfg.decisions)
+            bar.set_postfix(version=status.policy_version, pending=status.pending_decisions)
+            bar.refresh()
+            return status.decisions >= cfg.decisions
+
+        # Enough episodes for the budget at ~20 decisions an episode; the run stops when it is spent.
+        episodes = max(cfg.workers, math.ceil(cfg.decisions / 10))
+        train_cfg = RolloutConfig(
+            **common,
+            episodes=episodes,
+            seed=cfg.seed + 1,
+            explore=True,
+            supervisor="always-execute",
+            trainer=trainer,
+            references_dir=cfg.references,
+            disturbance=train_disturbance,
+            run_dir=run.path / "training" / "round00",
+            save_episodes=False,
+        )
+        while not budget_reached():
+            run_rollout(train_cfg, progress=False, until=budget_reached)
+            train_cfg = _next_round(train_cfg, episodes)
+        bar.close()
+        status = client.status()
+        client.close()
+    timings["training_s"] = time.perf_counter() - t0
+    from trainer.checkpoint import POLICY_FILE, checkpoints
+
+    newest = checkpoints(run.path / "checkpoints")[-1]
+    learned = str(newest / POLICY_FILE)
+
+    # 3. paired evaluation
+    t0 = time.perf_counter()
+    results: dict[str, dict[str, list[dict]]] = {}
+    for setting in SETTINGS:
+        disturbance = DisturbanceConfig(enabled=setting == "disturbance")
+        results[setting] = {}
+        for policy_name, policy in (("learned", learned), *((b, b) for b in BASELINES)):
+            out = run.sub(f"eval/{setting}/{policy_name}")
+            eval_cfg = RolloutConfig(
+                **common,
+                episodes=cfg.eval_episodes,
+                seed=cfg.seed,
+                supervisor=policy,
+                references_dir=cfg.references,
+                disturbance=disturbance,
+                run_dir=out.path,
+            )
+            run_rollout(eval_cfg, progress=progress)
+            results[setting][policy_name] = out.read_episodes()
+    timings["evaluation_s"] = time.perf_counter() - t0
+    rows = compare(results)
+    title = f"{cfg.suite} task {cfg.task}, {status.decisions} training decisions"
+    plot_comparison(rows, run.success_plot, title)
+    plot_training_curve(run.path / "checkpoints" / METRICS_FILE, run.path / "training_curve.png", title)
+    timings["wall_s"] = time.perf_counter() - t_start
+    summary = {
+        "suite": cfg.suite,
+        "task": cfg.task,
+        "decisions": status.decisions,
+        "training_episodes": status.episodes,
+        "policy_version": status.policy_version,
+        "dropped": dict(status.dropped),
+        "checkpoint": learned,
+        "rows": rows,
+        "timings": timings,
+        "run_dir": str(run.path),
+    }
+    run.write_json(run.summary, summary)
+    return summary
+
+
+def _next_round(cfg, episodes: int):
+    """The next training round: later initial states and seeds, its own directory."""
+    from dataclasses import replace
+
+    index = int(cfg.run_dir.name.removeprefix("round")) + 1
+    return replace(cfg, first_episode=cfg.first_episode + episodes, run_dir=cfg.run_dir.with_name(f"round{index:02d}"))
+
+
+def _critic_dim(suite: str, task: int) -> int:
+    """Size of the critic's privileged vector for this task (a state-only env, built once)."""
+    from sim_worker.env import LiberoEnv, LiberoEnvConfig
+
+    env = LiberoEnv(LiberoEnvConfig(suite, task))
+    try:
+        env.reset(options={"init_state": 0})
+        return int(env.critic_state().shape[0])
+    finally:
+        env.close()
