@@ -148,6 +148,8 @@ def _worker_main(
     worker_id: int, target: str, supervisor_target: str | None, cfg: RolloutConfig, jobs: mp.Queue, events: mp.Queue
 ) -> None:
     logging.basicConfig(level=logging.WARNING)
+    import sim_worker.env  # noqa: F401 - quiets robosuite's import-time warnings before LIBERO loads it
+
     t0 = time.perf_counter()
     import libero.libero.envs  # noqa: F401 - timed: LIBERO, robosuite and MuJoCo import (sim_worker.env, imported with this module, quiets robosuite first)
 

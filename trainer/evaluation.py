@@ -37,7 +37,7 @@ def paired_difference(a: list[bool], b: list[bool], z: float = Z95) -> tuple[flo
     d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
     mean = float(d.mean())
     half = z * float(d.std(ddof=1)) / math.sqrt(len(d)) if len(d) > 1 else 1.0
-    return (mean, mean - half, mean + half)
+    return (mean, max(-1.0, mean - half), min(1.0, mean + half))
 
 
 def outcomes_by_episode(episodes: list[dict]) -> dict[str, bool]:
