@@ -44,16 +44,25 @@ def _kind(annotation) -> tuple[type | None, tuple | None]:
     return str, None
 
 
-def add_model_options(parser: argparse.ArgumentParser, model: type[BaseModel], skip: tuple[str, ...] = ()) -> None:
+def add_model_options(
+    parser: argparse.ArgumentParser,
+    model: type[BaseModel],
+    skip: tuple[str, ...] = (),
+    flags: dict[str, str] | None = None,
+) -> None:
+    """`flags` renames options (field -> flag, e.g. {"grace_s": "--grace"}); `skip` leaves fields out."""
     for name, info in model.model_fields.items():
         if name in skip:
             continue
-        flag = "--" + name.replace("_", "-")
+        flag = (flags or {}).get(name, "--" + name.replace("_", "-"))
         kind, choices = _kind(info.annotation)
-        default = info.get_default(call_default_factory=True)
+        default = None if info.is_required() else info.get_default(call_default_factory=True)
         shown = default.get_secret_value() if hasattr(default, "get_secret_value") else default
         help_text = (info.description or "").replace("%", "%%") + f" (default: {shown})"
-        if kind is bool:
+        if info.is_required():
+            help_text = (info.description or "").replace("%", "%%") + " (required)"
+            parser.add_argument(flag, dest=name, type=kind, choices=choices, required=True, help=help_text)
+        elif kind is bool:
             parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
         else:
             parser.add_argument(

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -22,7 +21,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     add_rollout_options(p)
-    p.add_argument("--episodes", type=int, default=5, help="episodes per task (initial states 0, 1, ...)")
+    p.add_argument("--episodes", type=int, default=_field("episodes")[0], help=_field("episodes")[1])
     p.add_argument(
         "--supervisor",
         metavar="POLICY",
@@ -37,31 +36,36 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def _field(name: str) -> tuple[object, str]:
+    """(default, help) of a RolloutConfig field: the one source of both."""
+    from sim_worker.rollout import RolloutConfig
+
+    info = RolloutConfig.model_fields[name]
+    return info.get_default(call_default_factory=True), (info.description or "").replace("%", "%%")
+
+
 def add_rollout_options(p: argparse.ArgumentParser) -> None:
-    """Options shared by every command that runs episodes."""
-    p.add_argument("--suite", default="libero_spatial", choices=SUITES, help="LIBERO suite")
+    """Options shared by every command that runs episodes; defaults and help from RolloutConfig."""
+    p.add_argument("--suite", default=_field("suite")[0], choices=SUITES, help="LIBERO suite")
     p.add_argument("--tasks", default="0-9", help="task indices: '0-9', '0,3,7' or 'all'")
     p.add_argument("--disturb", action="store_true", help="inject one 5-step U(-3,3) action disturbance per episode")
+    window = _field("disturbance")[0].window
     p.add_argument(
         "--disturb-window",
-        default="0.0,0.5",
+        default=f"{window[0]},{window[1]}",
         metavar="START,END",
         help="fractions of the step budget between which the disturbance starts",
     )
-    p.add_argument(
-        "--workers",
-        type=int,
-        default=min(4, os.cpu_count() or 1),
-        help="parallel simulation worker processes (0: run in this process)",
-    )
-    p.add_argument("--policy-server", metavar="HOST:PORT", help="use a running action server instead of starting one")
-    p.add_argument("--backend", default="scripted", help="backend of the action server started here")
+    for flag, name, kind in (("--workers", "workers", int), ("--seed", "seed", int)):
+        default, help_text = _field(name)
+        p.add_argument(flag, type=kind, default=default, help=help_text)
+    p.add_argument("--policy-server", metavar="HOST:PORT", help=_field("policy_server")[1])
+    p.add_argument("--backend", default=_field("backend")[0], help=_field("backend")[1])
     p.add_argument(
         "--option", action="append", default=[], metavar="KEY=VALUE", help="backend option, repeatable (e.g. noise=0)"
     )
-    p.add_argument("--seed", type=int, default=0, help="base seed of disturbances and policy noise")
     p.add_argument("--run-dir", type=Path, help="output directory (default runs/<time>-<command>-<suite>)")
-    p.add_argument("--call-timeout", type=float, default=10.0, help="deadline of each action-server call, seconds")
+    p.add_argument("--call-timeout", type=float, default=_field("call_timeout_s")[0], help=_field("call_timeout_s")[1])
     p.add_argument("--max-steps", type=int, help="step budget per episode (default: the suite's, e.g. 220)")
     p.add_argument("--no-save-episodes", action="store_true", help="skip the per-episode .npz files")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -69,13 +73,12 @@ def add_rollout_options(p: argparse.ArgumentParser) -> None:
 
 def rollout_config_from_args(args, default_name: str = "rollout"):
     """A RolloutConfig from parsed options; raises ValueError (TaskSelectionError) on bad input."""
-    from datetime import datetime
-
     from services.action_server.cli import parse_options
     from sim_worker.rollout import RolloutConfig
+    from sim_worker.run_dir import default_run_dir
 
     start, _, end = args.disturb_window.partition(",")
-    run_dir = args.run_dir or Path("runs") / f"{datetime.now():%Y%m%d-%H%M%S}-{default_name}-{args.suite}"
+    run_dir = args.run_dir or default_run_dir(default_name, args.suite)
     return RolloutConfig(
         suite=args.suite,
         tasks=parse_task_range(args.tasks),

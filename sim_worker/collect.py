@@ -13,34 +13,42 @@ import logging
 import math
 import os
 import sys
-from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
+from pydantic import Field
+
+from agentic_exec.config import Config
 from sim_worker.rollout import RolloutConfig, RolloutError, run_rollout
 from sim_worker.run_dir import RunDir
 
 log = logging.getLogger(__name__)
 
 
-@dataclass
-class CollectConfig:
+class CollectConfig(Config):
     """A reference collection. `rollout` sets suite, tasks, backend, workers and the run dir."""
 
     rollout: RolloutConfig
+    """The episodes: suite, tasks, backend, workers, run directory."""
     successes: int = 50
-    #: Give up on a task after this many episodes; None = 4 x successes.
+    """Successful episodes per task (the paper's N)."""
     max_episodes: int | None = None
+    """Give up on a task after this many episodes; None = 4 x successes."""
     out_dir: Path = Path("references")
-    quality_overrides: dict = field(default_factory=dict)
+    """Directory of the library files."""
+    quality_overrides: dict[str, Any] = Field(default_factory=dict)
+    """QualityConfig fields to override (features, bins, calibration)."""
 
-    def __post_init__(self):
+    def check(self) -> list[str]:
         if self.successes < 2:
-            raise ValueError(f"--successes must be >= 2 (alpha is calibrated leave-one-out), got {self.successes}")
-        if self.max_episodes is None:
-            self.max_episodes = 4 * self.successes
-        if self.max_episodes < self.successes:
-            raise ValueError("--max-episodes must be >= --successes")
-        self.out_dir = Path(self.out_dir)
+            return [f"successes must be >= 2 (alpha is calibrated leave-one-out), got {self.successes}"]
+        if self.max_episodes is not None and self.max_episodes < self.successes:
+            return [f"max_episodes ({self.max_episodes}) must be >= successes ({self.successes})"]
+        return []
+
+    @property
+    def episode_limit(self) -> int:
+        return 4 * self.successes if self.max_episodes is None else self.max_episodes
 
 
 def _successful_episodes(run_dir: Path, task: int) -> list[Path]:
@@ -72,7 +80,7 @@ def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
         found = dict.fromkeys(base.tasks, 0)
         round_index = 0
         while True:
-            pending = [t for t in base.tasks if found[t] < cfg.successes and attempted[t] < cfg.max_episodes]
+            pending = [t for t in base.tasks if found[t] < cfg.successes and attempted[t] < cfg.episode_limit]
             if not pending:
                 break
             # Ask for what is missing, inflated by the observed failure rate (at least 1 more).
@@ -80,10 +88,9 @@ def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
             for t in pending:
                 rate = found[t] / attempted[t] if attempted[t] else 1.0
                 want = math.ceil((cfg.successes - found[t]) / max(rate, 0.25))
-                batch[t] = max(1, min(want, cfg.max_episodes - attempted[t]))
+                batch[t] = max(1, min(want, cfg.episode_limit - attempted[t]))
             for t in pending:
-                round_cfg = replace(
-                    base,
+                round_cfg = base.replace(
                     tasks=[t],
                     episodes=batch[t],
                     first_episode=attempted[t],

@@ -5,13 +5,12 @@ low-level action is replaced by noise U(-magnitude, magnitude) on every dimensio
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from agentic_exec.config import Config
 
-@dataclass(frozen=True)
-class DisturbanceConfig:
+
+class DisturbanceConfig(Config):
     """Settings of the disturbance setting. Validated on construction."""
 
     enabled: bool = False
@@ -25,14 +24,16 @@ class DisturbanceConfig:
     #: setting; 0.5 a training mix of both settings.
     probability: float = 1.0
 
-    def __post_init__(self):
+    def check(self) -> list[str]:
+        problems = []
         if not 0.0 <= self.probability <= 1.0:
-            raise ValueError(f"disturbance probability must be in [0, 1], got {self.probability}")
+            problems.append(f"disturbance probability must be in [0, 1], got {self.probability}")
         lo, hi = self.window
         if not 0.0 <= lo <= hi <= 1.0:
-            raise ValueError(f"disturbance window must satisfy 0 <= start <= end <= 1, got {self.window}")
+            problems.append(f"disturbance window must satisfy 0 <= start <= end <= 1, got {self.window}")
         if self.duration <= 0 or self.magnitude <= 0:
-            raise ValueError("disturbance duration and magnitude must be > 0")
+            problems.append("disturbance duration and magnitude must be > 0")
+        return problems
 
 
 class DisturbanceSchedule:

@@ -10,15 +10,14 @@ the execution history (docs/method.md, Recovery). Only the simulation worker run
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
+from agentic_exec.config import Config
 from agentic_exec.contract import Pose
 
 
-@dataclass(frozen=True)
-class RollbackConfig:
+class RollbackConfig(Config):
     """The rollback servo: gains, limits, tolerances, step budget."""
 
     pos_tol: float = 0.01
@@ -42,7 +41,7 @@ class RollbackConfig:
     gripper: float = -1.0
     """Gripper command during rollback (-1: open; the paper keeps it open)."""
 
-    def __post_init__(self) -> None:
+    def check(self) -> list[str]:
         positive = ["pos_tol", "rot_tol", "position_gain", "rotation_gain", "action_scale", "rotation_scale"]
         problems = [f"{n}={getattr(self, n)} must be > 0" for n in positive if not getattr(self, n) > 0]
         if self.max_steps < 1:
@@ -52,8 +51,7 @@ class RollbackConfig:
                 problems.append(f"{n}={getattr(self, n)} must be in (0, 1]")
         if not -1 <= self.gripper <= 1:
             problems.append(f"gripper={self.gripper} must be in [-1, 1]")
-        if problems:
-            raise ValueError("invalid RollbackConfig: " + "; ".join(problems))
+        return problems
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -11,73 +11,97 @@ import json
 import logging
 import math
 import multiprocessing as mp
+import os
 import queue
 import time
 import traceback
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
+from pydantic import Field, model_validator
+
+from agentic_exec.config import Config
 from agentic_exec.contract import RECOVERY_MODE_NAMES
 from agentic_exec.suites import STEP_BUDGETS, check_suite
 from services.action_server.backend import check_backend
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.episode import EpisodeSpec, episode_seed, run_episode
-from sim_worker.run_dir import RunDir, default_run_dir, jsonable
+from sim_worker.run_dir import RunDir, default_run_dir
 
 log = logging.getLogger(__name__)
 
 
-@dataclass
-class RolloutConfig:
-    """A rollout run. Validated on construction."""
+class RolloutConfig(Config):
+    """A rollout run."""
 
     suite: str = "libero_spatial"
-    tasks: list[int] = field(default_factory=lambda: list(range(10)))
-    #: Episodes per task; episode e starts from the benchmark's initial state e mod 50.
+    """LIBERO suite."""
+    tasks: list[int] = Field(default_factory=lambda: list(range(10)))
+    """Task indices."""
     episodes: int = 5
-    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
-    #: Worker processes; 0 runs every episode in this process.
-    workers: int = 2
-    #: HOST:PORT of a running action server; None starts one in this process.
+    """Episodes per task; episode e starts from the benchmark's initial state e mod 50."""
+    disturbance: DisturbanceConfig = Field(default_factory=DisturbanceConfig)
+    """The disturbance setting (disabled: the standard setting)."""
+    workers: int = Field(default_factory=lambda: min(4, os.cpu_count() or 1))
+    """Parallel simulation worker processes (default: the cores, at most 4); 0 runs every episode in this process."""
     policy_server: str | None = None
+    """HOST:PORT of a running action server; None starts one in this process."""
     backend: str = "scripted"
-    backend_options: dict = field(default_factory=dict)
+    """Backend of the action server started here."""
+    backend_options: dict[str, Any] = Field(default_factory=dict)
+    """Its options, e.g. {"noise": 0}."""
     seed: int = 0
-    run_dir: Path | None = None
-    #: Deadline of every call to the action server, seconds.
+    """Base seed of disturbances and policy noise; episode seeds follow from it."""
+    run_dir: Path = None  # type: ignore[assignment]  # filled in by _default_run_dir
+    """Output directory (default runs/<time>-rollout-<suite>)."""
     call_timeout_s: float = 10.0
+    """Deadline of every call to the action server, seconds."""
     save_episodes: bool = True
-    #: Step budget override (smoke tests); None = the suite's budget.
+    """Write one .npz per episode."""
     max_steps: int | None = None
-    #: Index of the first episode of each task (later rounds of collect-references go on from here).
+    """Step budget override (smoke tests); None = the suite's budget."""
     first_episode: int = 0
-    #: Agentic policy supervising execution: "always-execute", "threshold" or a checkpoint path;
-    #: None runs the frozen policy alone. A supervisor is started here unless supervisor_server.
+    """Index of the first episode of each task (later rounds go on from here)."""
     supervisor: str | None = None
-    #: HOST:PORT of a running supervisor.
+    """Agentic policy supervising execution: "always-execute", "threshold" or a checkpoint path;
+    None runs the frozen policy alone. A supervisor is started here unless supervisor_server."""
     supervisor_server: str | None = None
-    #: Reference libraries for q_global (collect-references writes them); None: q_global stays 1.
+    """HOST:PORT of a running supervisor."""
     references_dir: Path | None = None
-    #: Training episodes: the supervisor samples modes and the critic's privileged state is sent.
+    """Reference libraries for q_global (collect-references writes them); None: q_global stays 1."""
     explore: bool = False
-    #: HOST:PORT of a trainer for the supervisor started here (training).
+    """Training episodes: the supervisor samples modes and the critic's privileged state is sent."""
     trainer: str | None = None
+    """HOST:PORT of a trainer for the supervisor started here (training)."""
 
-    def __post_init__(self):
-        check_suite(self.suite)
+    def __init__(self, **data: Any):
+        # TaskSelectionError, not a ValidationError: callers tell a bad selection from bad settings
+        check_suite(data.get("suite", "libero_spatial"))
+        super().__init__(**data)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_run_dir(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("run_dir") is None:
+            data = {**data, "run_dir": default_run_dir("rollout", data.get("suite", "libero_spatial"))}
+        return data
+
+    def check(self) -> list[str]:
+        problems = []
         if not self.tasks:
-            raise ValueError("no tasks selected")
+            problems.append("no tasks selected")
         if self.episodes <= 0:
-            raise ValueError(f"--episodes must be > 0, got {self.episodes}")
+            problems.append(f"episodes must be > 0, got {self.episodes}")
         if self.max_steps is not None and self.max_steps <= 0:
-            raise ValueError(f"--max-steps must be > 0, got {self.max_steps}")
+            problems.append(f"max_steps must be > 0, got {self.max_steps}")
         if self.workers < 0:
-            raise ValueError(f"--workers must be >= 0, got {self.workers}")
+            problems.append(f"workers must be >= 0, got {self.workers}")
         if self.policy_server is None:
-            check_backend(self.backend)
-        if self.run_dir is None:
-            self.run_dir = default_run_dir("rollout", self.suite)
-        self.run_dir = Path(self.run_dir)
+            try:
+                check_backend(self.backend)
+            except ValueError as exc:
+                problems.append(str(exc))
+        return problems
 
 
 def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
@@ -206,7 +230,7 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True, until=None) -> dict:
     ) as endpoints:
         target, supervisor_target = endpoints.policy_server, endpoints.supervisor_server
         run_dir.write_json(
-            run_dir.config, {**jsonable(asdict(cfg)), "policy_server": target, "supervisor_server": supervisor_target}
+            run_dir.config, {**cfg.to_dict(), "policy_server": target, "supervisor_server": supervisor_target}
         )
         episodes_log = run_dir.episodes_log.open("w")
         bar = tqdm(total=total, desc=f"{cfg.suite} rollout", unit="ep", disable=not progress, dynamic_ncols=True)

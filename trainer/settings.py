@@ -12,18 +12,17 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
+from agentic_exec.config import Config
 from services.grpc_serving import Host
 
 ENV_PREFIX = "AGENTIC_EXEC_TRAINER_"
 DEFAULT_PORT = 50053
 
 
-class TrainerSettings(BaseModel):
+class TrainerSettings(Config):
     """One trainer: where it listens, what it trains, how it checkpoints."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
 
     host: Host = "127.0.0.1"
     """Interface to bind; the default keeps the trainer private to this machine."""

@@ -21,7 +21,9 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from agentic_exec.config import Config
 
 log = logging.getLogger(__name__)
 
@@ -29,10 +31,8 @@ SETTINGS = ("standard", "disturbance")
 BASELINES = ("always-execute", "threshold")
 
 
-class TrainConfig(BaseModel):
+class TrainConfig(Config):
     """One training run; every field is a `train` option of the same name."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
 
     suite: Literal["libero_spatial", "libero_object", "libero_goal", "libero_10"] = "libero_spatial"
     """LIBERO suite."""
@@ -216,10 +216,8 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
 
 def _next_round(cfg, episodes: int):
     """The next training round: later initial states and seeds, its own directory."""
-    from dataclasses import replace
-
     index = int(cfg.run_dir.name.removeprefix("round")) + 1
-    return replace(cfg, first_episode=cfg.first_episode + episodes, run_dir=cfg.run_dir.with_name(f"round{index:02d}"))
+    return cfg.replace(first_episode=cfg.first_episode + episodes, run_dir=cfg.run_dir.with_name(f"round{index:02d}"))
 
 
 def _critic_dim(suite: str, task: int) -> int:

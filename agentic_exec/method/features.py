@@ -5,9 +5,9 @@ docs/method.md (Execution quality) for the definitions and docs/quality.md for e
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-
 import numpy as np
+
+from agentic_exec.config import Config
 
 #: Names of the 17 entries of z_t, in order.
 FEATURE_NAMES: tuple[str, ...] = (
@@ -25,8 +25,7 @@ FEATURE_DIM = len(FEATURE_NAMES)
 LIBRARY_FIELDS: tuple[str, ...] = ("window", "action_scale", "eps", "quat_hemisphere", "bins", "k_nn", "std_floor")
 
 
-@dataclass(frozen=True)
-class QualityConfig:
+class QualityConfig(Config):
     """Every constant of the execution-quality metrics; see docs/quality.md for the reasons."""
 
     window: int = 10
@@ -65,7 +64,7 @@ class QualityConfig:
     """Quaternions (x, y, z, w) are sign-flipped onto this one's hemisphere before averaging:
     LIBERO's home orientation (gripper down) has w ~ 0, where robosuite's w >= 0 convention flips."""
 
-    def __post_init__(self) -> None:
+    def check(self) -> list[str]:
         positive = ["action_scale", "eps", "eps_smoothness", "k", "std_floor"]
         problems = [f"{name}={getattr(self, name)} must be > 0" for name in positive if not getattr(self, name) > 0]
         for name in ("c", "alpha"):
@@ -83,26 +82,15 @@ class QualityConfig:
             problems.append(f"alpha_target_score={self.alpha_target_score} must be in (0, 1)")
         if len(self.quat_hemisphere) != 4 or not np.linalg.norm(self.quat_hemisphere) > 0:
             problems.append(f"quat_hemisphere={self.quat_hemisphere} must be a non-zero 4-vector")
-        if problems:
-            raise ValueError("invalid QualityConfig: " + "; ".join(problems))
-        object.__setattr__(self, "quat_hemisphere", tuple(float(x) for x in self.quat_hemisphere))
-
-    def to_dict(self) -> dict:
-        """JSON-able form; `from_dict(to_dict())` is the identity."""
-        out = asdict(self)
-        out["quat_hemisphere"] = list(self.quat_hemisphere)
-        return out
+        return problems
 
     @classmethod
     def from_dict(cls, data: dict) -> QualityConfig:
         """Inverse of `to_dict`; unknown keys are an error (a file from a newer version)."""
-        known = {f.name for f in fields(cls)}
+        known = set(cls.model_fields)
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"unknown QualityConfig fields {unknown}")
-        data = dict(data)
-        if "quat_hemisphere" in data:
-            data["quat_hemisphere"] = tuple(data["quat_hemisphere"])
         return cls(**data)
 
 
@@ -142,7 +130,7 @@ def window_features(
     widths: np.ndarray,
     actions: np.ndarray,
     action_scale: float,
-    hemisphere: tuple[float, ...] | None = QualityConfig.quat_hemisphere,
+    hemisphere: tuple[float, ...] | None = QualityConfig.model_fields["quat_hemisphere"].default,
 ) -> np.ndarray:
     """z_t of windows (unnormalised): positions [..., W, 3], quats [..., W, 4] (x, y, z, w),
     widths [..., W], actions [..., W, 7] -> [..., 17] in FEATURE_NAMES order.

@@ -21,13 +21,14 @@ import logging
 import threading
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from agentic_exec.config import Config
 from agentic_exec.contract import N_MODES, ROW_ACTION, ROW_DIM, ROW_Q_GLOBAL, ROW_Q_LOCAL, ExecutionMode
 from agentic_exec.method.network import (
     ActorCritic,
@@ -82,8 +83,7 @@ class AlwaysExecutePolicy(AgenticPolicy):
 # --- the hand-tuned rule ------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class ThresholdConfig:
+class ThresholdConfig(Config):
     """Constants of `ThresholdPolicy`. Reference points (docs/quality.md): nominal execution sits
     near q_local 0.88 / q_global 0.8 (q_agg ~ 0.84; ~0.94 without a library, where q_global = 1);
     a stalled arm's q_local falls toward 0.27 within ~2-3 decision intervals."""
@@ -112,7 +112,7 @@ class ThresholdConfig:
     reset_after: int = 3
     """RESET once this many recoveries in a row left q_agg under t1 (the episode is a failure)."""
 
-    def __post_init__(self) -> None:
+    def check(self) -> list[str]:
         problems = []
         if not 0.0 <= self.lam <= 1.0:
             problems.append(f"lam={self.lam} must be in [0, 1]")
@@ -124,8 +124,7 @@ class ThresholdConfig:
             problems.append(
                 f"cooldown={self.cooldown} must be >= 0, memory={self.memory} and reset_after={self.reset_after} >= 1"
             )
-        if problems:
-            raise ValueError("invalid ThresholdConfig: " + "; ".join(problems))
+        return problems
 
 
 @dataclass
@@ -190,7 +189,7 @@ class ThresholdPolicy(AgenticPolicy):
         return ExecutionMode.RETRY
 
     def describe(self) -> dict:
-        return {**super().describe(), "config": asdict(self.config)}
+        return {**super().describe(), "config": self.config.to_dict()}
 
 
 # --- the learned policy -------------------------------------------------------------------------

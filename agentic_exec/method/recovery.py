@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
+from agentic_exec.config import Config
 from agentic_exec.contract import ExecutionMode, Pose
 
 
@@ -30,8 +31,7 @@ class HistoryEntry:
     contact: bool
 
 
-@dataclass(frozen=True)
-class RecoveryConfig:
+class RecoveryConfig(Config):
     """Rollback horizons (the paper fixes M=15, N=30) and the REPAIR fallback."""
 
     retry_horizon: int = 15
@@ -41,13 +41,13 @@ class RecoveryConfig:
     repair_fallback: str = "oldest"
     """When no step of the N is contact-free: "oldest" (the oldest step) or "none" (no target)."""
 
-    def __post_init__(self) -> None:
+    def check(self) -> list[str]:
+        problems = []
         if not 1 <= self.retry_horizon <= self.repair_horizon:
-            raise ValueError(
-                f"need 1 <= retry_horizon ({self.retry_horizon}) <= repair_horizon ({self.repair_horizon})"
-            )
+            problems.append(f"need 1 <= retry_horizon ({self.retry_horizon}) <= repair_horizon ({self.repair_horizon})")
         if self.repair_fallback not in ("oldest", "none"):
-            raise ValueError(f"repair_fallback={self.repair_fallback!r} must be 'oldest' or 'none'")
+            problems.append(f"repair_fallback={self.repair_fallback!r} must be 'oldest' or 'none'")
+        return problems
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ class RecoveryTarget:
 class NominalHistory:
     """Ring buffer of the last `capacity` nominal steps (oldest first). Recovery steps stay out."""
 
-    def __init__(self, capacity: int = RecoveryConfig.repair_horizon):
+    def __init__(self, capacity: int = RecoveryConfig.model_fields["repair_horizon"].default):
         if capacity < 1:
             raise ValueError(f"capacity={capacity} must be >= 1")
         self._entries: deque[HistoryEntry] = deque(maxlen=capacity)

@@ -14,9 +14,8 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from agentic_exec.settings_cli import add_model_options, model_overrides
 from services.action_server.backend import BackendError, known_backends
-
-DEFAULT_PORT = 50051
 
 
 def parse_option_value(text: str) -> Any:
@@ -53,26 +52,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="run an ActionServer (gRPC) over a policy backend",
         description="Serve a policy backend over gRPC (agentic_exec.v1.ActionServer, health, reflection). "
         "Logs 'action server listening on HOST:PORT' once bound; SIGTERM/SIGINT drain and exit 0.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument(
-        "--backend",
-        required=True,
-        help=f"backend name in the registry; known: {', '.join(known_backends())}",
-    )
-    parser.add_argument("--host", default="127.0.0.1", help="interface to bind (0.0.0.0 for all)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port; 0 picks a free one")
+    from services.action_server.server import ServerConfig
+
+    add_model_options(parser, ServerConfig, skip=("backend_options",), flags={"grace_s": "--grace"})
     parser.add_argument(
         "--option",
         action="append",
         default=[],
         metavar="KEY=VALUE",
         help="backend constructor option, repeatable; VALUE becomes int, float, bool (true/false) or string, "
-        "e.g. --option chunk_size=4 --option cameras=agentview:224x224",
+        f"e.g. --option chunk_size=4 --option cameras=agentview:224x224; backends: {', '.join(known_backends())}",
     )
-    parser.add_argument("--max-workers", type=int, default=8, help="threads serving calls (one per open stream)")
-    parser.add_argument("--max-episodes", type=int, default=4096, help="episodes remembered between Reset and Infer")
-    parser.add_argument("--grace", type=float, default=5.0, help="seconds in-flight calls get to finish on shutdown")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return parser
 
@@ -88,18 +79,8 @@ def run(args: argparse.Namespace) -> int:
     from services.action_server.server import ServerConfig, backend_from_config, serve
 
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if args.backend not in known_backends():
-        return _fail(f"unknown backend {args.backend!r}; known backends: {', '.join(known_backends())}")
     try:
-        cfg = ServerConfig(
-            host=args.host,
-            port=args.port,
-            backend=args.backend,
-            backend_options=parse_options(args.option),
-            max_workers=args.max_workers,
-            max_episodes=args.max_episodes,
-            grace_s=args.grace,
-        )
+        cfg = ServerConfig(**model_overrides(args, ServerConfig), backend_options=parse_options(args.option))
     except ValidationError as exc:
         problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
         return _fail(f"invalid settings: {problems}")

@@ -14,8 +14,9 @@ from typing import Any
 
 import grpc
 from grpc_health.v1 import health
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from agentic_exec.config import Config
 from agentic_exec.v1 import action_server_pb2_grpc
 from services.action_server.backend import BackendError, PolicyBackend, create_backend
 from services.action_server.servicer import SERVICE_NAME, ActionServerServicer
@@ -32,28 +33,26 @@ from services.grpc_serving import (
 log = logging.getLogger(__name__)
 
 
-class ServerConfig(BaseModel):
+class ServerConfig(Config):
     """Settings of one action server, validated on construction (pydantic; unknown keys refused)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    #: Interface to bind; the default keeps the server private to this machine.
     host: Host = "127.0.0.1"
-    #: TCP port; 0 binds a free one (RunningServer.port says which).
+    """Interface to bind; the default keeps the server private to this machine."""
     port: int = Field(default=50051, ge=0, le=65535)
-    #: Backend name in the registry (services.action_server.backend.known_backends()); no
-    #: default, so a deployment never falls back to the test backend by accident.
+    """TCP port; 0 binds a free one (RunningServer.port says which)."""
     backend: str = Field(min_length=1)
-    #: Keyword options passed to the backend's constructor.
+    """Backend name in the registry (services.action_server.backend.known_backends()); no default, so a deployment
+    never falls back to the test backend by accident."""
     backend_options: dict[str, Any] = Field(default_factory=dict)
-    #: Threads serving calls; each open InferStream holds one for its lifetime.
+    """Keyword options passed to the backend's constructor."""
     max_workers: int = Field(default=8, ge=1, le=1024)
-    #: Largest message accepted or sent, bytes.
+    """Threads serving calls; each open InferStream holds one for its lifetime."""
     max_message_bytes: int = Field(default=DEFAULT_MAX_MESSAGE_BYTES, ge=1024 * 1024)
-    #: Seconds in-flight calls get to finish on shutdown before they are cancelled.
+    """Largest message accepted or sent, bytes."""
     grace_s: float = Field(default=5.0, ge=0.0)
-    #: Episodes remembered between Reset and Infer (least recently used evicted first).
+    """Seconds in-flight calls get to finish on shutdown before they are cancelled."""
     max_episodes: int = Field(default=4096, ge=1)
+    """Episodes remembered between Reset and Infer (least recently used evicted first)."""
 
     def grpc_options(self) -> list[tuple[str, int]]:
         return server_options(self.max_message_bytes)

@@ -20,8 +20,9 @@ from typing import Any
 
 import grpc
 from grpc_health.v1 import health
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, model_validator
 
+from agentic_exec.config import Config
 from agentic_exec.method.policies import PolicyHolder, ThresholdConfig, make_policy
 from agentic_exec.method.quality import QualityConfig
 from agentic_exec.method.recovery import RecoveryConfig
@@ -45,60 +46,57 @@ ENV_PREFIX = "AGENTIC_EXEC_SUPERVISOR_"
 DEFAULT_PORT = 50052
 
 
-class SupervisorSettings(BaseModel):
+class SupervisorSettings(Config):
     """Settings of one supervisor, validated on construction (pydantic; unknown keys refused).
 
     From the environment: AGENTIC_EXEC_SUPERVISOR_<FIELD> (upper case), e.g. ..._PORT=50052,
     ..._POLICY=/ckpt/policy.safetensors; the dict fields take JSON, e.g. ..._QUALITY='{"lam": 0.6}'."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    #: Interface to bind; the default keeps the supervisor private to this machine.
     host: Host = "127.0.0.1"
-    #: gRPC port; 0 binds a free one (RunningSupervisor.port says which).
+    """Interface to bind; the default keeps the supervisor private to this machine."""
     port: int = Field(default=DEFAULT_PORT, ge=0, le=65535)
-    #: "always-execute" (the default: supervision that never intervenes), "threshold", or the
-    #: path of a learned policy checkpoint (.safetensors).
+    """gRPC port; 0 binds a free one (RunningSupervisor.port says which)."""
     policy: str = Field(default="always-execute", min_length=1)
-    #: Directory of reference libraries; None: q_global stays 1 for every task.
+    """Agentic policy: "always-execute" (supervision that never intervenes), "threshold" (a hand-tuned rule on
+    q_agg) or the path of a learned policy checkpoint (.safetensors)."""
     references_dir: Path | None = None
-    #: K: a decision after every K-th nominal step.
+    """Directory of reference libraries; None: q_global stays 1 for every task."""
     decision_interval: int = Field(default=5, ge=1, le=1000)
-    #: L: nominal steps in the actor observation.
+    """K: a decision after every K-th nominal step."""
     history_length: int = Field(default=20, ge=1, le=1000)
-    #: QualityConfig fields to override (agentic_exec/method/features.py, docs/quality.md).
+    """L: nominal steps in the actor observation."""
     quality: dict[str, Any] = Field(default_factory=dict)
-    #: c used for tasks without a reference library (SessionConfig.c_without_library).
+    """QualityConfig fields to override (agentic_exec/method/features.py, docs/quality.md)."""
     c_without_library: float = Field(default=0.5, gt=0)
-    #: RecoveryConfig fields to override (retry_horizon M, repair_horizon N, repair_fallback).
+    """c used for tasks without a reference library (SessionConfig.c_without_library)."""
     recovery: dict[str, Any] = Field(default_factory=dict)
-    #: ThresholdConfig fields to override, for policy "threshold".
+    """RecoveryConfig fields to override (retry_horizon M, repair_horizon N, repair_fallback)."""
     threshold: dict[str, Any] = Field(default_factory=dict)
-    #: Threads serving calls; each open Supervise stream holds one for its episode's lifetime,
-    #: so this bounds the concurrent episodes (a stream beyond it waits for a free thread).
+    """ThresholdConfig fields to override, for policy "threshold"."""
     max_workers: int = Field(default=64, ge=1, le=4096)
-    #: Finished sessions kept for inspection.
+    """Threads serving calls; each open Supervise stream holds one for its episode's lifetime, so this bounds the
+    concurrent episodes (a stream beyond it waits for a free thread)."""
     max_finished: int = Field(default=256, ge=0)
-    #: Torch intra-op threads; 1 is fastest for a batch-1 MLP and does not fight the gRPC threads.
+    """Finished sessions kept for inspection."""
     torch_threads: int = Field(default=1, ge=1)
-    #: Seconds open streams get to finish on shutdown before they are cancelled.
+    """Torch intra-op threads; 1 is fastest for a batch-1 MLP and does not fight the gRPC threads."""
     grace_s: float = Field(default=5.0, ge=0.0)
-    #: Largest message accepted or sent, bytes (as the action server).
+    """Seconds open streams get to finish on shutdown before they are cancelled."""
     max_message_bytes: int = Field(default=DEFAULT_MAX_MESSAGE_BYTES, ge=1024 * 1024)
-    #: Port of the REST API (people and tools); 0 picks a free one; None: no REST API.
+    """Largest message accepted or sent, bytes (as the action server)."""
     rest_port: int | None = Field(default=8052, ge=0, le=65535)
-    #: Bearer token the REST API requires for changes (checkpoint loading); None: none required.
+    """Port of the REST API (people and tools); 0 picks a free one; None: no REST API."""
     api_token: SecretStr | None = None
-    #: HOST:PORT of a trainer: finished training (explore) episodes go to it, and its newest
-    #: policy versions are swapped in as they are published. None: no trainer.
+    """Bearer token the REST API requires for changes (checkpoint loading); None: none required."""
     trainer: str | None = None
-    #: Seconds to wait at start for the trainer's current policy.
+    """HOST:PORT of a trainer: finished training (explore) episodes go to it, and its newest policy versions are
+    swapped in as they are published. None: no trainer."""
     trainer_wait_s: float = Field(default=60.0, gt=0)
+    """Seconds to wait at start for the trainer's current policy."""
 
     @model_validator(mode="after")
     def _sub_configs_valid(self) -> SupervisorSettings:
-        self.session_config()  # raises ValueError naming the bad field
-        ThresholdConfig(**self.threshold)
+        self.session_config(), self.threshold_config()  # raise ValueError naming the bad field
         return self
 
     @classmethod
@@ -128,6 +126,11 @@ class SupervisorSettings(BaseModel):
             values[name] = raw
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
+
+    def threshold_config(self) -> ThresholdConfig:
+        """The rule's constants: its q_agg weighs the scores as rollback target selection does
+        (QualityConfig.lam) unless `threshold` says otherwise."""
+        return ThresholdConfig(**{"lam": self.session_config().quality.lam, **self.threshold})
 
     def session_config(self) -> SessionConfig:
         return SessionConfig(
@@ -192,9 +195,7 @@ def start_supervisor(settings: SupervisorSettings, holder: PolicyHolder | None =
         "history_length": settings.history_length,
     }
     if holder is None:
-        # the rule's q_agg weighs the scores as rollback target selection does, unless told otherwise
-        threshold = ThresholdConfig(**{"lam": session_config.quality.lam, **settings.threshold})
-        holder = PolicyHolder(make_policy(settings.policy, threshold=threshold, **expect), **expect)
+        holder = PolicyHolder(make_policy(settings.policy, threshold=settings.threshold_config(), **expect), **expect)
     registry = SessionRegistry(session_config, holder, max_finished=settings.max_finished)
     link = None
     if settings.trainer is not None:

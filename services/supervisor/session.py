@@ -20,11 +20,13 @@ import logging
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field
 
+from agentic_exec.config import Config
 from agentic_exec.contract import (
     ACTION_DIM,
     PROPRIO_DIM,
@@ -48,30 +50,30 @@ class SessionError(ValueError):
     """A message that breaks the episode protocol (order, shape, state); the episode cannot go on."""
 
 
-@dataclass(frozen=True)
-class SessionConfig:
+class SessionConfig(Config):
     """Constants of a supervision session."""
 
     decision_interval: int = 5
     """K: a decision after every K-th nominal step."""
     history_length: int = 20
     """L: nominal steps in the actor observation."""
-    quality: QualityConfig = field(default_factory=QualityConfig)
+    quality: QualityConfig = Field(default_factory=QualityConfig)
     """Quality metrics; c / alpha None: the reference library's calibrated values."""
     c_without_library: float = 0.5
     """c used when a task has no reference library (nothing to calibrate from): a step achieving
     half its commanded translation scores E_norm = 0.5. An uncalibrated stand-in; build libraries."""
-    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
+    recovery: RecoveryConfig = Field(default_factory=RecoveryConfig)
     references_dir: Path | None = None
     """Directory of reference libraries (`references.library_filename`); None: no q_global."""
     max_series: int = 4096
     """Per-step quality samples kept per session for inspection (an episode has <= ~1000)."""
 
-    def __post_init__(self) -> None:
+    def check(self) -> list[str]:
         if self.decision_interval < 1 or self.history_length < 1:
-            raise ValueError(f"decision_interval={self.decision_interval} and history_length must be >= 1")
+            return [f"decision_interval={self.decision_interval} and history_length must be >= 1"]
         if not self.c_without_library > 0 or self.max_series < 1:
-            raise ValueError(f"c_without_library={self.c_without_library} must be > 0 and max_series >= 1")
+            return [f"c_without_library={self.c_without_library} must be > 0 and max_series >= 1"]
+        return []
 
     @property
     def obs_dim(self) -> int:
