@@ -1,4 +1,4 @@
-"""LIBERO suites as the common evaluators run them (SPEC §1.4)."""
+"""LIBERO suites as the common evaluators run them (docs/method.md#evaluation)."""
 
 from __future__ import annotations
 

@@ -4,7 +4,7 @@ a decision interval to receiving its Directive, with 1 and 8 concurrent worker s
 The supervisor runs in its own process (`agentic-exec supervise --port 0`), as deployed; each
 worker stream runs in its own client process, as simulation workers do, so client threads do not
 share a GIL. A worker sends a record every `--step-ms` (default 12 ms, LIBERO's state-only
-env.step, SPEC §3) without waiting, except after the K-th of each interval, where it waits for
+env.step, see bench_steps_per_second.py) without waiting, except after the K-th of each interval, where it waits for
 the Directive; workers start at random phases of the interval, as independent simulations do.
 The in-process row times `SupervisionSession.step` on the decision steps (the method's own cost);
 the floor row a unary GetConfig after the same idle gap (what any rpc costs on this machine).

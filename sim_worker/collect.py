@@ -1,5 +1,5 @@
 """`agentic-exec collect-references`: successful episodes of the frozen policy -> one reference
-library file per policy x suite x task (SPEC 1.1).
+library file per policy x suite x task (docs/method.md#reference-libraries).
 
 Episodes run in rounds through the ordinary rollout (same action server, workers, run
 directory layout) until each task has `successes` successful episodes or `max_episodes` were

@@ -1,4 +1,4 @@
-"""End-effector contact flag from the wrist force sensor (SPEC §1.2).
+"""End-effector contact flag from the wrist force sensor (docs/method.md#recovery).
 
 The sensor reads the hand's own weight even in free space, and in the sensor frame that
 reading turns with the wrist. We therefore rotate each reading into the world frame, where

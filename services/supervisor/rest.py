@@ -1,4 +1,4 @@
-"""The supervisor's REST API for people and tools (SPEC §2): health, sessions and their live
+"""The supervisor's REST API for people and tools (docs/method.md#overview): health, sessions and their live
 quality, decision statistics, the agentic policy's version, checkpoint loading, Prometheus metrics
 and a live page. Endpoints and their errors are documented in docs/rest_api.md.
 

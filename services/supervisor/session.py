@@ -1,5 +1,5 @@
 """One supervised episode, as plain Python (no gRPC): step records in, a decision every K-th
-nominal step out (paper §III-D, SPEC §1.2-1.3).
+nominal step out (paper §III-D, docs/method.md#agentic-policy and #recovery).
 
 Each nominal step (`StepRecord.recovery` false) is fed, in this order, to
 - the QualityMonitor: pose *after* the step (proprio) with the action that reached it;
@@ -240,7 +240,7 @@ class SupervisionSession:
                 self.last_privileged = record.privileged
             if record.recovery:
                 self.recovery_steps += 1
-                return None  # SPEC 1.2: recovery steps are not execution history
+                return None  # recovery steps are not execution history (docs/method.md#recovery)
             pos, quat = proprio[STATE["eef_pos"]], proprio[STATE["eef_quat_xyzw"]]
             sample = self.monitor.update(pos, quat, proprio[STATE["gripper_qpos"]], action)
             self.history.append(record.step, pos, quat, sample.q_agg, record.contact)
