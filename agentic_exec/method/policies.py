@@ -1,4 +1,4 @@
-"""Agentic policies (paper §III-D, docs/method.md#agentic-policy): what picks EXECUTE / RETRY / REPAIR / RESET from
+"""Agentic policies (paper §IV-C, docs/method.md#agentic-policy): what picks EXECUTE / RETRY / REPAIR / RESET from
 the actor observation, behind one interface, plus the thread-safe holder that hot-swaps them.
 
 - `AlwaysExecutePolicy`: never intervenes (the paper's "w/o agentic" baseline).

@@ -1,4 +1,4 @@
-"""Execution quality (paper §III-B, docs/method.md#execution-quality): local q_local from motion effectiveness and
+"""Execution quality (paper §IV-A, docs/method.md#execution-quality): local q_local from motion effectiveness and
 smoothness, global q_global from the distance to successful reference trajectories.
 
 One nominal step is the pair (pose reached after executing the action, the action). From an

@@ -1,4 +1,4 @@
-"""The stage-aware reference library behind q_global (paper §III-B, docs/method.md#reference-libraries).
+"""The stage-aware reference library behind q_global (paper §IV-A, docs/method.md#reference-libraries).
 
 Built from N successful trajectories of one policy x suite x task. Every full-window feature
 z_t (t = W-1..T-1, pairs as in `quality`) is filed under progress bin floor(B t / T), T that

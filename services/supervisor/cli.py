@@ -8,18 +8,8 @@ mistakes (unknown policy, bad checkpoint, invalid value) print one line and retu
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
-
-def _json_object(text: str) -> dict:
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from exc
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError("must be a JSON object")
-    return value
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -33,7 +23,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "environment (options win); defaults below apply when neither is given.",
     )
     from agentic_exec.settings_cli import add_model_options
-    from services.supervisor.server import SupervisorSettings
+    from services.supervisor.settings import SupervisorSettings
 
     add_model_options(
         parser, SupervisorSettings, skip=("api_token",), flags={"references_dir": "--references", "grace_s": "--grace"}

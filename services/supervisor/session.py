@@ -1,5 +1,5 @@
 """One supervised episode, as plain Python (no gRPC): step records in, a decision every K-th
-nominal step out (paper §III-D, docs/method.md#agentic-policy and #recovery).
+nominal step out (paper §IV-C, docs/method.md#agentic-policy and #recovery).
 
 Each nominal step (`StepRecord.recovery` false) is fed, in this order, to
 - the QualityMonitor: pose *after* the step (proprio) with the action that reached it;
