@@ -88,7 +88,7 @@ def decode_episode(message: trainer_pb2.TrainingEpisode, obs_dim: int, privilege
         if privileged_dim and message.HasField("final_privileged"):
             final_priv = decode_tensor(
                 message.final_privileged, name="final_privileged", dtype=np.float32, shape=(privileged_dim,)
-            )
+            ).copy()
         floats = np.array([[d.log_prob, d.value, d.reward] for d in message.decisions], dtype=np.float32)
         if not (np.isfinite(obs).all() and np.isfinite(priv).all() and np.isfinite(floats).all()):
             raise ValueError("non-finite values")
