@@ -83,7 +83,7 @@ def decode_episode(message: trainer_pb2.TrainingEpisode, obs_dim: int, privilege
             raise ValueError(f"mode outside 0..{N_MODES - 1}")
         final_obs = decode_tensor(
             message.final_observation, name="final_observation", dtype=np.float32, shape=(obs_dim,)
-        )
+        ).copy()
         final_priv = np.zeros(privileged_dim, dtype=np.float32)
         if privileged_dim and message.HasField("final_privileged"):
             final_priv = decode_tensor(
