@@ -66,7 +66,7 @@ def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
     from agentic_exec.method.quality import QualityConfig
     from agentic_exec.method.references import ReferenceLibrary
     from services.action_server.client import ActionClient
-    from sim_worker.local_services import local_services
+    from services.local import local_services
 
     base = cfg.rollout
     services = local_services(

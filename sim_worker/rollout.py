@@ -213,7 +213,7 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True, until=None) -> dict:
     stops (workers are stopped; their unfinished episodes are discarded, never counted)."""
     from tqdm import tqdm
 
-    from sim_worker.local_services import local_services
+    from services.local import local_services
 
     run_dir = RunDir(cfg.run_dir).create()
     jobs = plan_jobs(cfg)

@@ -1,4 +1,4 @@
-"""The services a command needs, started here as local processes' threads unless the user gave
+"""The services a command needs, started in this process unless the user gave
 running ones: an action server for the frozen policy and, for supervised runs, a supervisor.
 
     with local_services(backend="scripted", supervisor="threshold") as endpoints:
