@@ -2,8 +2,12 @@
 
 `ActorCritic`: torch MLPs; the actor maps the actor observation to a categorical over the 4
 execution modes, the critic maps it (plus an optional privileged vector, training only) to a
-value. Checkpoints are safetensors files with one JSON header entry (`CheckpointMeta`): format,
-version, network sizes, policy version, K, L, row size, creation time. Never pickle.
+value. Both inputs pass through a `RunningNormalizer` first (agentic_exec/method/normalization.py)
+whose statistics are buffers: they are saved and restored with the weights, and change only when
+the trainer calls `update_normalizer`. Checkpoints are safetensors files with one JSON header
+entry (`CheckpointMeta`): format, version, network sizes, policy version, K, L, row size,
+creation time. Never pickle. Format version 2 added the normaliser buffers; files of any other
+version are refused with a clear error.
 """
 
 from __future__ import annotations
@@ -22,11 +26,12 @@ import torch
 from torch import nn
 
 from agentic_exec.contract import ACTION_DIM, N_MODES, PROPRIO_DIM, ROW_DIM
+from agentic_exec.method.normalization import RunningNormalizer
 
 __all__ = ["ACTION_DIM", "PROPRIO_DIM", "ROW_DIM", "N_MODES"]  # re-exported for callers of the network
 
 FORMAT_NAME = "agentic-exec/agentic-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 _METADATA_KEY = "agentic_exec"
 
 
@@ -46,7 +51,11 @@ class NetworkConfig:
     actor_hidden: tuple[int, ...] = (256, 256)
     critic_hidden: tuple[int, ...] = (256, 256)
     activation: str = "tanh"
-    """"tanh" or "relu"; tanh keeps the unnormalised but unit-scale inputs bounded."""
+    """"tanh" or "relu"; tanh keeps the hidden activations bounded."""
+    obs_clip: float = 10.0
+    """Normalised inputs (actor observation and privileged vector) are clipped to +-obs_clip, so a
+    feature far outside what the trainer has seen (a constant feature that suddenly moves) cannot
+    saturate the network; 10 standard deviations never clips ordinary data."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "actor_hidden", tuple(int(h) for h in self.actor_hidden))
@@ -56,6 +65,8 @@ class NetworkConfig:
             problems.append(f"obs_dim={self.obs_dim} must be >= 1 and privileged_dim={self.privileged_dim} >= 0")
         if any(h < 1 for h in self.actor_hidden + self.critic_hidden):
             problems.append(f"hidden sizes {self.actor_hidden}, {self.critic_hidden} must be >= 1")
+        if not self.obs_clip > 0:
+            problems.append(f"obs_clip={self.obs_clip} must be > 0")
         if self.activation not in _ACTIVATIONS:
             problems.append(f"activation={self.activation!r} must be one of {sorted(_ACTIVATIONS)}")
         if problems:
@@ -81,11 +92,16 @@ def _mlp(sizes: list[int], activation: str, out_gain: float, generator: torch.Ge
 class ActorCritic(nn.Module):
     """Actor: obs [B, obs_dim] -> logits [B, 4] (categorical over ExecutionMode). Critic:
     [obs, privileged] [B, obs_dim + privileged_dim] -> value [B]. The actor never sees the
-    privileged part. Output gains 0.01 (actor: near-uniform start) and 1.0 (critic), as CleanRL."""
+    privileged part. Output gains 0.01 (actor: near-uniform start) and 1.0 (critic), as CleanRL.
+
+    Inputs are normalised inside (`obs_norm`, `priv_norm`): callers always pass raw observations.
+    `update_normalizer` is the only way the statistics change."""
 
     def __init__(self, config: NetworkConfig, seed: int | None = None):
         super().__init__()
         self.config = config
+        self.obs_norm = RunningNormalizer(config.obs_dim, config.obs_clip)
+        self.priv_norm = RunningNormalizer(config.privileged_dim, config.obs_clip)
         # a private generator: seeding must not reset the process's global torch RNG
         gen = None if seed is None else torch.Generator().manual_seed(seed)
         self.actor = _mlp([config.obs_dim, *config.actor_hidden, N_MODES], config.activation, 0.01, gen)
@@ -94,17 +110,31 @@ class ActorCritic(nn.Module):
         )
 
     def logits(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.actor(obs)
+        """Raw observations [B, obs_dim] -> mode logits [B, 4]."""
+        return self.actor(self.obs_norm(obs))
 
     def distribution(self, obs: torch.Tensor) -> torch.distributions.Categorical:
-        return torch.distributions.Categorical(logits=self.actor(obs))
+        return torch.distributions.Categorical(logits=self.logits(obs))
 
     def value(self, obs: torch.Tensor, privileged: torch.Tensor | None = None) -> torch.Tensor:
+        """Raw observations [B, obs_dim] (+ raw privileged [B, P]) -> values [B]."""
+        x = self.obs_norm(obs)
         if self.config.privileged_dim:
             if privileged is None:
                 raise ValueError(f"the critic needs a privileged input of {self.config.privileged_dim}")
-            obs = torch.cat([obs, privileged], dim=-1)
-        return self.critic(obs).squeeze(-1)
+            x = torch.cat([x, self.priv_norm(privileged)], dim=-1)
+        return self.critic(x).squeeze(-1)
+
+    def update_normalizer(self, obs, privileged=None) -> None:
+        """Merge a batch of raw inputs (obs [N, obs_dim], privileged [N, P] when P > 0; tensors or
+        arrays) into the normalisers' running statistics. The trainer calls this once per batch,
+        before `ppo_update`; inference never does, so a deployed policy's behaviour is fixed by
+        its checkpoint."""
+        if self.config.privileged_dim and privileged is None:
+            raise ValueError(f"update_normalizer needs the privileged batch ({self.config.privileged_dim} features)")
+        self.obs_norm.update(obs)
+        if self.config.privileged_dim:
+            self.priv_norm.update(privileged)
 
     def evaluate(self, obs, modes, privileged=None):
         """PPO's (log_prob of `modes`, entropy, value) for a batch."""

@@ -304,7 +304,7 @@ def test_checkpoint_round_trip(tmp_path):
     obs = np.random.default_rng(0).normal(size=OBS_DIM).astype(np.float32)
     assert loaded.act(obs, False, None) == policy.act(obs, False, None)
     header = json.loads(safetensors.safe_open(str(path), "pt").metadata()["agentic_exec"])
-    assert header["format"] == "agentic-exec/agentic-policy" and header["format_version"] == 1
+    assert header["format"] == "agentic-exec/agentic-policy" and header["format_version"] == 2
     assert {"network", "policy_version", "decision_interval", "history_length", "created"} <= set(header)
     assert header["network"]["actor_hidden"] == [16, 16] and header["network"]["privileged_dim"] == 0
 
