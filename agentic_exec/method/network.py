@@ -118,12 +118,24 @@ class ActorCritic(nn.Module):
 
     def value(self, obs: torch.Tensor, privileged: torch.Tensor | None = None) -> torch.Tensor:
         """Raw observations [B, obs_dim] (+ raw privileged [B, P]) -> values [B]."""
-        x = self.obs_norm(obs)
-        if self.config.privileged_dim:
-            if privileged is None:
-                raise ValueError(f"the critic needs a privileged input of {self.config.privileged_dim}")
-            x = torch.cat([x, self.priv_norm(privileged)], dim=-1)
-        return self.critic(x).squeeze(-1)
+        return self.critic(self._critic_input(self.obs_norm(obs), privileged)).squeeze(-1)
+
+    def _critic_input(self, normalized_obs: torch.Tensor, privileged: torch.Tensor | None) -> torch.Tensor:
+        if not self.config.privileged_dim:
+            return normalized_obs
+        if privileged is None:
+            raise ValueError(f"the critic needs a privileged input of {self.config.privileged_dim}")
+        return torch.cat([normalized_obs, self.priv_norm(privileged)], dim=-1)
+
+    def evaluate(self, obs, modes, privileged=None):
+        """PPO's (log_prob of `modes`, entropy, value), each [B], for a batch of raw inputs. The
+        log-probabilities are the float32 log_softmax of the logits, the arithmetic of
+        LearnedPolicy.act, so the trainer recomputes exactly what the sampling policy reported."""
+        x = self.obs_norm(obs)  # once for actor and critic
+        log_probs = torch.log_softmax(self.actor(x), dim=-1)
+        log_prob = log_probs.gather(-1, modes.long().unsqueeze(-1)).squeeze(-1)
+        entropy = -(log_probs.exp() * log_probs).sum(-1)
+        return log_prob, entropy, self.critic(self._critic_input(x, privileged)).squeeze(-1)
 
     def update_normalizer(self, obs, privileged=None) -> None:
         """Merge a batch of raw inputs (obs [N, obs_dim], privileged [N, P] when P > 0; tensors or
@@ -135,11 +147,6 @@ class ActorCritic(nn.Module):
         self.obs_norm.update(obs)
         if self.config.privileged_dim:
             self.priv_norm.update(privileged)
-
-    def evaluate(self, obs, modes, privileged=None):
-        """PPO's (log_prob of `modes`, entropy, value) for a batch."""
-        dist = self.distribution(obs)
-        return dist.log_prob(modes), dist.entropy(), self.value(obs, privileged)
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,6 @@ from agentic_exec.method.network import (
 log = logging.getLogger(__name__)
 
 
-
 class AgenticPolicy:
     """The contract every agentic policy keeps.
 
