@@ -47,7 +47,7 @@ class PPOConfig:
     gae_lambda: float = 0.95
     """GAE lambda: the usual bias/variance trade-off; with sparse terminal rewards a high lambda
     carries the outcome back over the ~20 decisions in which a recovery decides it."""
-    update_epochs: int = 4
+    update_epochs: int = 16
     """Passes over each batch. Each decision costs K simulator steps, so data is dear and is
     reused; 4 passes with 4 minibatches keep approx_kl near 0.01 at lr 1e-4."""
     num_minibatches: int = 4
@@ -65,7 +65,7 @@ class PPOConfig:
     target_kl: float | None = None
     """If set, the update stops at the first minibatch whose approx_kl exceeds it. Off by
     default: clipping alone bounds the step at this learning rate; a safety valve for ablations."""
-    initial_mode_probs: tuple[float, ...] = (0.91, 0.04, 0.04, 0.01)
+    initial_mode_probs: tuple[float, ...] = (0.85, 0.07, 0.07, 0.01)
     """The untrained actor's distribution over (EXECUTE, RETRY, REPAIR, RESET), set through its
     output bias by `apply_mode_prior`. A uniform start RESETs a quarter of the time, so almost no
     episode lasts long enough to succeed and RESET looks best; starting close to always-execute

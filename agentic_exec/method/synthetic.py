@@ -17,7 +17,7 @@ While a fault persists the arm makes no progress; after `fail_after` decisions t
 clear it the episode fails. RETRY and REPAIR roll progress back (1 and 2 intervals), so a
 recovery that was not needed costs its price and time. Distractors keep the rule from being a
 single threshold: benign q_global dips without contact, and benign gripper squeezes with a normal
-q_global, in ~10 % of nominal intervals each; EXECUTE is right for both. Rewards come from
+q_global, in ~5 % of nominal intervals each; EXECUTE is right for both. Rewards come from
 rewards.py; the environment only reports each episode's Outcome.
 
 The oracle (RETRY on a slip, REPAIR on a jam, EXECUTE otherwise) reads the hidden fault, which the
@@ -54,17 +54,18 @@ class SyntheticConfig:
     """Nominal intervals the task needs: ~50-60 decisions an episode under the oracle."""
     budget: int = 100
     """Decisions before a timeout."""
-    onset_prob: float = 0.05
-    """Chance per nominal interval that a fault begins (~2.5 per episode)."""
+    onset_prob: float = 0.015
+    """Chance per nominal interval that a fault begins: ~0.75 per episode, so always-execute
+    succeeds about half the time, as the frozen policies do on LIBERO."""
     slip_share: float = 0.5
     """Share of faults that are slips (the rest are jams)."""
-    fail_after: int = 3
+    fail_after: int = 4
     """Decisions that leave a fault in place before the episode fails."""
     retry_setback: int = 1
     """Intervals of progress a RETRY rolls back."""
     repair_setback: int = 2
     """Intervals of progress a REPAIR rolls back."""
-    distractor_prob: float = 0.1
+    distractor_prob: float = 0.05
     """Chance per nominal interval of each benign look-alike (q_global dip; gripper squeeze)."""
     noise: float = 0.03
     """Standard deviation of the quality scores' noise."""
@@ -148,7 +149,8 @@ class SyntheticEnv:
         moving = alive & (modes == ExecutionMode.EXECUTE) & (self.fault == NOMINAL)
         onset = alive & (self.fault == NOMINAL) & (rng.random(n) < cfg.onset_prob)
         kind = np.where(rng.random(n) < cfg.slip_share, SLIP, JAM)
-        onset_step = rng.integers(0, cfg.decision_interval, n)
+        # in the first half of the interval: the next observation shows a new fault in >= 3 rows
+        onset_step = rng.integers(0, cfg.decision_interval // 2 + 1, n)
         self._run_interval(moving, onset, np.where(onset, kind, NOMINAL), onset_step)
         self.progress += moving
         success = alive & ~failed & (self.progress >= cfg.task_decisions)
@@ -175,6 +177,7 @@ class SyntheticEnv:
         frac = moving[:, None] * np.minimum(step + 1, stop) / k
         p = np.clip((self.progress[:, None] + frac) / cfg.task_decisions, 0.0, 1.0)  # task phase [n, K]
         distractor = rng.choice(3, size=n, p=[1 - 2 * cfg.distractor_prob, cfg.distractor_prob, cfg.distractor_prob])
+        self.last_distractor = distractor
         dip = (fault == JAM) | ((fault == NOMINAL) & (distractor[:, None] == 1))
         squeeze = (fault == JAM) | ((fault == NOMINAL) & (distractor[:, None] == 2))
 
