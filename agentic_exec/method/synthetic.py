@@ -177,7 +177,6 @@ class SyntheticEnv:
         frac = moving[:, None] * np.minimum(step + 1, stop) / k
         p = np.clip((self.progress[:, None] + frac) / cfg.task_decisions, 0.0, 1.0)  # task phase [n, K]
         distractor = rng.choice(3, size=n, p=[1 - 2 * cfg.distractor_prob, cfg.distractor_prob, cfg.distractor_prob])
-        self.last_distractor = distractor
         dip = (fault == JAM) | ((fault == NOMINAL) & (distractor[:, None] == 1))
         squeeze = (fault == JAM) | ((fault == NOMINAL) & (distractor[:, None] == 2))
 
