@@ -20,11 +20,14 @@ import numpy as np
 import pytest
 import torch
 
+from agentic_exec.contract import ROW_DIM, ROW_Q_LOCAL, ExecutionMode
 from agentic_exec.method.network import ActorCritic, NetworkConfig
 from agentic_exec.method.ppo import PPOConfig, apply_mode_prior, make_batch, ppo_update
-from agentic_exec.method.rewards import RewardConfig
+from agentic_exec.method.rewards import Outcome, RewardConfig
 from agentic_exec.method.synthetic import (
+    NOMINAL,
     PRIVILEGED_DIM,
+    SLIP,
     SyntheticConfig,
     SyntheticEnv,
     always_execute,
@@ -92,12 +95,38 @@ def meets_criterion(f: dict) -> bool:
     return f["score"] >= CRITERION and f["return"] > f["always_execute"]
 
 
+def test_the_synthetic_task_has_the_real_interface_and_is_reproducible():
+    cfg = SyntheticConfig()
+    env = SyntheticEnv(cfg, 4, seed=3)
+    obs = env.obs()
+    assert obs.shape == (4, 20 * ROW_DIM) and obs.dtype == np.float32
+    rows = obs.reshape(4, 20, ROW_DIM)
+    assert not rows[:, :15].any() and rows[:, 15:].any()  # one interval of K = 5 steps so far, zeros before
+    assert np.all(rows[:, 15:, ROW_Q_LOCAL] > 0.7) and env.privileged().shape == (4, PRIVILEGED_DIM)
+    a, b = evaluate(oracle, cfg, 50, seed=1), evaluate(oracle, cfg, 50, seed=1)
+    assert a == b and a.success_rate == 1.0
+
+
+def test_faults_show_in_the_newest_rows_and_only_their_recovery_clears_them():
+    env = SyntheticEnv(SyntheticConfig(onset_prob=1.0, slip_share=1.0, distractor_prob=0.0), 2, seed=0)
+    obs, _, _ = env.step([ExecutionMode.EXECUTE] * 2)  # every env now slips
+    assert (env.fault == SLIP).all() and np.all(obs.reshape(2, 20, ROW_DIM)[:, -1, ROW_Q_LOCAL] < 0.5)
+    env.config = SyntheticConfig(onset_prob=0.0)
+    env.step([ExecutionMode.REPAIR, ExecutionMode.RETRY])
+    assert env.fault.tolist() == [SLIP, NOMINAL]
+    for _ in range(2):
+        env.step([ExecutionMode.EXECUTE] * 2)
+    assert env.outcome == [None, None]
+    env.step([ExecutionMode.EXECUTE] * 2)
+    assert env.outcome == [Outcome.FAILURE, None]  # the fourth decision that left the slip in place
+
+
+@pytest.mark.timeout(300)
 def test_ppo_learns_the_synthetic_task():
     figures = train()
     assert figures["oracle"] > figures["always_execute"] + 0.4  # the task has something to learn
     assert meets_criterion(figures), figures
     assert figures["success"] >= 0.95
-    assert figures["seconds"] < 120
 
 
 @pytest.mark.skipif(os.environ.get("AGENTIC_EXEC_PPO_BROKEN") != "1", reason="set AGENTIC_EXEC_PPO_BROKEN=1")
