@@ -274,6 +274,13 @@ def make_batch(episodes: list[Episode], network: ActorCritic, rewards: RewardCon
     if not episodes:
         raise ValueError("make_batch needs at least one episode")
     p = network.config.privileged_dim
+    for i, e in enumerate(episodes):
+        n_obs, n_lp = np.asarray(e.obs).size, np.asarray(e.log_probs).size
+        if n_obs != len(e) * network.config.obs_dim or n_lp != len(e):
+            raise ValueError(
+                f"episode {i}: {len(e)} modes need {len(e)} observations of {network.config.obs_dim} and "
+                f"{len(e)} log-probs (got {n_obs} obs values, {n_lp} log-probs)"
+            )
     obs = np.concatenate([np.asarray(e.obs, dtype=np.float32).reshape(len(e), -1) for e in episodes])
     priv = np.zeros((obs.shape[0], p), dtype=np.float32)
     if p:

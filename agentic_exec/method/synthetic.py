@@ -300,3 +300,12 @@ def evaluate(
         done_so_far += env.n_envs
     share = tuple(float(c) for c in counts / counts.sum())
     return Evaluation(float(np.mean(returns)), successes / episodes, float(np.mean(lengths)), share)
+
+
+def baselines(config: SyntheticConfig, episodes: int = 300, seed: int = 10_000) -> dict[str, Evaluation]:
+    """The oracle's and always-execute's figures from fixed seeds: what a trained policy is
+    compared with (defaults: the learning test's evaluation)."""
+    return {
+        "oracle": evaluate(oracle, config, episodes, seed),
+        "always-execute": evaluate(always_execute, config, episodes, seed),
+    }

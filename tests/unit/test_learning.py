@@ -30,7 +30,7 @@ from agentic_exec.method.synthetic import (
     SLIP,
     SyntheticConfig,
     SyntheticEnv,
-    always_execute,
+    baselines,
     collect_episodes,
     evaluate,
     greedy,
@@ -72,8 +72,8 @@ def train(variant: str = "correct", updates: int = UPDATES, seed: int = 0) -> di
             batch = dataclasses.replace(batch, advantages=-batch.advantages)
         metrics = ppo_update(network, optimizer, batch, PPO, generator)
     trained = evaluate(greedy(network), env_cfg, EVAL_EPISODES, EVAL_SEED)
-    best = evaluate(oracle, env_cfg, EVAL_EPISODES, EVAL_SEED)
-    baseline = evaluate(always_execute, env_cfg, EVAL_EPISODES, EVAL_SEED)
+    reference = baselines(env_cfg, EVAL_EPISODES, EVAL_SEED)
+    best, baseline = reference["oracle"], reference["always-execute"]
     score = (trained.mean_return - baseline.mean_return) / (best.mean_return - baseline.mean_return)
     figures = {
         "variant": variant,

@@ -230,6 +230,10 @@ def test_make_batch_rewards_values_and_bootstrap():
     np.testing.assert_allclose(batch.values.numpy(), values, rtol=1e-6)
     with pytest.raises(ValueError, match="needs final_obs"):
         make_batch([episode([0], "cut")], network, RewardConfig(), PPOConfig())
+    short = episode([0, 0], "success")
+    short.log_probs = short.log_probs[:1]
+    with pytest.raises(ValueError, match="episode 0: 2 modes need 2 observations of 50 and 2 log-probs"):
+        make_batch([short], network, RewardConfig(), PPOConfig())
 
 
 # --- the trainer recomputes the policy's log-probabilities ----------------------------------------
