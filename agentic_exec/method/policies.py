@@ -40,6 +40,7 @@ from agentic_exec.method.network import (
 log = logging.getLogger(__name__)
 
 
+
 class AgenticPolicy:
     """The contract every agentic policy keeps.
 

@@ -64,7 +64,6 @@ __all__ = [
 
 _ROW = FEATURE_DIM + 1  # the monitor's per-step row, see QualityMonitor
 
-
 def _floats(x, n: int) -> list[float]:
     """The first n entries as Python floats (ndarray.tolist is far cheaper than float() per item)."""
     return x[:n].tolist() if isinstance(x, np.ndarray) else [float(v) for v in x[:n]]

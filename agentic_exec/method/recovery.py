@@ -11,7 +11,6 @@ Ties in q_agg go to the most recent step (the shortest rollback).
 The servo that drives the arm to a target runs on the simulation worker (`sim_worker.rollback`).
 Rollback steps are not nominal: the caller must not feed them to the history or the quality monitor.
 """
-
 from __future__ import annotations
 
 from collections import deque
