@@ -132,10 +132,13 @@ class LiberoEnv(gym.Env):
 
     def critic_state(self) -> np.ndarray:
         """The privileged vector the critic sees in training: object poses and articulated-joint
-        positions (sorted by key) and the contact flag; float32, fixed size per task."""
+        positions (sorted by key), the contact flag and the elapsed fraction of the step budget
+        (the actor cannot see the budget; the critic must, to value states near its end);
+        float32, fixed size per task."""
         from sim_worker.privileged import critic_vector, privileged_state
 
-        return critic_vector(privileged_state(self.raw), self.contact.in_contact()[0])
+        vector = critic_vector(privileged_state(self.raw), self.contact.in_contact()[0])
+        return np.append(vector, np.float32(self.step_count / self.cfg.max_steps))
 
     def state_of_robot(self) -> np.ndarray:
         """The current proprioceptive state vector (no rendering, no copy of images)."""

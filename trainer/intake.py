@@ -46,6 +46,7 @@ class Episode:
     final_privileged: np.ndarray  # [P]
     steps: int
     recovery_steps: int
+    reason: str = ""
 
     def __len__(self) -> int:
         return len(self.modes)
@@ -111,6 +112,7 @@ def decode_episode(message: trainer_pb2.TrainingEpisode, obs_dim: int, privilege
         final_privileged=final_priv,
         steps=message.steps,
         recovery_steps=message.recovery_steps,
+        reason=message.reason,
     )
 
 

@@ -48,6 +48,7 @@ class Learner:
             self.resumed_from: Path | None = existing[-1]
         else:
             network = ActorCritic(settings.network_config(), seed=settings.seed)
+            ppo.apply_mode_prior(network, self.cfg.initial_mode_probs)
             optimizer = self.cfg.optimizer(network)
             state = checkpoint.TrainerState(generation=1)
             self.resumed_from = None
@@ -88,9 +89,13 @@ class Learner:
         return data
 
     def _outcome(self, e: Episode) -> str:
-        if e.terminated:
-            return "success" if e.success else ("reset" if e.modes[-1] == ExecutionMode.RESET else "failure")
-        return "cut" if self.settings.timeout == "bootstrap" else "timeout"
+        """The reward function's outcome: a budget timeout is truncation (bootstrapped from the
+        critic's value of the final state) or, with settings.timeout "failure", a terminal failure."""
+        if e.reason == "budget" or e.truncated:
+            return "cut" if self.settings.timeout == "bootstrap" else "timeout"
+        if e.success:
+            return "success"
+        return "reset" if e.modes[-1] == ExecutionMode.RESET else "failure"
 
     def update(self, episodes: list[Episode], lag: list[int]) -> dict[str, float]:
         """One PPO update on `episodes`; bumps the version and writes a checkpoint. Returns metrics."""

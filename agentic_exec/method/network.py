@@ -25,6 +25,7 @@ import safetensors.torch
 import torch
 from torch import nn
 
+from agentic_exec.config import Config
 from agentic_exec.contract import ACTION_DIM, N_MODES, PROPRIO_DIM, ROW_DIM
 from agentic_exec.method.normalization import RunningNormalizer
 
@@ -39,8 +40,7 @@ class CheckpointError(ValueError):
     """A file is not a policy checkpoint this code reads, or does not fit this supervisor."""
 
 
-@dataclass(frozen=True)
-class NetworkConfig:
+class NetworkConfig(Config):
     """Sizes of the actor-critic. Defaults: 2 x 256 tanh for both, as CleanRL's PPO uses for
     vector observations (our 500-entry observation needs no wider); orthogonal init."""
 
@@ -57,9 +57,7 @@ class NetworkConfig:
     feature far outside what the trainer has seen (a constant feature that suddenly moves) cannot
     saturate the network; 10 standard deviations never clips ordinary data."""
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "actor_hidden", tuple(int(h) for h in self.actor_hidden))
-        object.__setattr__(self, "critic_hidden", tuple(int(h) for h in self.critic_hidden))
+    def check(self) -> list[str]:
         problems = []
         if self.obs_dim < 1 or self.privileged_dim < 0:
             problems.append(f"obs_dim={self.obs_dim} must be >= 1 and privileged_dim={self.privileged_dim} >= 0")
@@ -69,8 +67,7 @@ class NetworkConfig:
             problems.append(f"obs_clip={self.obs_clip} must be > 0")
         if self.activation not in _ACTIVATIONS:
             problems.append(f"activation={self.activation!r} must be one of {sorted(_ACTIVATIONS)}")
-        if problems:
-            raise ValueError("invalid NetworkConfig: " + "; ".join(problems))
+        return problems
 
 
 _ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
@@ -140,8 +137,8 @@ class ActorCritic(nn.Module):
     def update_normalizer(self, obs, privileged=None) -> None:
         """Merge a batch of raw inputs (obs [N, obs_dim], privileged [N, P] when P > 0; tensors or
         arrays) into the normalisers' running statistics. The trainer calls this once per batch
-        (after `ppo_update`, so PPO's first ratio is exactly 1); inference never does, so a deployed policy's behaviour is fixed by
-        its checkpoint."""
+        (after `ppo_update`, so PPO's first ratio is exactly 1); inference never does, so a
+        deployed policy's behaviour is fixed by its checkpoint."""
         if self.config.privileged_dim and privileged is None:
             raise ValueError(f"update_normalizer needs the privileged batch ({self.config.privileged_dim} features)")
         self.obs_norm.update(obs)
@@ -167,8 +164,7 @@ class CheckpointMeta:
 
     def to_dict(self) -> dict:
         out = asdict(self)
-        out["network"]["actor_hidden"] = list(self.network.actor_hidden)
-        out["network"]["critic_hidden"] = list(self.network.critic_hidden)
+        out["network"] = self.network.to_dict()
         return {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **out}
 
     @classmethod

@@ -25,13 +25,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from agentic_exec.config import Config
 from agentic_exec.contract import N_MODES
 from agentic_exec.method.network import ActorCritic
 from agentic_exec.method.rewards import Outcome, RewardConfig, episode_rewards
 
 
-@dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(Config):
     """PPO's constants. The first five are fixed by the method; the rest are ours (reasons below)."""
 
     learning_rate: float = 1e-4
@@ -75,7 +75,7 @@ class PPOConfig:
     """Adam's epsilon; 1e-5 rather than torch's 1e-8 as PPO implementations use, so parameters
     with tiny second moments do not take huge steps."""
 
-    def __post_init__(self) -> None:
+    def check(self) -> list[str]:
         problems = []
         if not self.learning_rate > 0:
             problems.append(f"learning_rate={self.learning_rate} must be > 0")
@@ -94,12 +94,10 @@ class PPOConfig:
             problems.append(f"max_grad_norm={self.max_grad_norm} and adam_eps={self.adam_eps} must be > 0")
         if self.target_kl is not None and not self.target_kl > 0:
             problems.append(f"target_kl={self.target_kl} must be > 0 or None")
-        probs = tuple(float(x) for x in self.initial_mode_probs)
-        object.__setattr__(self, "initial_mode_probs", probs)
+        probs = self.initial_mode_probs
         if len(probs) != N_MODES or min(probs) <= 0 or abs(sum(probs) - 1.0) > 1e-6:
             problems.append(f"initial_mode_probs={probs} must be {N_MODES} positive probabilities summing to 1")
-        if problems:
-            raise ValueError("invalid PPOConfig: " + "; ".join(problems))
+        return problems
 
     def optimizer(self, network: nn.Module) -> torch.optim.Adam:
         """The optimiser this config means: Adam over all parameters (actor and critic)."""

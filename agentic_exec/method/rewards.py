@@ -40,6 +40,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from agentic_exec.config import Config
 from agentic_exec.contract import N_MODES, ExecutionMode
 
 
@@ -61,8 +62,7 @@ class Outcome(StrEnum):
 TERMINAL_OUTCOMES = frozenset({Outcome.SUCCESS, Outcome.FAILURE, Outcome.RESET, Outcome.TIMEOUT})
 
 
-@dataclass(frozen=True)
-class RewardConfig:
+class RewardConfig(Config):
     """The reward constants. The defaults are the method's and should not be changed for
     reported runs; the fields exist so that tests and ablations can name them."""
 
@@ -81,15 +81,14 @@ class RewardConfig:
     reset_cost: float = -0.5
     """RESET: gives the episode up (plus `failure`, see the module docstring)."""
 
-    def __post_init__(self) -> None:
+    def check(self) -> list[str]:
         problems = []
         if not self.success > self.failure:
             problems.append(f"success ({self.success}) must exceed failure ({self.failure})")
         for name in ("time_penalty", "execute_cost", "retry_cost", "repair_cost", "reset_cost"):
             if getattr(self, name) > 0:
                 problems.append(f"{name}={getattr(self, name)} must be <= 0 (a cost)")
-        if problems:
-            raise ValueError("invalid RewardConfig: " + "; ".join(problems))
+        return problems
 
     def mode_cost(self, mode: int) -> float:
         """The cost of choosing `mode` (without time penalty or outcome)."""

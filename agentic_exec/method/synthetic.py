@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from agentic_exec.config import Config
 from agentic_exec.contract import N_MODES, ROW_ACTION, ROW_DIM, ROW_Q_GLOBAL, ROW_Q_LOCAL, STATE, ExecutionMode
 from agentic_exec.method.network import ActorCritic
 from agentic_exec.method.ppo import Episode
@@ -42,8 +43,7 @@ NOMINAL, SLIP, JAM = 0, 1, 2
 PRIVILEGED_DIM = 5
 
 
-@dataclass(frozen=True)
-class SyntheticConfig:
+class SyntheticConfig(Config):
     """The environment's constants (defaults: the learning test's)."""
 
     history_length: int = 20
@@ -70,15 +70,14 @@ class SyntheticConfig:
     noise: float = 0.03
     """Standard deviation of the quality scores' noise."""
 
-    def __post_init__(self) -> None:
+    def check(self) -> list[str]:
         ints = ("history_length", "decision_interval", "task_decisions", "budget", "fail_after")
         problems = [f"{name} must be >= 1" for name in ints if getattr(self, name) < 1]
         probs = ("onset_prob", "slip_share", "distractor_prob")
         problems += [f"{name} must be in [0, 1]" for name in probs if not 0 <= getattr(self, name) <= 1]
         if self.distractor_prob > 0.5 or self.retry_setback < 0 or self.repair_setback < 0 or self.noise < 0:
             problems.append("need distractor_prob <= 0.5 and setbacks, noise >= 0")
-        if problems:
-            raise ValueError("invalid SyntheticConfig: " + "; ".join(problems))
+        return problems
 
     @property
     def obs_dim(self) -> int:

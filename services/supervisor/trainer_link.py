@@ -23,9 +23,9 @@ from pathlib import Path
 
 import grpc
 import numpy as np
-from agentic_exec.method.rewards import RewardConfig, episode_rewards
 
 from agentic_exec.method.policies import LearnedPolicy, PolicyHolder
+from agentic_exec.method.rewards import RewardConfig, episode_rewards
 from agentic_exec.tensor import encode_tensor
 from agentic_exec.v1 import trainer_pb2, trainer_pb2_grpc
 from services.grpc_serving import channel_options
@@ -33,8 +33,10 @@ from services.supervisor.session import SupervisionSession
 
 log = logging.getLogger(__name__)
 
-#: EpisodeEnd.reason -> the outcome the reward function knows.
-OUTCOMES = {"success": "success", "reset": "reset", "budget": "timeout"}
+#: EpisodeEnd.reason -> the outcome the reward function knows. A budget that ran out is sent as
+#: truncation ("cut"): nothing terminal happened in the environment; the trainer decides whether to
+#: bootstrap it or count it as a failure (TrainerSettings.timeout) and recomputes the rewards.
+OUTCOMES = {"success": "success", "reset": "reset", "budget": "cut"}
 
 
 def training_episode(session: SupervisionSession, rewards: RewardConfig) -> trainer_pb2.TrainingEpisode | None:
