@@ -18,6 +18,7 @@ import numpy as np
 
 from agentic_exec.observation import Observation
 from agentic_exec.suites import SETTLE_STEPS, STEP_BUDGETS, TaskSelectionError, init_states, task_info
+from sim_worker import speedups
 from sim_worker.contact import DEFAULT_THRESHOLD_N, ContactSensor
 
 log = logging.getLogger(__name__)
@@ -47,8 +48,12 @@ class LiberoEnvConfig:
     #: Control steps after settling before truncation; None = the suite's budget.
     max_steps: int | None = None
     contact_threshold_n: float = DEFAULT_THRESHOLD_N
+    #: Bit-identical faster stepping (`sim_worker/speedups.py`), state-only envs only. Resolved here:
+    #: False when the environment variable AGENTIC_EXEC_SPEEDUPS=0 is set.
+    speedups: bool = True
 
     def __post_init__(self):
+        self.speedups = bool(self.speedups) and speedups.enabled_by_environment()
         if self.suite not in STEP_BUDGETS:
             raise TaskSelectionError(f"unknown suite {self.suite!r}; choose one of {', '.join(STEP_BUDGETS)}")
         unknown = set(self.cameras) - set(CAMERAS)
@@ -77,6 +82,12 @@ class LiberoEnv(gym.Env):
         self._env = _make_env(self.task.bddl_file, cfg.cameras)
         self.timings = {"construct_s": time.perf_counter() - t0}
         self.raw = self._env.env
+        #: Whether this env steps with the speed-ups (False: robosuite's stock step).
+        self.speedups_active = False
+        if cfg.speedups and cfg.cameras:
+            log.info("speed-ups cover state-only envs; this env renders cameras and keeps the stock step")
+        elif cfg.speedups:
+            self.speedups_active = speedups.apply(self.raw)
         self.contact = ContactSensor(self.raw, cfg.contact_threshold_n)
         self._privileged_fn = None
         if cfg.privileged:
