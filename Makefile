@@ -38,6 +38,7 @@ bench: setup
 	$(PY) benchmarks/bench_action_server.py
 	$(PY) benchmarks/bench_steps_per_second.py
 	$(PY) benchmarks/bench_supervisor.py
+	$(PY) benchmarks/bench_sim_speed.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
