@@ -76,6 +76,11 @@ def _assert_same(stock: LiberoEnv, fast: LiberoEnv, out_stock, out_fast, where: 
     )
     for name in ROBOT_BUFFERS:
         assert np.array_equal(getattr(rs, name).current, getattr(rf, name).current), f"{where}: robot.{name} differs"
+    clocks = [
+        [(o._time_since_last_sample, o._sampled, o._current_delay) for o in env.raw._observables.values()]
+        for env in (stock, fast)
+    ]
+    assert clocks[0] == clocks[1], f"{where}: observable sampling clocks differ"
 
 
 def test_random_actions_are_bit_identical(pair):
