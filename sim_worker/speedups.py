@@ -387,10 +387,11 @@ class _ControlStep:
         if policy_step:
             controller.set_goal(self.arm_action)
         torques = _run_osc(controller, rp, data) if rp.plain_osc else controller.run_controller()
-        robot.torques = np.clip(torques, self.torque_low, self.torque_high)
+        # np.clip(array, lo, hi) is array.clip(lo, hi); the method skips np.clip's dispatch wrappers.
+        robot.torques = torques.clip(self.torque_low, self.torque_high)
         gripper = robot.gripper
         if self.grip_step is not None:
-            gripper.current_action = np.clip(gripper.current_action + self.grip_step, -1.0, 1.0)
+            gripper.current_action = (gripper.current_action + self.grip_step).clip(-1.0, 1.0)
             gripper_action_actual = gripper.current_action
         else:
             gripper_action_actual = gripper.format_action(self.gripper_action)
