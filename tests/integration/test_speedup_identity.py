@@ -117,3 +117,12 @@ def test_scripted_expert_episode_is_bit_identical(pair, noise):
             break
     if noise == 0.0 and stock.task.task_id in SOLVED:  # a success flag turning True was compared too
         assert successes == 1
+
+
+def test_apply_is_idempotent_and_reversible(pair):
+    _, fast = pair
+    raw = fast.raw
+    assert speedups.apply(raw) and speedups.is_applied(raw)
+    speedups.remove(raw)
+    assert "step" not in vars(raw) and not speedups.is_applied(raw)  # the class's stock step again
+    assert speedups.apply(raw) and speedups.is_applied(raw)
