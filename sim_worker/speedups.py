@@ -13,19 +13,20 @@ never read or is recomputed from identical inputs. Per change, and why no result
    in between (`set_goal` only reads), so it recomputes every derived quantity from the same
    qpos/qvel/ctrl/act and the same `qacc_warmstart` (which only `mj_step`'s integrator writes).
    MuJoCo is deterministic, so the recomputed values are the values already there.
-2. Sub-steps 2..25 of a control step run `mj_step1` (position and velocity stages, their sensors)
-   before the controller and `mj_step2` (actuation, acceleration, constraint solver, acceleration
-   sensors, Euler integration) after it, instead of `mj_forward` + controller + `mj_step`. Stock
-   computes the position and velocity stages twice from the same qpos/qvel (loop `mj_forward`, then
-   again inside `mj_step`): once gives the same numbers. The acceleration stage of the loop's
-   `mj_forward` is overwritten by `mj_step`'s before anything reads it: on these sub-steps the
-   controller reads only position/velocity quantities (site pose, Jacobians, qM, qfrc_bias), the
-   gripper reads the model only, and observables are sampled after the step. `mj_step1`/`mj_step2` is
-   MuJoCo's documented split of `mj_step`; with the Euler integrator `mj_step2` integrates as
-   `mj_step` does. Preconditions, checked: Euler integrator, no plugins, no enable flags (sleep,
-   energy, forward/inverse comparison), no global `mjcb_*` callbacks (stock would call them twice per
-   sub-step). The first sub-step keeps stock's full `mj_forward` + `mj_step`, because there the
-   robot records the wrist force-torque sensor, an acceleration-stage value of the loop's forward.
+2. Each sub-step runs `mj_step1` (checks, position and velocity stages and their sensors) before
+   the controller and `mj_step2` (actuation, acceleration, constraint solver, acceleration sensors,
+   acceleration check, Euler integration) after it, instead of `mj_forward` + controller +
+   `mj_step`; `mj_step1`/`mj_step2` is MuJoCo's documented split of `mj_step`. Stock computes the
+   position and velocity stages twice from the same qpos/qvel (loop `mj_forward`, then again inside
+   `mj_step`): once gives the same numbers. The acceleration stage of the loop's `mj_forward` is
+   overwritten by `mj_step`'s before anything reads it, except on the first sub-step (the policy
+   step), where the robot records the wrist force-torque sensor (an acceleration-stage value, from
+   the previous ctrl): there `mj_forwardSkip(mjSTAGE_VEL)` computes that stage before the
+   controller, as stock's loop forward does. Otherwise the controller reads only position/velocity
+   quantities (site pose, Jacobians, qM, qfrc_bias), the gripper reads the model only, and
+   observables are sampled after the step. Preconditions, checked per simulation: Euler integrator
+   (which `mj_step2` uses as `mj_step` does), no plugins, no enable flags (sleep, energy,
+   forward/inverse comparison), no global `mjcb_*` callbacks (stock would call them more often).
    The only reordering is of `mj_checkPos`/`mj_checkVel` (before the controller instead of after):
    they change nothing unless a qpos/qvel is NaN or beyond 1e10, so a sub-step whose sum of squared
    qpos and qvel is not below 1e18 (every entry within 1e9; NaN and overflow fail too) runs the
@@ -328,15 +329,18 @@ def _mujoco_env_step(self, action, plan: _Plan):
     model, data, sim = plan.model, plan.data, plan.sim
     clock = _ObservableClock(self)
     for i in range(int(self.control_timestep / self.model_timestep)):
-        if i == 0 or not _state_is_sane(data):
+        policy_step = i == 0
+        if not _state_is_sane(data):  # the stock sequence, less the controller's repeated mj_forward
             sim.forward()
             for control in controls:
-                control.run(data, policy_step=i == 0)
+                control.run(data, policy_step=policy_step)
             sim.step()
         else:
             mujoco.mj_step1(model, data)
+            if policy_step:  # the acceleration stage (and its sensors) the force-torque record reads
+                mujoco.mj_forwardSkip(model, data, mujoco.mjtStage.mjSTAGE_VEL, 0)
             for control in controls:
-                control.run(data, policy_step=False)
+                control.run(data, policy_step=policy_step)
             mujoco.mj_step2(model, data)
         clock.tick()
 
