@@ -38,7 +38,10 @@ never read or is recomputed from identical inputs. Per change, and why no result
    and weight, and `PandaGripper.format_action`'s increment `[-1, 1] * speed * sign(action)` are
    computed once per control step instead of per sub-step (they depend on the model and the action
    only); the action-length asserts and action slicing are done once per control step (the action
-   does not change within one).
+   does not change within one). The controller's fancy-index copies of its joints' entries
+   (joint_pos/vel, Jacobian columns, mass-matrix block) are slice copies of the same elements, in
+   the memory layout the stock expression produces (probed once per episode, see `_Take`), and the
+   stock `np.array(...)` copies of freshly built arrays are left out.
 4. `OperationalSpaceController.run_controller` (LIBERO's configuration: fixed impedance, no
    interpolators, uncoupled position/orientation; checked per controller) is inlined with its
    no-op `update` call, its property lookups and its dead branches left out. Every array that
@@ -251,8 +254,60 @@ class _RobotPlan:
         self.eef_site = model.site_name2id(self.controller.eef_name)
         self.qpos_index = np.asarray(self.controller.qpos_index)
         self.qvel_index = np.asarray(self.controller.qvel_index)
+        self.qpos_take = _Take(self.controller.qpos_index, model.nq)
+        self.qvel_take = _Take(self.controller.qvel_index, model.nv)
         self.joint_actuators = robot._ref_joint_actuator_indexes
         self.gripper_actuators = [model.actuator_name2id(a) for a in self.gripper.actuators]
+
+
+class _Take:
+    """The controller's fancy-index copies (`x[index]`, `J[:, index]`, `M[index, :][:, index]`) as
+    slice copies when the index is a contiguous ascending range (the robot's joints are).
+
+    A copy of the same elements has the same values; the memory layout of each result (which
+    selects numba's compiled variant downstream) is probed once against the stock expression and
+    reproduced, and any mismatch on the probe keeps the stock expression.
+    """
+
+    def __init__(self, index, size: int):
+        self.index = list(index)
+        start = int(self.index[0]) if self.index else 0
+        self.range = slice(start, start + len(self.index))
+        self.fast = bool(self.index) and [int(i) for i in self.index] == list(range(start, start + len(self.index)))
+        if not self.fast:
+            return
+        probe_m = np.arange(float(size * size)).reshape(size, size)
+        self.cols_order = _order(probe_m[:3][:, self.index])
+        self.block_order = _order(probe_m[self.index, :][:, self.index])
+        pairs = [
+            (probe_m[0][self.index], self.vec(probe_m[0])),
+            (np.array(probe_m[:3][:, self.index]), self.cols(probe_m[:3])),
+            (probe_m[self.index, :][:, self.index], self.block(probe_m)),
+        ]
+        if not all(_same_array(a, b) for a, b in pairs):
+            log.info("speed-ups: slice copies differ from numpy's fancy indexing here; using fancy indexing")
+            self.fast = False
+
+    def vec(self, x):
+        return x[self.range].copy()
+
+    def cols(self, m):
+        return np.array(m[:, self.range], order=self.cols_order)
+
+    def block(self, m):
+        return np.array(m[self.range, self.range], order=self.block_order)
+
+
+def _order(a) -> str:
+    return "F" if a.flags.f_contiguous and not a.flags.c_contiguous else "C"
+
+
+def _same_array(a, b) -> bool:
+    return (
+        np.array_equal(a, b)
+        and a.dtype == b.dtype
+        and (a.flags.c_contiguous, a.flags.f_contiguous) == (b.flags.c_contiguous, b.flags.f_contiguous)
+    )
 
 
 class _Plan:
@@ -481,15 +536,24 @@ def _controller_update(c, rp: _RobotPlan, data) -> None:
     qvel = data.qvel
     c.ee_pos_vel = np.array(np.dot(jacp, qvel))
     c.ee_ori_vel = np.array(np.dot(jacr, qvel))
-    c.joint_pos = np.array(data.qpos[rp.qpos_index])
-    c.joint_vel = np.array(qvel[rp.qvel_index])
-    c.J_pos = np.array(jacp.reshape((3, -1))[:, rp.qvel_index])
-    c.J_ori = np.array(jacr.reshape((3, -1))[:, rp.qvel_index])
-    c.J_full = np.array(np.vstack([c.J_pos, c.J_ori]))
     mass_matrix = np.ndarray(shape=(nv, nv), dtype=np.float64, order="C")
     mujoco.mj_fullM(model, data, mass_matrix)
-    mass_matrix = np.reshape(mass_matrix, (nv, nv))
-    c.mass_matrix = mass_matrix[rp.qvel_index, :][:, rp.qvel_index]
+    qpos_take, qvel_take = rp.qpos_take, rp.qvel_take
+    if qpos_take.fast and qvel_take.fast:
+        c.joint_pos = qpos_take.vec(data.qpos)
+        c.joint_vel = qvel_take.vec(qvel)
+        c.J_pos = qvel_take.cols(jacp)
+        c.J_ori = qvel_take.cols(jacr)
+        # np.vstack of 2-D arrays is np.concatenate(axis=0); the stock np.array() around it only copies.
+        c.J_full = np.concatenate((c.J_pos, c.J_ori), axis=0)
+        c.mass_matrix = qvel_take.block(mass_matrix)
+    else:
+        c.joint_pos = np.array(data.qpos[rp.qpos_index])
+        c.joint_vel = np.array(qvel[rp.qvel_index])
+        c.J_pos = np.array(jacp.reshape((3, -1))[:, rp.qvel_index])
+        c.J_ori = np.array(jacr.reshape((3, -1))[:, rp.qvel_index])
+        c.J_full = np.array(np.vstack([c.J_pos, c.J_ori]))
+        c.mass_matrix = mass_matrix[rp.qvel_index, :][:, rp.qvel_index]
     c.new_update = False
 
 

@@ -29,7 +29,19 @@ TASKS = [("libero_spatial", 0), ("libero_spatial", 6), ("libero_object", 0)]
 SOLVED = {"libero_spatial/0", "libero_object/0"}
 RANDOM_STEPS = 60
 EXPERT_STEPS = 160
-CONTROLLER_ARRAYS = ("ee_pos", "ee_ori_mat", "ee_pos_vel", "ee_ori_vel", "J_full", "mass_matrix", "torques")
+CONTROLLER_ARRAYS = (
+    "ee_pos",
+    "ee_ori_mat",
+    "ee_pos_vel",
+    "ee_ori_vel",
+    "joint_pos",
+    "joint_vel",
+    "J_pos",
+    "J_ori",
+    "J_full",
+    "mass_matrix",
+    "torques",
+)
 ROBOT_BUFFERS = ("recent_qpos", "recent_actions", "recent_torques", "recent_ee_forcetorques", "recent_ee_acc")
 
 
