@@ -500,20 +500,24 @@ class _ObservableClock:
 
 def _run_osc(c, rp: _RobotPlan, data):
     """`OperationalSpaceController.run_controller` for fixed impedance, no interpolators, uncoupled
-    position/orientation: the same expressions, its `update` (a no-op here) and dead branches left out."""
-    desired_pos = np.array(c.goal_pos)
+    position/orientation: the same expressions, its `update` (a no-op here) and dead branches left out.
+
+    Stock's `np.array()` copies of operands of element-wise arithmetic are left out (a copy has the
+    same values); the copy of `goal_ori`, which a numba kernel receives, is kept."""
     desired_ori = np.array(c.goal_ori)
     ori_error = orientation_error(desired_ori, c.ee_ori_mat)
-    position_error = desired_pos - c.ee_pos
+    position_error = c.goal_pos - c.ee_pos
     vel_pos_error = -c.ee_pos_vel
-    desired_force = np.multiply(np.array(position_error), np.array(c.kp[0:3])) + np.multiply(vel_pos_error, c.kd[0:3])
+    desired_force = np.multiply(position_error, c.kp[0:3]) + np.multiply(vel_pos_error, c.kd[0:3])
     vel_ori_error = -c.ee_ori_vel
-    desired_torque = np.multiply(np.array(ori_error), np.array(c.kp[3:6])) + np.multiply(vel_ori_error, c.kd[3:6])
+    desired_torque = np.multiply(ori_error, c.kp[3:6]) + np.multiply(vel_ori_error, c.kd[3:6])
     lambda_full, lambda_pos, lambda_ori, nullspace_matrix = opspace_matrices(c.mass_matrix, c.J_full, c.J_pos, c.J_ori)
     decoupled_force = np.dot(lambda_pos, desired_force)
     decoupled_torque = np.dot(lambda_ori, desired_torque)
     decoupled_wrench = np.concatenate([decoupled_force, decoupled_torque])
-    c.torques = np.dot(c.J_full.T, decoupled_wrench) + data.qfrc_bias[rp.qvel_index]
+    take = rp.qvel_take
+    bias = take.vec(data.qfrc_bias) if take.fast else data.qfrc_bias[rp.qvel_index]  # torque_compensation
+    c.torques = np.dot(c.J_full.T, decoupled_wrench) + bias
     c.torques += nullspace_torques(c.mass_matrix, nullspace_matrix, c.initial_joint, c.joint_pos, c.joint_vel)
     c.new_update = True  # Controller.run_controller
     return c.torques
