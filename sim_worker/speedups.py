@@ -40,8 +40,9 @@ never read or is recomputed from identical inputs. Per change, and why no result
    only); the action-length asserts and action slicing are done once per control step (the action
    does not change within one). The controller's fancy-index copies of its joints' entries
    (joint_pos/vel, Jacobian columns, mass-matrix block) are slice copies of the same elements, in
-   the memory layout the stock expression produces (probed once per episode, see `_Take`), and the
-   stock `np.array(...)` copies of freshly built arrays are left out.
+   the memory layout the stock expression produces (probed once per episode, see `_Take`), writes
+   into ctrl go through slices of the same elements, and the stock `np.array(...)` copies of
+   freshly built arrays are left out.
 4. `OperationalSpaceController.run_controller` (LIBERO's configuration: fixed impedance, no
    interpolators, uncoupled position/orientation; checked per controller) is inlined with its
    no-op `update` call, its property lookups and its dead branches left out. Every array that
@@ -256,8 +257,11 @@ class _RobotPlan:
         self.qvel_index = np.asarray(self.controller.qvel_index)
         self.qpos_take = _Take(self.controller.qpos_index, model.nq)
         self.qvel_take = _Take(self.controller.qvel_index, model.nv)
-        self.joint_actuators = robot._ref_joint_actuator_indexes
         self.gripper_actuators = [model.actuator_name2id(a) for a in self.gripper.actuators]
+        # Where torques and gripper commands are written into ctrl; assigning through a slice of
+        # the same elements writes the same values as through the index list.
+        self.joint_ctrl = _slice_or_list(robot._ref_joint_actuator_indexes)
+        self.gripper_ctrl = _slice_or_list(self.gripper_actuators)
 
 
 class _Take:
@@ -296,6 +300,13 @@ class _Take:
 
     def block(self, m):
         return np.array(m[self.range, self.range], order=self.block_order)
+
+
+def _slice_or_list(index):
+    index = [int(i) for i in index]
+    if index and index == list(range(index[0], index[0] + len(index))):
+        return slice(index[0], index[0] + len(index))
+    return index
 
 
 def _order(a) -> str:
@@ -454,8 +465,8 @@ class _ControlStep:
             gripper_action_actual = gripper.current_action
         else:
             gripper_action_actual = gripper.format_action(self.gripper_action)
-        data.ctrl[rp.gripper_actuators] = self.grip_bias + self.grip_weight * gripper_action_actual
-        data.ctrl[rp.joint_actuators] = robot.torques
+        data.ctrl[rp.gripper_ctrl] = self.grip_bias + self.grip_weight * gripper_action_actual
+        data.ctrl[rp.joint_ctrl] = robot.torques
         if policy_step:
             _record_policy_step(robot, self.action)
 
