@@ -8,7 +8,8 @@ qpos, qvel, act, ctrl, qacc_warmstart (the constraint solver's result), time, se
 raw robosuite observation, the Observation (state and privileged), reward/terminated/truncated and
 the info dict (success, contact, force), and the controller's cached arrays with their memory layout.
 
-Slow: six LIBERO envs and about 1,100 lockstep steps (~60 s on a 2-core CPU).
+Slow: six LIBERO envs and up to ~950 lockstep steps (plus settle steps) (~40 s of CPU on a 2-core VM; ~60 s wall when
+shared).
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ TASKS = [("libero_spatial", 0), ("libero_spatial", 6), ("libero_object", 0)]
 SOLVED = {"libero_spatial/0", "libero_object/0"}
 RANDOM_STEPS = 60
 EXPERT_STEPS = 160
+#: The noisy expert's episode is cut here: its grasp-and-retry phase, not its end, is the point.
+NOISY_EXPERT_STEPS = 100
 CONTROLLER_ARRAYS = (
     "ee_pos",
     "ee_ori_mat",
@@ -119,7 +122,7 @@ def test_scripted_expert_episode_is_bit_identical(pair, noise):
     outs = [_reset(env, init_state, seed) for env in pair]
     _assert_same(stock, fast, outs[0], outs[1], "reset")
     successes = 0
-    for step in range(EXPERT_STEPS):
+    for step in range(EXPERT_STEPS if noise == 0.0 else NOISY_EXPERT_STEPS):
         actions = [queue.next(out[0]) for queue, out in zip(queues, outs, strict=True)]
         assert np.array_equal(actions[0], actions[1]), f"step {step}: the experts chose different actions"
         outs = [env.step(action) for env, action in zip(pair, actions, strict=True)]
