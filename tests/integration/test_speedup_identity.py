@@ -1,15 +1,17 @@
 """The speed-ups change no result: stock and fast envs stepped in lockstep agree to the last bit.
 
 For each task a stock env (`speedups=False`) and a fast one run the same episodes side by side:
-random actions (beyond [-1, 1] too, so robosuite's clipping is exercised) and the scripted expert
-(one backend per env, each fed its own env's observations, so a divergence would also change the
-actions). After every step (the reset's settle steps included) `np.array_equal` must hold for
-qpos, qvel, act, ctrl, qacc_warmstart (the constraint solver's result), time, sensordata, every
-raw robosuite observation, the Observation (state and privileged), reward/terminated/truncated and
-the info dict (success, contact, force), and the controller's cached arrays with their memory layout.
+random actions (beyond [-1, 1] too, so robosuite's clipping is exercised) and the scripted expert,
+noise-free to success and noisy (one backend per env, each fed its own env's observations, so a
+divergence would also change the actions). After each reset (whose settle steps run through the
+same step function) and after every step, `np.array_equal` must hold for qpos, qvel, act, ctrl,
+qacc_warmstart (the constraint solver's result), time, sensordata, every raw robosuite observation,
+the Observation (state and privileged), reward/terminated/truncated and the info dict (success,
+contact, force), the controller's cached arrays and their memory layout, the robot's torques and
+recent-value buffers, the gripper's state and the observables' sampling clocks.
 
-Slow: six LIBERO envs and up to ~950 lockstep steps (plus settle steps) (~40 s of CPU on a 2-core VM; ~60 s wall when
-shared).
+Slow: six LIBERO envs and up to ~950 lockstep steps plus settle steps: ~40 s of CPU, ~65 s wall on
+a shared 2-core VM.
 """
 
 from __future__ import annotations
