@@ -8,7 +8,8 @@ same step function) and after every step, `np.array_equal` must hold for qpos, q
 qacc_warmstart (the constraint solver's result), time, sensordata, every raw robosuite observation,
 the Observation (state and privileged), reward/terminated/truncated and the info dict (success,
 contact, force), the controller's cached arrays and their memory layout, the robot's torques and
-recent-value buffers, the gripper's state and the observables' sampling clocks.
+recent-value buffers, the gripper's state and the observables' sampling clocks. A diverged state
+(a joint speed past the fast path's bound, and past MuJoCo's reset bound) is compared too.
 
 Slow: six LIBERO envs and up to ~950 lockstep steps plus settle steps: ~40 s of CPU, ~65 s wall on
 a shared 2-core VM.
@@ -143,3 +144,17 @@ def test_apply_is_idempotent_and_reversible(pair):
     speedups.remove(raw)
     assert "step" not in vars(raw) and not speedups.is_applied(raw)  # the class's stock step again
     assert speedups.apply(raw) and speedups.is_applied(raw)
+
+
+@pytest.mark.parametrize("speed", [3e9, 1e11])
+def test_a_diverged_state_is_stepped_as_stock_steps_it(pair, speed, tmp_path, monkeypatch):
+    """A huge joint speed (1e11: MuJoCo resets the data mid-step) takes the stock sequence."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working directory
+    stock, fast = pair
+    for env in pair:
+        _reset(env, 2, seed=2)
+        env.raw.sim.data.qvel[0] = speed
+    action = np.array([0.3, -0.2, 0.1, 0, 0, 0.1, 1.0])
+    for step in range(2):
+        outs = [env.step(action) for env in pair]
+        _assert_same(stock, fast, outs[0], outs[1], f"diverged step {step}")
