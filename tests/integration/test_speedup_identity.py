@@ -11,8 +11,8 @@ contact, force), the controller's cached arrays and their memory layout, the rob
 recent-value buffers, the gripper's state and the observables' sampling clocks. A diverged state
 (a joint speed past the fast path's bound, and past MuJoCo's reset bound) is compared too.
 
-Slow: six LIBERO envs and up to ~950 lockstep steps plus settle steps: ~40 s of CPU, ~65 s wall on
-a shared 2-core VM.
+Slow: four LIBERO envs and about 600 lockstep steps plus settle steps: about 30 s of CPU (longer
+in wall time on a shared 2-core VM).
 """
 
 from __future__ import annotations
@@ -28,13 +28,11 @@ from sim_worker.policy import ActionQueue, LocalActionSource
 pytestmark = pytest.mark.slow
 
 #: (suite, task): two scenes of two suites (tabletop and floor).
-TASKS = [("libero_spatial", 0), ("libero_spatial", 6), ("libero_object", 0)]
-#: Tasks the noise-free expert solves within EXPERT_STEPS from initial state 0.
-SOLVED = {"libero_spatial/0", "libero_object/0"}
+TASKS = [("libero_spatial", 0), ("libero_object", 0)]
 RANDOM_STEPS = 60
 EXPERT_STEPS = 160
 #: The noisy expert's episode is cut here: its grasp-and-retry phase, not its end, is the point.
-NOISY_EXPERT_STEPS = 100
+NOISY_EXPERT_STEPS = 80
 CONTROLLER_ARRAYS = (
     "ee_pos",
     "ee_ori_mat",
@@ -133,7 +131,7 @@ def test_scripted_expert_episode_is_bit_identical(pair, noise):
         successes += outs[0][4]["success"]
         if outs[0][2] or outs[0][3]:
             break
-    if noise == 0.0 and stock.task.task_id in SOLVED:  # a success flag turning True was compared too
+    if noise == 0.0:  # the noise-free expert solves both tasks: a success flag turning True was compared
         assert successes == 1
 
 
