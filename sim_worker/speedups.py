@@ -45,10 +45,11 @@ never read or is recomputed from identical inputs. Per change, and why no result
    freshly built arrays are left out.
 4. `OperationalSpaceController.run_controller` (LIBERO's configuration: fixed impedance, no
    interpolators, uncoupled position/orientation; checked per controller) is inlined with its
-   no-op `update` call, its property lookups and its dead branches left out. Every array that
-   reaches arithmetic is built by the same numpy expression as in stock, and robosuite's own numba
-   kernels (`opspace_matrices`, `orientation_error`, `nullspace_torques`) are called, so values,
-   dtypes and memory layouts (which select numba's and BLAS's code paths) are the same.
+   no-op `update` call, its property lookups, its dead branches and the `np.array()` copies of
+   operands of element-wise arithmetic left out (a copy has the same values). Every operation is
+   the stock one (same numpy function, same operand order), robosuite's own numba kernels
+   (`opspace_matrices`, `orientation_error`, `nullspace_torques`) are called, and their inputs have
+   the stock values, dtypes and memory layouts (which select numba's and BLAS's code paths).
 5. `_update_observables()` runs after every sub-step as in stock, except on sub-steps where it
    provably only advances the observables' clocks: when all enabled observables share one clock
    state and that clock neither samples nor rolls over on this sub-step, each clock gets the same
@@ -57,7 +58,9 @@ never read or is recomputed from identical inputs. Per change, and why no result
 Everything else is the stock code, called as is: `set_goal` (its own `update` is a no-op because
 item 1 already ran it, exactly as stock's second `update` call per policy step is), the robot's
 recent-value buffers, observable sampling, `_post_action`, `_get_observations`, `_check_success`.
-Rendering envs are not patched (the identity test covers state-only envs).
+Rendering envs are not patched (the identity test covers state-only envs). Any robot, gripper or
+controller configuration other than the ones replicated (checked per episode) runs the stock
+method for that part.
 
 Applied only on the exact package versions in `VERIFIED_VERSIONS` and the class layout it was written
 against; otherwise one warning is logged per reason and the env keeps stock code. Switched off per env
