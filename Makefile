@@ -39,6 +39,7 @@ bench: setup
 	$(PY) benchmarks/bench_steps_per_second.py
 	$(PY) benchmarks/bench_supervisor.py
 	$(PY) benchmarks/bench_trainer.py
+	$(PY) benchmarks/bench_sim_speed.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
