@@ -83,4 +83,19 @@ def model_overrides(args: argparse.Namespace, model: type[BaseModel]) -> dict[st
 
 def describe_validation_error(exc: ValidationError) -> str:
     """One line naming every bad field, for CLI error messages."""
-    return "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())
+    parts = []
+    for e in exc.errors():
+        message = e["msg"].removeprefix("Value error, ")
+        parts.append(f"{'.'.join(map(str, e['loc']))}: {message}" if e["loc"] else message)
+    return "; ".join(parts)
+
+
+def name_flags(message: str, model: type[BaseModel], flags: dict[str, str] | None = None) -> str:
+    """`message` with the model's field names, where a sentence states their problem ("episodes
+    must be > 0"), replaced by the command-line flags that set them ("--episodes must be > 0")."""
+    import re
+
+    for name in model.model_fields:
+        flag = (flags or {}).get(name, "--" + name.replace("_", "-"))
+        message = re.sub(rf"(?<![\w.-]){re.escape(name)}(?=( must|=| \())", flag, message)
+    return message

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -99,6 +100,18 @@ def rollout_config_from_args(args, default_name: str = "rollout"):
     )
 
 
+def cli_message(exc: Exception) -> str:
+    """A settings error as one line naming the command-line flags."""
+    from pydantic import ValidationError
+
+    from agentic_exec.settings_cli import describe_validation_error, name_flags
+    from sim_worker.rollout import RolloutConfig
+
+    text = describe_validation_error(exc) if isinstance(exc, ValidationError) else str(exc)
+    text = re.sub(r"^invalid \w+Config: ", "", text)
+    return name_flags(text, RolloutConfig, {"call_timeout_s": "--call-timeout"})
+
+
 def _references_dir(args) -> Path | None:
     given = getattr(args, "references", None)
     if given is not None:
@@ -119,7 +132,7 @@ def run(args) -> int:
     try:
         cfg = rollout_config_from_args(args)
     except (ValueError, TaskSelectionError) as exc:
-        console.print(f"[red]error:[/red] {exc}")
+        console.print(f"[red]error:[/red] {cli_message(exc)}")
         return 2
     try:
         summary = run_rollout(cfg, progress=not args.no_progress)

@@ -143,14 +143,15 @@ def run(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from sim_worker.cli import rollout_config_from_args
+    from agentic_exec.settings_cli import name_flags
+    from sim_worker.cli import cli_message, rollout_config_from_args
 
     console = Console(stderr=True)
     try:
         rollout = rollout_config_from_args(args, default_name="collect")
         cfg = CollectConfig(rollout=rollout, successes=args.successes, max_episodes=args.max_episodes, out_dir=args.out)
     except ValueError as exc:
-        console.print(f"[red]error:[/red] {exc}")
+        console.print(f"[red]error:[/red] {name_flags(cli_message(exc), CollectConfig)}")
         return 2
     try:
         report = collect_references(cfg, progress=not args.no_progress)

@@ -11,11 +11,13 @@ from __future__ import annotations
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from pydantic import Field
 
+from agentic_exec.config import Config
 from agentic_exec.observation import Observation
 from agentic_exec.suites import SETTLE_STEPS, STEP_BUDGETS, TaskSelectionError, init_states, task_info
 from sim_worker import speedups
@@ -34,38 +36,51 @@ CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
 
 
-@dataclass
-class LiberoEnvConfig:
-    """Which task to run and what to observe. Validated on construction."""
+class LiberoEnvConfig(Config):
+    """Which task to run and what to observe. `LiberoEnvConfig(suite, task_index, **options)`."""
 
     suite: str
+    """LIBERO suite."""
     task_index: int
-    #: camera name ("agentview", "wrist") -> (height, width); empty = state only.
-    cameras: dict[str, tuple[int, int]] = field(default_factory=dict)
-    #: Put privileged simulator state (object poses) into each Observation.
+    """Task index within the suite."""
+    cameras: dict[str, tuple[int, int]] = Field(default_factory=dict)
+    """Camera name ("agentview", "wrist") -> (height, width); empty = state only."""
     privileged: bool = False
+    """Put privileged simulator state (object poses) into each Observation."""
     settle_steps: int = SETTLE_STEPS
-    #: Control steps after settling before truncation; None = the suite's budget.
-    max_steps: int | None = None
+    """No-op steps after a reset, before the episode starts."""
+    max_steps: int = None  # type: ignore[assignment]  # filled in by _budget
+    """Control steps after settling before truncation; default the suite's budget."""
     contact_threshold_n: float = DEFAULT_THRESHOLD_N
-    #: Bit-identical faster stepping (`sim_worker/speedups.py`), state-only envs only. Resolved here:
-    #: False when the environment variable AGENTIC_EXEC_SPEEDUPS=0 is set.
+    """Contact-flag threshold on the wrist force, newtons (resting bias removed)."""
     speedups: bool = True
+    """Bit-identical faster stepping (`sim_worker/speedups.py`), state-only envs only. Resolved on
+    construction: False when the environment variable AGENTIC_EXEC_SPEEDUPS=0 is set."""
 
-    def __post_init__(self):
-        self.speedups = bool(self.speedups) and speedups.enabled_by_environment()
-        if self.suite not in STEP_BUDGETS:
-            raise TaskSelectionError(f"unknown suite {self.suite!r}; choose one of {', '.join(STEP_BUDGETS)}")
+    def __init__(self, suite: str | None = None, task_index: int | None = None, /, **data: Any):
+        if suite is not None:
+            data["suite"] = suite
+        if task_index is not None:
+            data["task_index"] = task_index
+        # TaskSelectionError, not a ValidationError: callers tell a bad selection from bad settings
+        if data.get("suite") not in STEP_BUDGETS:
+            raise TaskSelectionError(f"unknown suite {data.get('suite')!r}; choose one of {', '.join(STEP_BUDGETS)}")
+        if data.get("max_steps") is None:
+            data["max_steps"] = STEP_BUDGETS[data["suite"]]
+        data["speedups"] = bool(data.get("speedups", True)) and speedups.enabled_by_environment()
+        super().__init__(**data)
+
+    def check(self) -> list[str]:
+        problems = []
         unknown = set(self.cameras) - set(CAMERAS)
         if unknown:
-            raise ValueError(f"unknown cameras {sorted(unknown)}; available: {sorted(CAMERAS)}")
+            problems.append(f"unknown cameras {sorted(unknown)}; available: {sorted(CAMERAS)}")
         sizes = {tuple(v) for v in self.cameras.values()}
         if len(sizes) > 1:
-            raise ValueError(f"all cameras must share one size (robosuite renders them alike); got {sorted(sizes)}")
-        if self.max_steps is None:
-            self.max_steps = STEP_BUDGETS[self.suite]
+            problems.append(f"all cameras must share one size (robosuite renders them alike); got {sorted(sizes)}")
         if self.max_steps <= 0 or self.settle_steps < 0:
-            raise ValueError("max_steps must be > 0 and settle_steps >= 0")
+            problems.append("max_steps must be > 0 and settle_steps >= 0")
+        return problems
 
 
 class LiberoEnv(gym.Env):

@@ -22,8 +22,8 @@ import pytest
 
 from services.backends.scripted.backend import ScriptedBackend
 from sim_worker import speedups
+from sim_worker.action_queue import ActionQueue
 from sim_worker.env import LiberoEnv, LiberoEnvConfig
-from sim_worker.policy import ActionQueue, LocalActionSource
 
 pytestmark = pytest.mark.slow
 
@@ -117,7 +117,7 @@ def test_scripted_expert_episode_is_bit_identical(pair, noise):
     init_state, seed = (0, 5) if noise == 0.0 else (3, 11)
     queues = []
     for env in pair:
-        source = LocalActionSource(ScriptedBackend(noise=noise))
+        source = ScriptedBackend(noise=noise)
         source.reset(f"{env.task.task_id}/{init_state}/{seed}", env.task.task_id, seed)
         queues.append(ActionQueue(source))
     outs = [_reset(env, init_state, seed) for env in pair]
