@@ -114,14 +114,15 @@ class Learner:
                     final_privileged=e.final_privileged if self.network.config.privileged_dim else None,
                 )
             )
-        batch = ppo.make_batch(batch_episodes, self.network, self.rewards, self.cfg)
-        metrics = ppo.ppo_update(self.network, self.optimizer, batch, self.cfg, self.torch_rng)
-        # After the update, not before: the behaviour log-probs were computed with the old
-        # statistics, and PPO's first ratio must be 1. The next version acts with the new ones.
+        # Before the update (docs/training.md, Input normaliser): PPO's clipping then covers the
+        # whole change from the policy that collected the batch to the one published, statistics
+        # shift included.
         self.network.update_normalizer(
             np.concatenate([e.obs for e in episodes]),
             np.concatenate([e.privileged for e in episodes]) if self.network.config.privileged_dim else None,
         )
+        batch = ppo.make_batch(batch_episodes, self.network, self.rewards, self.cfg)
+        metrics = ppo.ppo_update(self.network, self.optimizer, batch, self.cfg, self.torch_rng)
         n = len(batch)
         self.state.version += 1
         self.state.updates += 1

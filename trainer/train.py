@@ -70,6 +70,7 @@ class TrainConfig(Config):
 def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     from tqdm import tqdm
 
+    import sim_worker.env  # noqa: F401 - quiets robosuite's import-time warnings before anything loads LIBERO
     from agentic_exec.method.references import library_filename
     from agentic_exec.processes import started_process
     from sim_worker.collect import CollectConfig, collect_references

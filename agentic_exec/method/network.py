@@ -137,7 +137,7 @@ class ActorCritic(nn.Module):
     def update_normalizer(self, obs, privileged=None) -> None:
         """Merge a batch of raw inputs (obs [N, obs_dim], privileged [N, P] when P > 0; tensors or
         arrays) into the normalisers' running statistics. The trainer calls this once per batch
-        (after `ppo_update`, so PPO's first ratio is exactly 1); inference never does, so a
+        (before `ppo_update`: docs/training.md, Input normaliser); inference never does, so a
         deployed policy's behaviour is fixed by its checkpoint."""
         if self.config.privileged_dim and privileged is None:
             raise ValueError(f"update_normalizer needs the privileged batch ({self.config.privileged_dim} features)")

@@ -49,7 +49,7 @@ class PPOConfig(Config):
     carries the outcome back over the ~20 decisions in which a recovery decides it."""
     update_epochs: int = 16
     """Passes over each batch. Each decision costs K simulator steps, so data is dear and is
-    reused; 4 passes with 4 minibatches keep approx_kl near 0.01 at lr 1e-4."""
+    reused; at lr 1e-4 even 16 passes keep approx_kl near 0.001 per update (docs/training.md)."""
     num_minibatches: int = 4
     """Shuffled minibatches per epoch; the minibatch size is ceil(N / num_minibatches) so
     batches of whole episodes (N varies) need no padding."""
