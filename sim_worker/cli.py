@@ -59,7 +59,7 @@ def add_rollout_options(p: argparse.ArgumentParser) -> None:
     for flag, name, kind in (("--workers", "workers", int), ("--seed", "seed", int)):
         default, help_text = _field(name)
         p.add_argument(flag, type=kind, default=default, help=help_text)
-    p.add_argument("--policy-server", metavar="HOST:PORT", help=_field("policy_server")[1])
+    p.add_argument("--policy-server", metavar="HOST:PORT|URL", help=_field("policy_server")[1])
     p.add_argument("--backend", default=_field("backend")[0], help=_field("backend")[1])
     p.add_argument(
         "--option", action="append", default=[], metavar="KEY=VALUE", help="backend option, repeatable (e.g. noise=0)"

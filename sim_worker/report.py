@@ -63,6 +63,9 @@ def print_report(summary: dict, console: Console | None = None, episodes: list[d
     if summary.get("supervisor") and episodes and len(episodes) <= 40:
         console.print(episode_table(episodes))
     console.print(success_table(summary))
+    policy = summary.get("policy")
+    if policy:
+        console.print(f"policy: {policy['backend']} {policy['version']} ({policy['description']})")
     startup = summary.get("worker_startup") or []
     if startup:
         first = startup[0]

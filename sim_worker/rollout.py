@@ -45,7 +45,8 @@ class RolloutConfig(Config):
     workers: int = Field(default_factory=lambda: min(4, os.cpu_count() or 1))
     """Parallel simulation worker processes (default: the cores, at most 4); 0 runs every episode in this process."""
     policy_server: str | None = None
-    """HOST:PORT of a running action server; None starts one in this process."""
+    """HOST:PORT of a running action server, or another policy server: openpi://HOST:PORT, openvla://HOST:PORT,
+    lerobot:///PATH (docs/adapters.md); None starts an action server in this process."""
     backend: str = "scripted"
     """Backend of the action server started here."""
     backend_options: dict[str, Any] = Field(default_factory=dict)
@@ -101,6 +102,13 @@ class RolloutConfig(Config):
                 check_backend(self.backend)
             except ValueError as exc:
                 problems.append(str(exc))
+        else:
+            from services.adapters import parse_target
+
+            try:
+                parse_target(self.policy_server)
+            except ValueError as exc:
+                problems.append(str(exc))
         return problems
 
 
@@ -122,9 +130,10 @@ def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
 
 
 def _connect(target: str, timeout_s: float):
-    from services.action_server.client import RemoteBackend
+    """The policy at `target`: our ActionServer (HOST:PORT) or an adapter (openpi://, openvla://, lerobot://)."""
+    from services.adapters import backend_for_target
 
-    return RemoteBackend(target, timeout_s=timeout_s)
+    return backend_for_target(target, timeout_s=timeout_s)
 
 
 def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, supervisor_target: str | None = None) -> None:
@@ -154,7 +163,8 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, superv
                         )
                     )
                     env_task = spec.task_index
-                    emit("startup", {"worker": worker_id, "connect_s": connect_s, **env.timings})
+                    policy = {"backend": meta.backend, "version": meta.version, "description": meta.description}
+                    emit("startup", {"worker": worker_id, "connect_s": connect_s, "policy": policy, **env.timings})
                 record = run_episode(env, source, spec, cfg.disturbance, supervisor=link, explore=cfg.explore)
                 if cfg.save_episodes:
                     record.save(RunDir(cfg.run_dir).episodes)
@@ -339,6 +349,7 @@ def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wal
         "successes": sum(r["success"] for r in results),
         "success_rate": sum(r["success"] for r in results) / n if n else 0.0,
         "per_task": per_task,
+        "policy": startups[0].get("policy") if startups else None,
         "supervisor": cfg.supervisor or cfg.supervisor_server,
         "recoveries": {m: sum(r["recoveries"][m] for r in results) for m in RECOVERY_MODE_NAMES},
         "wall_s": wall_s,

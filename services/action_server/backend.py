@@ -30,6 +30,11 @@ BackendFactory = Callable[..., PolicyBackend]
 _REGISTRY: dict[str, str | BackendFactory] = {
     "scripted": "services.backends.scripted.backend:ScriptedBackend",
     "constant": "services.backends.constant:ConstantBackend",
+    # Adapters for policy servers people already run (services.adapters): `serve --backend openpi`
+    # re-exposes one as an ActionServer.
+    "openpi": "services.adapters.openpi:OpenpiBackend",
+    "openvla": "services.adapters.openvla:OpenVLABackend",
+    "lerobot": "services.adapters.lerobot:LeRobotBackend",
 }
 
 

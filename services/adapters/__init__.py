@@ -43,7 +43,12 @@ REFUSED = {
 
 class RemotePolicyError(RuntimeError):
     """A policy server failed or could not be reached; the message names the server and carries
-    its own error text. Raised instead of returning an action."""
+    its own error text (`server_message` keeps all of it, e.g. a full traceback). Raised instead
+    of returning an action."""
+
+    def __init__(self, message: str, server_message: str = "") -> None:
+        super().__init__(message)
+        self.server_message = server_message
 
 
 def parse_target(target: str) -> tuple[str | None, dict[str, Any]]:

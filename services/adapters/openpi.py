@@ -186,7 +186,7 @@ class OpenpiBackend(PolicyBackend):
             self._drop()
             text = str(exc).removeprefix("Error in inference server:").strip()
             log.error("openpi server at %s failed:\n%s", self.url, text)
-            raise RemotePolicyError(f"openpi server at {self.url} failed: {quote(text)}") from None
+            raise RemotePolicyError(f"openpi server at {self.url} failed: {_last_line(text)}", quote(text)) from None
         except OSError as exc:
             self._drop()
             raise RemotePolicyError(f"openpi server at {self.url}: {type(exc).__name__}: {exc}") from None
@@ -204,6 +204,12 @@ class OpenpiBackend(PolicyBackend):
     def close(self) -> None:
         with self._lock:
             self._drop()
+
+
+def _last_line(text: str) -> str:
+    """The last non-empty line of a traceback: the exception the server raised."""
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[-1] if lines else "(no message)"
 
 
 def _close_text(exc) -> str:
