@@ -21,7 +21,9 @@ The protocol is openpi's websocket one, spoken through the `openpi-client` packa
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import socket
 import threading
 
 import numpy as np
@@ -166,15 +168,21 @@ class OpenpiBackend(PolicyBackend):
             self._client = self._connect(self.settings.timeout_s)
         client, expired = self._client, threading.Event()
 
-        def expire():  # closing the socket wakes the blocked receive with ConnectionClosed
+        def expire():
+            # Shut the socket down rather than close() the websocket: a graceful close waits for
+            # the silent server's close frame (close_timeout) while receive stays blocked.
             expired.set()
-            client._ws.close()
+            with contextlib.suppress(OSError):
+                client._ws.socket.shutdown(socket.SHUT_RDWR)
 
         timer = threading.Timer(self.settings.timeout_s, expire)
         timer.daemon = True
         timer.start()
         try:
-            return client.infer(request)
+            reply = client.infer(request)
+            if expired.is_set():  # answered while the deadline shut the socket down: too late all the same
+                raise ConnectionClosed(None, None)
+            return reply
         except ConnectionClosed as exc:
             self._drop()
             if expired.is_set():
