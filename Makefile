@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml
 	# The CPU build on local disk; a looser spec would pull a multi-GB CUDA build.
 	$(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -e ".[sim,dev]"
+	# openpi's client, for the openpi adapter: without its numpy<2 pin (pyproject's adapters extra).
+	$(PY) -m pip install --quiet --no-deps openpi-client==0.1.2
 	$(PY) -m sim_worker.warmup
 	touch $(STAMP)
 
@@ -39,6 +41,7 @@ bench: setup
 	$(PY) benchmarks/bench_steps_per_second.py
 	$(PY) benchmarks/bench_supervisor.py
 	$(PY) benchmarks/bench_trainer.py
+	$(PY) benchmarks/bench_adapters.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -84,14 +84,16 @@ def center_crop(image: np.ndarray, scale: float = CROP_AREA) -> np.ndarray:
     offset = (1.0 - side) / 2.0
     ys = _crop_grid(offset, offset + side, height, height)
     xs = _crop_grid(offset, offset + side, width, width)
-    pixels = image.astype(np.float32) / 255.0
-    y0 = np.floor(ys).astype(int)
-    x0 = np.floor(xs).astype(int)
+    pixels = image.astype(np.float32) / np.float32(255.0)
+    y0, x0 = np.floor(ys).astype(int), np.floor(xs).astype(int)
     y1, x1 = np.minimum(y0 + 1, height - 1), np.minimum(x0 + 1, width - 1)
-    dy, dx = (ys - y0)[:, None, None], (xs - x0)[None, :, None]
-    top = pixels[y0][:, x0] * (1 - dx) + pixels[y0][:, x1] * dx
-    bottom = pixels[y1][:, x0] * (1 - dx) + pixels[y1][:, x1] * dx
-    sampled = np.clip(top * (1 - dy) + bottom * dy, 0.0, 1.0)
+    dy = (ys - y0).astype(np.float32)[:, None, None]
+    dx = (xs - x0).astype(np.float32)[None, :, None]
+    # As the TF kernel: interpolate along x first, then between the two rows along y.
+    left = pixels[:, x0]
+    across = left + (pixels[:, x1] - left) * dx
+    top = across[y0]
+    sampled = np.clip(top + (across[y1] - top) * dy, 0.0, 1.0)
     # convert_image_dtype(float -> uint8, saturate=True) multiplies by 255.5 and truncates.
     return np.clip(sampled * 255.5, 0, 255).astype(np.uint8)
 

@@ -58,8 +58,8 @@ class OpenpiSettings(Config):
     """Side of the square camera images asked of the env."""
     timeout_s: float = Field(default=10.0, gt=0)
     """Deadline of each inference, seconds (raise it for a server that compiles on its first call)."""
-    ready_timeout_s: float = Field(default=30.0, gt=0)
-    """How long to wait for GET /healthz to answer at start-up, seconds."""
+    ready_timeout_s: float | None = Field(default=None, gt=0)
+    """How long to wait for GET /healthz to answer at start-up, seconds; None: 3 x timeout_s."""
     api_key: str | None = None
     """Sent as `Authorization: Api-Key ...` when set."""
     name: str = Field(default="openpi", min_length=1)
@@ -113,7 +113,7 @@ class OpenpiBackend(PolicyBackend):
         self.url = f"{scheme}://{self.host}:{self.port}"
         self._episodes = Episodes(self.settings.name)
         self._lock = threading.Lock()
-        self._client = self._connect(self.settings.ready_timeout_s)
+        self._client = self._connect(self.settings.ready_timeout_s or 3 * self.settings.timeout_s)
         self.server_metadata = dict(self._client.get_server_metadata() or {})
         self.replan_steps = int(self.settings.replan_steps or self.server_metadata.get("replan_steps", 0) or 0)
         self.replan_steps = self.replan_steps or DEFAULT_REPLAN_STEPS

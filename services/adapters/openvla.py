@@ -55,8 +55,8 @@ class OpenVLASettings(Config):
     """Side of the square camera image asked of the env."""
     timeout_s: float = Field(default=10.0, gt=0)
     """Deadline of each request, seconds."""
-    ready_timeout_s: float = Field(default=30.0, gt=0)
-    """How long to wait for the server to answer HTTP at start-up, seconds."""
+    ready_timeout_s: float | None = Field(default=None, gt=0)
+    """How long to wait for the server to answer HTTP at start-up, seconds; None: 3 x timeout_s."""
     name: str = Field(default="openvla", min_length=1)
     """Backend name reported in metadata (episode records, the live page, reference libraries)."""
 
@@ -103,7 +103,8 @@ class OpenVLABackend(PolicyBackend):
         self._episodes = Episodes(self.settings.name)
         self._lock = threading.Lock()
         self._connection: http.client.HTTPConnection | None = None
-        wait_for_http("OpenVLA server", self.host, self.port, "/act", self.settings.ready_timeout_s)
+        ready_s = self.settings.ready_timeout_s or 3 * self.settings.timeout_s
+        wait_for_http("OpenVLA server", self.host, self.port, "/act", ready_s)
 
     def metadata(self) -> BackendMetadata:
         size = (self.settings.render_size, self.settings.render_size)
