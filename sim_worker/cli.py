@@ -66,6 +66,9 @@ def add_rollout_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--run-dir", type=Path, help="output directory (default runs/<time>-<command>-<suite>)")
     p.add_argument("--call-timeout", type=float, default=_field("call_timeout_s")[0], help=_field("call_timeout_s")[1])
+    p.add_argument(
+        "--reconnect", type=float, default=_field("reconnect_s")[0], metavar="SECONDS", help=_field("reconnect_s")[1]
+    )
     p.add_argument("--max-steps", type=int, help="step budget per episode (default: the suite's, e.g. 220)")
     p.add_argument("--no-save-episodes", action="store_true", help="skip the per-episode .npz files")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -91,6 +94,7 @@ def rollout_config_from_args(args, default_name: str = "rollout"):
         seed=args.seed,
         run_dir=run_dir,
         call_timeout_s=args.call_timeout,
+        reconnect_s=args.reconnect,
         save_episodes=not args.no_save_episodes,
         max_steps=args.max_steps,
         supervisor=getattr(args, "supervisor", None),

@@ -10,11 +10,8 @@ from __future__ import annotations
 import json
 import logging
 import math
-import multiprocessing as mp
 import os
-import queue
 import time
-import traceback
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +53,11 @@ class RolloutConfig(Config):
     """Output directory (default runs/<time>-rollout-<suite>)."""
     call_timeout_s: float = 10.0
     """Deadline of every call to the action server, seconds."""
+    reconnect_s: float = Field(default=60.0, gt=0)
+    """Seconds a worker waits for an action server or supervisor that went away (restarting the episode it was
+    running) or that is not up yet, before the run fails."""
+    worker_restarts: int = Field(default=10, ge=0)
+    """Worker processes that died without reporting (killed) are replaced, at most this many times per run."""
     save_episodes: bool = True
     """Write one .npz per episode."""
     max_steps: int | None = None
@@ -121,22 +123,41 @@ def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
     return jobs
 
 
-def _connect(target: str, timeout_s: float):
+def _connect(target: str, timeout_s: float, ready_timeout_s: float):
     from services.action_server.client import RemoteBackend
 
-    return RemoteBackend(target, timeout_s=timeout_s)
+    return RemoteBackend(target, timeout_s=timeout_s, ready_timeout_s=ready_timeout_s)
 
 
 def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, supervisor_target: str | None = None) -> None:
-    """Run jobs one after another, emitting ("startup"|"episode", payload) events."""
+    """Run jobs one after another, emitting ("startup"|"episode", payload) events.
+
+    An episode interrupted by a lost action server or supervisor is run again from its start
+    once they answer (sim_worker.reconnect); only finished episodes are saved and emitted."""
     from sim_worker.env import LiberoEnv, LiberoEnvConfig
+    from sim_worker.reconnect import run_surviving
     from sim_worker.supervision import SupervisorLink
 
     t0 = time.perf_counter()
-    source = _connect(target, cfg.call_timeout_s)
-    meta = source.metadata()
-    link = SupervisorLink(supervisor_target, cfg.call_timeout_s) if supervisor_target else None
+    source = _connect(target, cfg.call_timeout_s, cfg.reconnect_s)
+    link = None
+    try:
+        meta = source.metadata()
+        link = (
+            SupervisorLink(supervisor_target, cfg.call_timeout_s, ready_timeout_s=cfg.reconnect_s)
+            if supervisor_target
+            else None
+        )
+    except BaseException:
+        source.close()
+        raise
     connect_s = time.perf_counter() - t0
+
+    def wait_for_services(timeout_s: float) -> None:
+        source.client.wait_ready(timeout_s=timeout_s)
+        if link is not None:
+            link.wait_ready(timeout_s)
+
     env, env_task = None, None
     try:
         for job in jobs:
@@ -155,7 +176,14 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, superv
                     )
                     env_task = spec.task_index
                     emit("startup", {"worker": worker_id, "connect_s": connect_s, **env.timings})
-                record = run_episode(env, source, spec, cfg.disturbance, supervisor=link, explore=cfg.explore)
+                record = run_surviving(
+                    lambda spec=spec, env=env: run_episode(
+                        env, source, spec, cfg.disturbance, supervisor=link, explore=cfg.explore
+                    ),
+                    wait_for_services,
+                    cfg.reconnect_s,
+                    f"episode {spec.episode_id}",
+                )
                 if cfg.save_episodes:
                     record.save(RunDir(cfg.run_dir).episodes)
                 if emit("episode", record.summary()):
@@ -166,40 +194,6 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, superv
         if link is not None:
             link.close()
         source.close()
-
-
-def _worker_main(
-    worker_id: int, target: str, supervisor_target: str | None, cfg: RolloutConfig, jobs: mp.Queue, events: mp.Queue
-) -> None:
-    logging.basicConfig(level=logging.WARNING)
-    import sim_worker.env  # noqa: F401 - quiets robosuite's import-time warnings before LIBERO loads it
-
-    t0 = time.perf_counter()
-    import libero.libero.envs  # noqa: F401 - timed: LIBERO, robosuite and MuJoCo import (sim_worker.env, imported with this module, quiets robosuite first)
-
-    import_s = time.perf_counter() - t0
-
-    def emit(kind, payload):
-        if kind == "startup":
-            payload["import_s"] = import_s
-        events.put((kind, payload))
-
-    def pending():
-        while True:
-            try:
-                yield jobs.get_nowait()
-            except queue.Empty:
-                return
-
-    try:
-        # One connection and one env per task for the worker's whole life, not per job.
-        run_jobs(worker_id, target, pending(), cfg, emit, supervisor_target)
-    except BaseException as exc:  # reported to the coordinator, which stops the run
-        events.put(
-            ("error", {"worker": worker_id, "error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc()})
-        )
-    finally:
-        events.put(("done", {"worker": worker_id}))
 
 
 class RolloutError(RuntimeError):
@@ -218,7 +212,8 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True, until=None) -> dict:
     run_dir = RunDir(cfg.run_dir).create()
     jobs = plan_jobs(cfg)
     total = sum(len(j) for j in jobs)
-    results, startups = [], []
+    results, jobs = resume(cfg, run_dir, jobs)
+    startups = []
     with local_services(
         policy_server=cfg.policy_server,
         backend=cfg.backend,
@@ -232,8 +227,15 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True, until=None) -> dict:
         run_dir.write_json(
             run_dir.config, {**cfg.to_dict(), "policy_server": target, "supervisor_server": supervisor_target}
         )
-        episodes_log = run_dir.episodes_log.open("w")
-        bar = tqdm(total=total, desc=f"{cfg.suite} rollout", unit="ep", disable=not progress, dynamic_ncols=True)
+        episodes_log = run_dir.episodes_log.open("a")
+        bar = tqdm(
+            total=total,
+            initial=len(results),
+            desc=f"{cfg.suite} rollout",
+            unit="ep",
+            disable=not progress,
+            dynamic_ncols=True,
+        )
         t0 = time.perf_counter()
 
         def on_event(kind, payload) -> bool:
@@ -249,7 +251,9 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True, until=None) -> dict:
             return False
 
         try:
-            if cfg.workers == 0:
+            if not jobs:
+                pass
+            elif cfg.workers == 0:
                 try:
                     run_jobs(0, target, jobs, cfg, on_event, supervisor_target)
                 except _Stop:
@@ -266,52 +270,61 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True, until=None) -> dict:
     return summary
 
 
+#: Settings that decide which episodes a run holds and how they ran; a resumed run must match them.
+_RUN_IDENTITY = ("suite", "seed", "disturbance", "max_steps", "explore", "supervisor", "backend_options")
+
+
+def resume(cfg: RolloutConfig, run_dir: RunDir, jobs: list[list[EpisodeSpec]]) -> tuple[list[dict], list]:
+    """(episodes already finished in `run_dir`, the jobs left to run).
+
+    A run directory whose episodes.jsonl holds rows is resumed: planned episodes found there
+    (by episode id; seeds are the same on every run, see episode_seed) are kept and not run
+    again. A torn last line (the run was killed while writing it) is dropped; the log is
+    rewritten with the kept rows so appends start on a fresh line. RolloutError when the
+    directory holds a run with other settings."""
+    if not run_dir.episodes_log.exists():
+        return [], jobs
+    if run_dir.config.exists():
+        try:
+            before = json.loads(run_dir.config.read_text())
+        except json.JSONDecodeError:
+            before = {}
+        now = cfg.to_dict()
+        changed = [k for k in _RUN_IDENTITY if k in before and before[k] != now[k]]
+        if changed:
+            raise RolloutError(
+                f"{run_dir.path} holds a run with other settings ({', '.join(changed)}); "
+                "resume it with the same settings or choose another --run-dir"
+            )
+    planned = {s.episode_id for job in jobs for s in job}
+    kept: dict[str, dict] = {}
+    for line in run_dir.episodes_log.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and row.get("episode_id") in planned:
+            kept.setdefault(row["episode_id"], row)
+    tmp = run_dir.episodes_log.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in kept.values()))
+    os.replace(tmp, run_dir.episodes_log)
+    if kept:
+        log.warning("resuming %s: %d of %d episodes already finished", run_dir.path, len(kept), len(planned))
+    left = [[s for s in job if s.episode_id not in kept] for job in jobs]
+    return list(kept.values()), [job for job in left if job]
+
+
 class _Stop(Exception):
     """`until()` said stop (in-process runs)."""
 
 
 def _run_parallel(cfg: RolloutConfig, target: str, supervisor_target: str | None, jobs, on_event) -> None:
-    # spawn, not fork: the parent holds gRPC threads, which do not survive a fork.
-    ctx = mp.get_context("spawn")
-    job_queue, events = ctx.Queue(), ctx.Queue()
-    for job in jobs:
-        job_queue.put(job)
-    n = min(cfg.workers, len(jobs))
-    procs = [
-        ctx.Process(target=_worker_main, args=(i, target, supervisor_target, cfg, job_queue, events), daemon=True)
-        for i in range(n)
-    ]
-    for p in procs:
-        p.start()
-    done, error = 0, None
+    from sim_worker.worker_pool import PoolError, run_pool
+
     try:
-        while done < n:
-            try:
-                kind, payload = events.get(timeout=1.0)
-            except queue.Empty:
-                if not any(p.is_alive() for p in procs):
-                    error = error or {"error": "all workers exited without reporting (killed?)", "trace": ""}
-                    break
-                continue
-            if kind == "done":
-                done += 1
-            elif kind == "error":
-                error = error or payload
-                for p in procs:
-                    p.terminate()
-                break
-            elif on_event(kind, payload):
-                for p in procs:
-                    p.terminate()
-                break
-    finally:
-        for p in procs:
-            p.join(timeout=5)
-            if p.is_alive():
-                p.kill()
-    if error:
-        log.debug("worker trace:\n%s", error.get("trace", ""))
-        raise RolloutError(f"{error['error']} (action server {target})")
+        run_pool(jobs, cfg.workers, (target, supervisor_target, cfg), on_event, max_restarts=cfg.worker_restarts)
+    except PoolError as exc:
+        raise RolloutError(f"{exc} (action server {target})") from exc
 
 
 def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wall_s: float) -> dict:

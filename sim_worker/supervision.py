@@ -85,7 +85,16 @@ class SupervisorLink:
         self._sequence = itertools.count()
         self._channel = grpc.insecure_channel(target, options=channel_options(max_message_bytes))
         self._stub = supervisor_pb2_grpc.SupervisorStub(self._channel)
-        deadline = time.monotonic() + (3 * timeout_s if ready_timeout_s is None else ready_timeout_s)
+        try:
+            self.wait_ready(3 * timeout_s if ready_timeout_s is None else ready_timeout_s)
+        except SupervisorError:
+            self._channel.close()
+            raise
+
+    def wait_ready(self, timeout_s: float) -> None:
+        """Wait up to `timeout_s` for the supervisor to answer GetConfig (retried while it is
+        UNAVAILABLE, e.g. restarting) and keep its config; SupervisorError when it does not."""
+        deadline = time.monotonic() + timeout_s
         while True:
             try:
                 self.config = self._stub.GetConfig(
@@ -93,11 +102,10 @@ class SupervisorLink:
                     timeout=max(deadline - time.monotonic(), 0.1),
                     wait_for_ready=True,
                 )
-                break
+                return
             except grpc.RpcError as exc:
                 if exc.code() not in _RETRIABLE or time.monotonic() >= deadline:
-                    self._channel.close()
-                    raise SupervisorError(f"supervisor {target}: {exc.code().name}: {exc.details()}") from exc
+                    raise SupervisorError(f"supervisor {self.target}: {exc.code().name}: {exc.details()}") from exc
                 time.sleep(0.1)
 
     @property
