@@ -1,18 +1,34 @@
-"""What every agentic-exec gRPC server does the same way: standard health and reflection
-services, binding with a clear error, and running until SIGTERM/SIGINT with a graceful drain."""
+"""What every agentic-exec gRPC server and client does the same way: standard health and
+reflection services, binding with a clear error, optional TLS, and running until SIGTERM/SIGINT
+with a graceful drain.
+
+TLS. A server serves TLS when it has a certificate and key: its settings' tls_cert / tls_key
+(`--tls-cert`, `--tls-key`), else AGENTIC_EXEC_TLS_CERT / AGENTIC_EXEC_TLS_KEY. With a client
+CA as well (tls_client_ca, else AGENTIC_EXEC_TLS_CLIENT_CA) it requires client certificates
+that CA signed (mutual TLS). A client (`open_channel`) speaks TLS when AGENTIC_EXEC_TLS_CA
+names the CA bundle that signed the servers; it then presents AGENTIC_EXEC_TLS_CERT / _KEY when
+both are set, for servers that require mutual TLS. AGENTIC_EXEC_TLS_SERVER_NAME overrides the
+name checked against the server's certificate (a certificate issued for a service name,
+reached through another address). A TLS server refuses plaintext clients and vice versa.
+"""
 
 from __future__ import annotations
 
+import ipaddress
 import logging
+import os
 import signal
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Annotated
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 from pydantic import AfterValidator
+
+from agentic_exec.config import Config
 
 log = logging.getLogger(__name__)
 
@@ -67,11 +83,101 @@ def add_standard_services(server: grpc.Server, service_name: str) -> health.Heal
     return health_servicer
 
 
-def bind(server: grpc.Server, host: str, port: int) -> int:
-    """Bind host:port (0: a free port) and return the port bound; RuntimeError when it cannot."""
+def is_loopback(host: str) -> bool:
+    """True for an address only this machine reaches (127.0.0.0/8, ::1, localhost)."""
+    host = host.strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve to anything
+        return False
+
+
+TLS_ENV = {
+    "cert": "AGENTIC_EXEC_TLS_CERT",
+    "key": "AGENTIC_EXEC_TLS_KEY",
+    "ca": "AGENTIC_EXEC_TLS_CA",
+    "client_ca": "AGENTIC_EXEC_TLS_CLIENT_CA",
+    "server_name": "AGENTIC_EXEC_TLS_SERVER_NAME",
+}
+
+
+class TlsServerSettings(Config):
+    """The TLS fields every server's settings carry (module docstring)."""
+
+    tls_cert: Path | None = None
+    """PEM certificate chain of the gRPC server (TLS); None: AGENTIC_EXEC_TLS_CERT, else plaintext."""
+    tls_key: Path | None = None
+    """PEM private key of tls_cert; None: AGENTIC_EXEC_TLS_KEY."""
+    tls_client_ca: Path | None = None
+    """PEM CA bundle; clients must present a certificate it signed (mutual TLS); None: AGENTIC_EXEC_TLS_CLIENT_CA,
+    else no client certificate is asked for."""
+
+    def server_credentials(self, environ: Mapping[str, str] | None = None) -> grpc.ServerCredentials | None:
+        return server_credentials(self.tls_cert, self.tls_key, self.tls_client_ca, environ)
+
+
+def _read(path: str | Path, what: str) -> bytes:
+    try:
+        return Path(path).read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot read the TLS {what} {path}: {exc.strerror or exc}") from exc
+
+
+def server_credentials(
+    cert: Path | None = None,
+    key: Path | None = None,
+    client_ca: Path | None = None,
+    environ: Mapping[str, str] | None = None,
+) -> grpc.ServerCredentials | None:
+    """TLS credentials of a server from the given files, else the environment; None: plaintext.
+    ValueError when only one of certificate and key is given or a file cannot be read."""
+    env = os.environ if environ is None else environ
+    cert = cert or env.get(TLS_ENV["cert"]) or None
+    key = key or env.get(TLS_ENV["key"]) or None
+    client_ca = client_ca or env.get(TLS_ENV["client_ca"]) or None
+    if cert is None and key is None:
+        if client_ca is not None:
+            raise ValueError("a TLS client CA needs the server's own certificate and key (tls_cert, tls_key)")
+        return None
+    if cert is None or key is None:
+        raise ValueError("TLS needs both a certificate and its key (tls_cert and tls_key)")
+    root = _read(client_ca, "client CA") if client_ca is not None else None
+    return grpc.ssl_server_credentials(
+        [(_read(key, "key"), _read(cert, "certificate"))],
+        root_certificates=root,
+        require_client_auth=root is not None,
+    )
+
+
+def open_channel(target: str, options: list, environ: Mapping[str, str] | None = None) -> grpc.Channel:
+    """A channel to `target` with `options`: TLS when AGENTIC_EXEC_TLS_CA is set (module
+    docstring), else plaintext."""
+    env = os.environ if environ is None else environ
+    ca = env.get(TLS_ENV["ca"])
+    if not ca:
+        return grpc.insecure_channel(target, options=options)
+    cert, key = env.get(TLS_ENV["cert"]), env.get(TLS_ENV["key"])
+    credentials = grpc.ssl_channel_credentials(
+        root_certificates=_read(ca, "CA"),
+        private_key=_read(key, "key") if cert and key else None,
+        certificate_chain=_read(cert, "certificate") if cert and key else None,
+    )
+    if name := env.get(TLS_ENV["server_name"]):
+        options = [*options, ("grpc.ssl_target_name_override", name)]
+    return grpc.secure_channel(target, credentials, options=options)
+
+
+def bind(server: grpc.Server, host: str, port: int, credentials: grpc.ServerCredentials | None = None) -> int:
+    """Bind host:port (0: a free port), with TLS when `credentials` are given, and return the
+    port bound; RuntimeError when it cannot."""
     address = format_address(host, port)
     try:
-        bound = server.add_insecure_port(address)
+        if credentials is not None:
+            bound = server.add_secure_port(address, credentials)
+        else:
+            bound = server.add_insecure_port(address)
     except RuntimeError as exc:  # recent grpcio raises; older ones return 0
         raise RuntimeError(f"cannot bind {address}: {exc}") from exc
     if bound == 0:

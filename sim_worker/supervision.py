@@ -22,7 +22,7 @@ import numpy as np
 from agentic_exec.contract import ExecutionMode, Pose
 from agentic_exec.tensor import decode_tensor, encode_tensor
 from agentic_exec.v1 import supervisor_pb2, supervisor_pb2_grpc
-from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, channel_options
+from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, channel_options, open_channel
 from services.grpc_streams import BidiStream, StreamEnded
 
 
@@ -83,7 +83,7 @@ class SupervisorLink:
         self.target, self.timeout_s = target, timeout_s
         self.worker_id = worker_id or default_worker_id()
         self._sequence = itertools.count()
-        self._channel = grpc.insecure_channel(target, options=channel_options(max_message_bytes))
+        self._channel = open_channel(target, channel_options(max_message_bytes))
         self._stub = supervisor_pb2_grpc.SupervisorStub(self._channel)
         try:
             self.wait_ready(3 * timeout_s if ready_timeout_s is None else ready_timeout_s)

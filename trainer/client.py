@@ -5,13 +5,13 @@ from __future__ import annotations
 import grpc
 
 from agentic_exec.v1 import trainer_pb2, trainer_pb2_grpc
-from services.grpc_serving import channel_options
+from services.grpc_serving import channel_options, open_channel
 
 
 class TrainerClient:
     def __init__(self, target: str, timeout_s: float = 10.0):
         self.target, self.timeout_s = target, timeout_s
-        self._channel = grpc.insecure_channel(target, options=channel_options())
+        self._channel = open_channel(target, channel_options())
         self.stub = trainer_pb2_grpc.TrainerStub(self._channel)
 
     def status(self) -> trainer_pb2.TrainerStatus:

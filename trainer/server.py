@@ -67,7 +67,7 @@ def start_trainer(settings: TrainerSettings) -> RunningTrainer:
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=settings.max_workers), options=server_options())
     trainer_pb2_grpc.add_TrainerServicer_to_server(TrainerServicer(core), server)
     health_servicer = add_standard_services(server, SERVICE_NAME)
-    port = bind(server, settings.host, settings.port)
+    port = bind(server, settings.host, settings.port, settings.server_credentials())
     server.start()
     core.ready = True
     thread = threading.Thread(target=core.run_updates, name="trainer-updates", daemon=True)

@@ -14,14 +14,13 @@ from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
-from agentic_exec.config import Config
-from services.grpc_serving import Host
+from services.grpc_serving import Host, TlsServerSettings
 
 ENV_PREFIX = "AGENTIC_EXEC_TRAINER_"
 DEFAULT_PORT = 50053
 
 
-class TrainerSettings(Config):
+class TrainerSettings(TlsServerSettings):
     """One trainer: where it listens, what it trains, how it checkpoints."""
 
     host: Host = "127.0.0.1"
@@ -103,7 +102,7 @@ class TrainerSettings(Config):
                 )
             if name in ("ppo", "rewards", "hidden"):
                 raw = json.loads(raw)
-            elif name == "log_dir" and raw.strip().lower() in ("", "none"):
+            elif name in ("log_dir", "tls_cert", "tls_key", "tls_client_ca") and raw.strip().lower() in ("", "none"):
                 raw = None
             values[name] = raw
         values.update({k: v for k, v in overrides.items() if v is not None})

@@ -92,6 +92,6 @@ def run(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     try:
         return serve(cfg, backend)
-    except RuntimeError as exc:  # the address could not be bound; serve() closes the backend otherwise
+    except (RuntimeError, ValueError) as exc:  # cannot bind, or bad TLS files; serve() closes the backend otherwise
         backend.close()
         return _fail(str(exc))

@@ -27,7 +27,7 @@ from agentic_exec.policy import PolicyBackend
 from agentic_exec.tensor import TensorError, decode_tensor
 from agentic_exec.v1 import action_server_pb2, action_server_pb2_grpc, observation_pb2
 from services.action_server.metadata import metadata_from_proto
-from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, channel_options
+from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, channel_options, open_channel
 from services.grpc_streams import BidiStream, StreamEnded
 
 log = logging.getLogger(__name__)
@@ -97,7 +97,7 @@ class ActionClient:
             )
         self.target, self.timeout_s, self.retries = target, timeout_s, retries
         self.backoff_s, self.max_backoff_s = backoff_s, max_backoff_s
-        self._channel = grpc.insecure_channel(target, options=channel_options(max_message_bytes, max_backoff_s))
+        self._channel = open_channel(target, channel_options(max_message_bytes, max_backoff_s))
         self._stub = action_server_pb2_grpc.ActionServerStub(self._channel)
         self._health = health_pb2_grpc.HealthStub(self._channel)
         self._ids = itertools.count(1)

@@ -16,13 +16,13 @@ import grpc
 from grpc_health.v1 import health
 from pydantic import Field
 
-from agentic_exec.config import Config
 from agentic_exec.v1 import action_server_pb2_grpc
 from services.action_server.backend import BackendError, PolicyBackend, create_backend
 from services.action_server.servicer import SERVICE_NAME, ActionServerServicer
 from services.grpc_serving import (
     DEFAULT_MAX_MESSAGE_BYTES,
     Host,
+    TlsServerSettings,
     add_standard_services,
     bind,
     format_address,
@@ -33,7 +33,7 @@ from services.grpc_serving import (
 log = logging.getLogger(__name__)
 
 
-class ServerConfig(Config):
+class ServerConfig(TlsServerSettings):
     """Settings of one action server, validated on construction (pydantic; unknown keys refused)."""
 
     host: Host = "127.0.0.1"
@@ -115,7 +115,7 @@ def start_server(cfg: ServerConfig, backend: PolicyBackend | None = None) -> Run
         server = grpc.server(futures.ThreadPoolExecutor(max_workers=cfg.max_workers), options=cfg.grpc_options())
         action_server_pb2_grpc.add_ActionServerServicer_to_server(servicer, server)
         health_servicer = add_standard_services(server, SERVICE_NAME)
-        port = bind(server, cfg.host, cfg.port)
+        port = bind(server, cfg.host, cfg.port, cfg.server_credentials())
         server.start()
     except BaseException:
         if owns_backend:

@@ -50,9 +50,7 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         given = model_overrides(args, SupervisorSettings)
-        settings = SupervisorSettings.from_env(**given)
-        if args.no_rest:
-            settings = settings.model_copy(update={"rest_port": None})
+        settings = SupervisorSettings.from_env(no_rest=args.no_rest, **given)
     except ValidationError as exc:
         return _fail(f"invalid settings: {describe_validation_error(exc)}")
     except ValueError as exc:

@@ -36,12 +36,14 @@ from services.supervisor.rest_metrics import SupervisorCollector
 from services.supervisor.rest_models import (
     CheckpointRequest,
     CheckpointResponse,
+    ErrorBody,
     Health,
     PolicyInfo,
     SessionDetail,
     SessionList,
     SessionSummary,
     Stats,
+    ValidationErrorBody,
     as_dict,
 )
 
@@ -148,21 +150,25 @@ def create_app(
     settings_dict: Mapping[str, Any],
     api_token: str | None,
     ready: Callable[[], bool],
+    checkpoint_dir: Path | None = None,
 ) -> FastAPI:
     """The REST app over `registry` and `policy`.
 
     `settings_dict` is served by /v1/config without any token or secret; `api_token` (None or ""
     disables it) guards POST /v1/policy/checkpoint; `ready()` decides /readyz (an exception counts
-    as not ready). The app keeps its own Prometheus CollectorRegistry, so several apps can live
-    in one process.
+    as not ready). Checkpoints load only from inside `checkpoint_dir` (symbolic links resolved;
+    a relative path is relative to it); None refuses every load. The app keeps its own
+    Prometheus CollectorRegistry, so several apps can live in one process.
     """
     app = FastAPI(
         title="agentic-exec supervisor",
         version="1",
         description="Sessions, live execution quality, decisions and the agentic policy. See docs/rest_api.md.",
+        responses={500: {"model": ErrorBody, "description": "A failure inside the supervisor (logged there)"}},
     )
     _install_error_handlers(app)
     config = public_settings(settings_dict)
+    root = Path(checkpoint_dir).expanduser().resolve() if checkpoint_dir is not None else None
     require_token = _bearer_check(api_token)
     metrics = CollectorRegistry(auto_describe=False)
     metrics.register(SupervisorCollector(registry, policy))
@@ -202,20 +208,37 @@ def create_app(
         summary="Load a checkpoint file (on the supervisor's host) into the agentic policy",
         dependencies=[Depends(require_token)],
         responses={
-            400: {"description": "No readable file at that path"},
-            401: {"description": "Missing or wrong bearer token"},
-            422: {"description": "Malformed body, or the file is not a valid checkpoint for this policy"},
+            400: {"model": ErrorBody, "description": "The file cannot be read"},
+            401: {"model": ErrorBody, "description": "Missing or wrong bearer token"},
+            403: {"model": ErrorBody, "description": "The path is outside the checkpoint directory (or none is set)"},
+            404: {
+                "model": ErrorBody,
+                "description": "No file at that path in the checkpoint directory (or a path no file system takes)",
+            },
+            422: {
+                "model": ValidationErrorBody,
+                "description": "Malformed body, or the file is not a valid checkpoint for this policy",
+            },
         },
     )
     def load_checkpoint(body: CheckpointRequest) -> CheckpointResponse:
         # A plain (sync) handler: loading may take a while and runs in FastAPI's thread pool.
+        if root is None:
+            log.warning("refused checkpoint %r: no checkpoint directory configured", body.path)
+            raise HTTPException(403, "checkpoint loading is disabled: the supervisor has no checkpoint_dir")
         try:
-            path = Path(body.path).expanduser()
-            is_file = path.is_file()
+            path = (root / Path(body.path).expanduser()).resolve()
+            inside = path.is_relative_to(root)
+            is_file = inside and path.is_file()
         except (OSError, RuntimeError, ValueError) as e:  # name too long, unknown ~user, NUL byte
-            raise HTTPException(400, f"bad checkpoint path {body.path!r}: {e}") from e
+            # A well-formed request naming a file that cannot exist: not found, like any other.
+            raise HTTPException(404, f"bad checkpoint path {body.path!r}: {e}") from e
+        if not inside:
+            # Logged: someone asked for a file outside the directory, by mistake or not.
+            log.warning("refused checkpoint %r: outside the checkpoint directory %s", body.path, root)
+            raise HTTPException(403, f"checkpoint path {body.path!r} is outside the checkpoint directory")
         if not is_file:
-            raise HTTPException(400, f"no checkpoint file at {str(path)!r}")
+            raise HTTPException(404, f"no checkpoint file {body.path!r} in the checkpoint directory")
         previous = policy.version
         try:
             version = policy.load_checkpoint(str(path))
@@ -229,7 +252,13 @@ def create_app(
     def get_config() -> dict[str, Any]:
         return config
 
-    @app.get("/v1/sessions", response_model=SessionList, tags=["sessions"], summary="Live sessions, in start order")
+    @app.get(
+        "/v1/sessions",
+        response_model=SessionList,
+        tags=["sessions"],
+        summary="Live sessions, in start order",
+        responses={422: {"model": ValidationErrorBody, "description": "A malformed query parameter"}},
+    )
     def list_sessions(
         include_finished: Annotated[
             bool, Query(description="Also the recently ended sessions the registry keeps (latest first)")
@@ -243,7 +272,10 @@ def create_app(
         response_model=SessionDetail,
         tags=["sessions"],
         summary="One session's quality series and decisions (live, else the latest ended one)",
-        responses={404: {"description": "No session with that episode id"}},
+        responses={
+            404: {"model": ErrorBody, "description": "No session with that episode id"},
+            422: {"model": ValidationErrorBody, "description": "A malformed path"},
+        },
     )
     def get_session(episode_id: str) -> SessionDetail:
         snapshot = registry.snapshot(episode_id, detailed=True)
@@ -268,7 +300,8 @@ def start_rest_server(settings: Any, registry: Registry, policy: Policy, ready: 
     `rest_port` and `api_token` (SecretStr, str or None); /v1/config serves its other fields."""
     token = settings.api_token
     token = token.get_secret_value() if hasattr(token, "get_secret_value") else token
-    app = create_app(registry, policy, settings.model_dump(mode="json"), token, ready)
+    checkpoint_dir = getattr(settings, "checkpoint_dir", None)
+    app = create_app(registry, policy, settings.model_dump(mode="json"), token, ready, checkpoint_dir=checkpoint_dir)
     return RestServer(app, settings.host, settings.rest_port).start()
 
 

@@ -23,6 +23,24 @@ def as_dict(obj: Any) -> dict[str, Any]:
     return obj.to_dict() if hasattr(obj, "to_dict") else dict(obj)
 
 
+class ErrorBody(BaseModel):
+    """Every error answer (4xx, 500)."""
+
+    detail: str = Field(description="What was wrong")
+
+
+class Problem(BaseModel):
+    loc: str = Field(description='Where, e.g. "body.path" or "query.include_finished"')
+    msg: str = Field(description="What is wrong there")
+
+
+class ValidationErrorBody(ErrorBody):
+    """A 422: a request that does not validate (`errors` lists each problem), or a checkpoint
+    file that is not one for this policy (no `errors`)."""
+
+    errors: list[Problem] = Field(default_factory=list, description="Each problem of the request, when it is one")
+
+
 class Health(BaseModel):
     status: str = Field(description='"ok" (liveness), "ready" or "not ready" (readiness)')
 

@@ -34,6 +34,7 @@ __all__ = ["RunningSupervisor", "SupervisorSettings", "serve", "start_supervisor
 
 log = logging.getLogger(__name__)
 
+
 @dataclass
 class RunningSupervisor:
     """A started supervisor. `port` is the port bound; `stop()` is graceful and idempotent."""
@@ -103,7 +104,7 @@ def start_supervisor(settings: SupervisorSettings, holder: PolicyHolder | None =
     )
     supervisor_pb2_grpc.add_SupervisorServicer_to_server(servicer, server)
     health_servicer = add_standard_services(server, SERVICE_NAME)
-    port = bind(server, settings.host, settings.port)
+    port = bind(server, settings.host, settings.port, settings.server_credentials())
     server.start()
     running = RunningSupervisor(server, port, settings, registry, holder, servicer, health_servicer, trainer_link=link)
     if settings.rest_port is not None:

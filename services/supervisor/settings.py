@@ -15,14 +15,13 @@ from typing import Any
 
 from pydantic import Field, SecretStr, model_validator
 
-from agentic_exec.config import Config
-from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, Host
+from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, Host, TlsServerSettings, is_loopback
 
 ENV_PREFIX = "AGENTIC_EXEC_SUPERVISOR_"
 DEFAULT_PORT = 50052
 
 
-class SupervisorSettings(Config):
+class SupervisorSettings(TlsServerSettings):
     """Settings of one supervisor, validated on construction (pydantic; unknown keys refused).
 
     From the environment: AGENTIC_EXEC_SUPERVISOR_<FIELD> (upper case), e.g. ..._PORT=50052,
@@ -63,12 +62,27 @@ class SupervisorSettings(Config):
     rest_port: int | None = Field(default=8052, ge=0, le=65535)
     """Port of the REST API (people and tools); 0 picks a free one; None: no REST API."""
     api_token: SecretStr | None = None
-    """Bearer token the REST API requires for changes (checkpoint loading); None: none required."""
+    """Bearer token the REST API requires for changes (checkpoint loading); None: none required, allowed only while
+    the supervisor binds a loopback address. Set it through the environment (AGENTIC_EXEC_SUPERVISOR_API_TOKEN),
+    never on a command line."""
+    checkpoint_dir: Path | None = None
+    """The only directory POST /v1/policy/checkpoint loads from (a relative path in a request is relative to it);
+    None: the REST API loads no checkpoint."""
+
     trainer: str | None = None
     """HOST:PORT of a trainer: finished training (explore) episodes go to it, and its newest policy versions are
     swapped in as they are published. None: no trainer."""
     trainer_wait_s: float = Field(default=60.0, gt=0)
     """Seconds to wait at start for the trainer's current policy."""
+
+    def check(self) -> list[str]:
+        token = self.api_token.get_secret_value() if self.api_token is not None else ""
+        if self.rest_port is not None and not token and not is_loopback(self.host):
+            return [
+                f"host {self.host} is reachable beyond this machine, so the REST API needs api_token: set "
+                f"{ENV_PREFIX}API_TOKEN (or bind 127.0.0.1, or serve no REST API)"
+            ]
+        return []
 
     @model_validator(mode="after")
     def _sub_configs_valid(self) -> SupervisorSettings:
@@ -76,10 +90,12 @@ class SupervisorSettings(Config):
         return self
 
     @classmethod
-    def from_env(cls, environ: Mapping[str, str] | None = None, **overrides: Any) -> SupervisorSettings:
+    def from_env(
+        cls, environ: Mapping[str, str] | None = None, *, no_rest: bool = False, **overrides: Any
+    ) -> SupervisorSettings:
         """Settings from AGENTIC_EXEC_SUPERVISOR_* variables, then `overrides` (None values are
-        ignored, so a CLI can pass every option). An unknown variable with the prefix is an error:
-        a misspelt setting must not be silently ignored."""
+        ignored, so a CLI can pass every option); `no_rest` turns the REST API off. An unknown
+        variable with the prefix is an error: a misspelt setting must not be silently ignored."""
         environ = os.environ if environ is None else environ
         values: dict[str, Any] = {}
         for key, raw in environ.items():
@@ -94,13 +110,24 @@ class SupervisorSettings(Config):
                     raw = json.loads(raw)
                 except json.JSONDecodeError as exc:
                     raise ValueError(f"{key} must be a JSON object: {exc}") from exc
-            elif name in ("references_dir", "rest_port", "api_token", "trainer") and raw.strip().lower() in (
+            elif name in (
+                "references_dir",
+                "rest_port",
+                "api_token",
+                "trainer",
+                "checkpoint_dir",
+                "tls_cert",
+                "tls_key",
+                "tls_client_ca",
+            ) and raw.strip().lower() in (
                 "",
                 "none",
             ):
                 raw = None
             values[name] = raw
         values.update({k: v for k, v in overrides.items() if v is not None})
+        if no_rest:
+            values["rest_port"] = None
         return cls(**values)
 
     def threshold_config(self):
@@ -124,5 +151,3 @@ class SupervisorSettings(Config):
             recovery=RecoveryConfig(**self.recovery),
             references_dir=self.references_dir,
         )
-
-

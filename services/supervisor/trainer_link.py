@@ -28,7 +28,7 @@ from agentic_exec.method.rewards import RewardConfig, episode_rewards
 from agentic_exec.method.policies import LearnedPolicy, PolicyHolder
 from agentic_exec.tensor import encode_tensor
 from agentic_exec.v1 import trainer_pb2, trainer_pb2_grpc
-from services.grpc_serving import channel_options
+from services.grpc_serving import channel_options, open_channel
 from services.supervisor.session import SupervisionSession
 
 log = logging.getLogger(__name__)
@@ -95,7 +95,7 @@ class TrainerLink:
     ):
         self.target, self.holder, self.rewards = target, holder, rewards or RewardConfig()
         self.timeout_s, self.retry_s, self.expect = timeout_s, retry_s, expect or {}
-        self._channel = grpc.insecure_channel(target, options=channel_options())
+        self._channel = open_channel(target, channel_options())
         self._stub = trainer_pb2_grpc.TrainerStub(self._channel)
         self._queue: queue.Queue = queue.Queue(maxsize=max_queue)
         self._stop = threading.Event()

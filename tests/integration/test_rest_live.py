@@ -65,13 +65,13 @@ class Served:
 
 
 @pytest.fixture
-def served():
+def served(tmp_path):
     # Thresholds above the defaults: without a reference library q_global stays 1, and the rule
     # must still see a stalled arm as degraded.
     policy = PolicyHolder(ThresholdPolicy(ThresholdConfig(retry_below=0.8, repair_below=0.7)), obs_dim=50)
     registry, readiness = SessionRegistry(SessionConfig(), policy), {"ready": True}
     settings = {"rest_port": 0, "grpc_port": 0, "api_token": TOKEN, "decision_interval": 5}
-    app = create_app(registry, policy, settings, TOKEN, lambda: readiness["ready"])
+    app = create_app(registry, policy, settings, TOKEN, lambda: readiness["ready"], checkpoint_dir=tmp_path)
     server = RestServer(app).start()
     try:
         yield Served(server, registry, policy, readiness)
@@ -105,7 +105,7 @@ def test_started_from_supervisor_settings(served):
         denied = httpx.post(url, json={"path": "/nonexistent"}, headers={"Authorization": f"Bearer {TOKEN}"})
         assert denied.status_code == 401  # the settings' token, not the fixture's
         allowed = httpx.post(url, json={"path": "/nonexistent"}, headers={"Authorization": "Bearer from-settings"})
-        assert allowed.status_code == 400
+        assert allowed.status_code == 403  # authorised, but the settings name no checkpoint directory
     finally:
         server.stop()
 
@@ -166,7 +166,7 @@ def test_checkpoint_loading_with_a_real_policy_holder(served, tmp_path):
         bad = client.post("/v1/policy/checkpoint", json={"path": str(tmp_path / "junk.safetensors")}, headers=auth)
         assert bad.status_code == 422 and "not a safetensors file" in bad.json()["detail"]
         absent = client.post("/v1/policy/checkpoint", json={"path": str(tmp_path / "none")}, headers=auth)
-        assert absent.status_code == 400 and "no checkpoint file" in absent.json()["detail"]
+        assert absent.status_code == 404 and "no checkpoint file" in absent.json()["detail"]
         assert client.get("/v1/policy").json()["name"] == "threshold"  # the current policy stayed
 
         ok = client.post("/v1/policy/checkpoint", json={"path": str(good)}, headers=auth)

@@ -90,9 +90,9 @@ class FakePolicy:
 SETTINGS = {"rest_port": 0, "grpc_port": 0, "api_token": TOKEN, "nested": {"db_password": "x", "k": 5}}
 
 
-def _client(registry=None, policy=None, api_token=TOKEN, ready=lambda: True) -> TestClient:
+def _client(registry=None, policy=None, api_token=TOKEN, ready=lambda: True, checkpoint_dir=None) -> TestClient:
     registry = registry if registry is not None else FakeRegistry(_snapshot(EPISODE))
-    app = create_app(registry, policy or FakePolicy(), SETTINGS, api_token, ready)
+    app = create_app(registry, policy or FakePolicy(), SETTINGS, api_token, ready, checkpoint_dir=checkpoint_dir)
     return TestClient(app, raise_server_exceptions=False)
 
 
@@ -179,12 +179,25 @@ def test_stats_before_any_decision():
 def checkpoints(tmp_path: Path) -> dict[str, str]:
     (tmp_path / "good.ckpt").write_bytes(b"good")
     (tmp_path / "bad.ckpt").write_bytes(b"junk")
-    return {"good": str(tmp_path / "good.ckpt"), "bad": str(tmp_path / "bad.ckpt"), "dir": str(tmp_path)}
+    (tmp_path / "outside.ckpt").write_bytes(b"good")
+    (tmp_path / "ckpt").mkdir()
+    for name in ("good.ckpt", "bad.ckpt"):
+        (tmp_path / name).rename(tmp_path / "ckpt" / name)
+    (tmp_path / "ckpt" / "link.ckpt").symlink_to(tmp_path / "outside.ckpt")
+    root = tmp_path / "ckpt"
+    return {
+        "good": str(root / "good.ckpt"),
+        "bad": str(root / "bad.ckpt"),
+        "dir": str(root),
+        "outside": str(tmp_path / "outside.ckpt"),
+        "link": str(root / "link.ckpt"),
+        "climb": str(root / ".." / "outside.ckpt"),
+    }
 
 
 def test_checkpoint_needs_the_bearer_token(checkpoints):
     policy = FakePolicy()
-    client = _client(policy=policy)
+    client = _client(policy=policy, checkpoint_dir=Path(checkpoints["dir"]))
     body = {"path": checkpoints["good"]}
     for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": f"Basic {TOKEN}"}):
         r = client.post("/v1/policy/checkpoint", json=body, headers=headers)
@@ -201,29 +214,45 @@ def test_checkpoint_needs_the_bearer_token(checkpoints):
 
 def test_checkpoint_without_a_configured_token_is_open(checkpoints):
     for token in (None, ""):
-        r = _client(api_token=token).post("/v1/policy/checkpoint", json={"path": checkpoints["good"]})
+        client = _client(api_token=token, checkpoint_dir=Path(checkpoints["dir"]))
+        r = client.post("/v1/policy/checkpoint", json={"path": checkpoints["good"]})
         assert r.status_code == 200 and r.json()["version"] == 2
+    relative = client.post("/v1/policy/checkpoint", json={"path": "good.ckpt"})
+    assert relative.status_code == 200 and relative.json()["path"] == checkpoints["good"]
+
+
+def test_checkpoints_load_only_from_the_checkpoint_directory(checkpoints, caplog):
+    policy = FakePolicy()
+    client = _client(policy=policy, api_token=None, checkpoint_dir=Path(checkpoints["dir"]))
+    for name in ("outside", "link", "climb"):
+        r = client.post("/v1/policy/checkpoint", json={"path": checkpoints[name]})
+        assert r.status_code == 403 and "outside the checkpoint directory" in r.json()["detail"], name
+    assert policy.loaded == []
+    assert "refused checkpoint" in caplog.text
+    closed = _client(api_token=None).post("/v1/policy/checkpoint", json={"path": checkpoints["good"]})
+    assert closed.status_code == 403 and "no checkpoint_dir" in closed.json()["detail"]
 
 
 @pytest.mark.parametrize(
     ("body", "status", "message"),
     [
-        ({"path": "/no/such/file.ckpt"}, 400, "no checkpoint file at '/no/such/file.ckpt'"),
-        ("dir", 400, "no checkpoint file at"),
+        ({"path": "/no/such/file.ckpt"}, 403, "'/no/such/file.ckpt' is outside the checkpoint directory"),
+        ({"path": "none.ckpt"}, 404, "no checkpoint file 'none.ckpt' in the checkpoint directory"),
+        ("dir", 404, "no checkpoint file"),
         ("bad", 422, "bad checkpoint"),
         ({}, 422, "body.path: Field required"),
         ({"path": ""}, 422, "body.path: String should have at least 1 character"),
         ({"path": 3}, 422, "body.path: Input should be a valid string"),
         ({"path": "x" * 5000}, 422, "body.path: String should have at most 4096 characters"),
-        ({"path": "x" * 4000}, 400, "bad checkpoint path"),  # too long for the file system
-        ({"path": "~no-such-user-here/p.ckpt"}, 400, "bad checkpoint path"),
-        ({"path": "a\x00b"}, 400, "no checkpoint file at"),
+        ({"path": "x" * 4000}, 404, "bad checkpoint path"),  # too long for the file system
+        ({"path": "~no-such-user-here/p.ckpt"}, 404, "bad checkpoint path"),
+        ({"path": "a\x00b"}, 404, "bad checkpoint path"),
     ],
 )
 def test_checkpoint_errors_say_what_was_wrong(checkpoints, body, status, message):
     if isinstance(body, str):
         body = {"path": checkpoints[body]}
-    r = _client(api_token=None).post("/v1/policy/checkpoint", json=body)
+    r = _client(api_token=None, checkpoint_dir=Path(checkpoints["dir"])).post("/v1/policy/checkpoint", json=body)
     assert r.status_code == status
     assert message in r.json()["detail"]
 
