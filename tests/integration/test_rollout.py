@@ -102,7 +102,13 @@ def test_cli_refuses_bad_input_without_a_traceback(args, message, tmp_path):
 
 def test_an_unreachable_policy_server_is_a_clear_error(tmp_path):
     cfg = RolloutConfig(
-        tasks=[0], episodes=1, workers=0, policy_server="127.0.0.1:9", call_timeout_s=0.5, reconnect_s=1.0, run_dir=tmp_path
+        tasks=[0],
+        episodes=1,
+        workers=0,
+        policy_server="127.0.0.1:9",
+        call_timeout_s=0.5,
+        reconnect_s=1.0,
+        run_dir=tmp_path,
     )
     with pytest.raises(RolloutError, match="127.0.0.1:9"):
         run_rollout(cfg, progress=False)
