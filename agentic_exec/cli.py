@@ -20,6 +20,9 @@ COMMANDS = {
     "collect-references": "sim_worker.collect",
     "trainer": "trainer.cli",
     "train": "trainer.train_cli",
+    "worker": "sim_worker.worker_cli",
+    "health": "services.health_probe",
+    "up": "agentic_exec.up",
 }
 
 

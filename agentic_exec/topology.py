@@ -1,0 +1,240 @@
+"""The one description of a deployment: which services run, with which command, on which port,
+how each is probed and what each waits for. `agentic-exec up` runs it as local processes;
+`docker-compose.yml` is generated from it (`agentic-exec up --write-compose docker-compose.yml`)
+and a test checks the committed file against it, so the two cannot drift.
+
+Every command is an `agentic-exec` invocation (argument lists, without the program name); the
+same commands run in the image (its entry point is `agentic-exec`) and as local processes. What
+differs between the two is only where the peers are: `Placement` says how a service is bound
+(0.0.0.0 in containers, 127.0.0.1 locally) and how a peer is reached (its service name in
+compose, 127.0.0.1 locally) and on which ports.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+from agentic_exec.config import Config
+
+ACTION_SERVER_SERVICE = "agentic_exec.v1.ActionServer"
+SUPERVISOR_SERVICE = "agentic_exec.v1.Supervisor"
+TRAINER_SERVICE = "agentic_exec.v1.Trainer"
+
+#: Named volumes and where every container mounts them (the image's working directory is /app).
+VOLUMES = {"runs": "/app/runs", "references": "/app/references", "checkpoints": "/app/checkpoints"}
+
+
+class TopologyConfig(Config):
+    """What to deploy."""
+
+    workers: int = 2
+    """Simulation worker replicas (compose: ${WORKERS})."""
+    suite: str = "libero_spatial"
+    """LIBERO suite the workers run."""
+    tasks: str = "0"
+    """Task indices the workers run ('0-9', '0,3' or 'all'); one agentic policy is trained per task."""
+    backend: str = "scripted"
+    """Frozen policy backend of the action server."""
+    training: bool = True
+    """A trainer, a supervisor that learns from it and exploring workers; False: evaluation with `policy`."""
+    policy: str = "threshold"
+    """The supervisor's agentic policy when not training."""
+    max_steps: int | None = None
+    """Step budget override for the workers (smoke runs); None: the suite's."""
+
+    def check(self) -> list[str]:
+        return [f"workers must be >= 1, got {self.workers}"] if self.workers < 1 else []
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where the services live: the interface they bind, how a peer is addressed, the ports."""
+
+    bind: str = "127.0.0.1"
+    #: service name -> host its peers use to reach it; None: `bind` for everyone.
+    hosts: dict[str, str] | None = None
+    ports: dict[str, int] = field(
+        default_factory=lambda: {"action-server": 50051, "supervisor": 50052, "supervisor-rest": 8052, "trainer": 50053}
+    )
+
+    def address(self, service: str) -> str:
+        host = (self.hosts or {}).get(service, self.bind if self.bind != "0.0.0.0" else "127.0.0.1")
+        return f"{host}:{self.ports[service]}"
+
+
+COMPOSE = Placement(
+    bind="0.0.0.0", hosts={"action-server": "action-server", "supervisor": "supervisor", "trainer": "trainer"}
+)
+
+
+@dataclass(frozen=True)
+class Service:
+    """One service of the topology."""
+
+    name: str
+    #: `agentic-exec` arguments.
+    command: tuple[str, ...]
+    #: `agentic-exec` arguments of its readiness probe (run next to it); None: no probe (a worker).
+    probe: tuple[str, ...] | None = None
+    #: Services that must be healthy before it starts (compose: depends_on service_healthy).
+    depends_on: tuple[str, ...] = ()
+    #: Ports published to the host (compose `ports`).
+    published: tuple[int, ...] = ()
+    #: Named volumes it mounts.
+    volumes: tuple[str, ...] = ()
+    #: Environment variables (compose interpolation syntax allowed in values).
+    environment: dict[str, str] = field(default_factory=dict)
+    replicated: bool = False
+
+
+def services(cfg: TopologyConfig, where: Placement) -> list[Service]:
+    """The services in start order (each after the ones it depends on)."""
+    p = where.ports
+    out = []
+    out.append(
+        Service(
+            "action-server",
+            ("serve", "--backend", cfg.backend, "--host", where.bind, "--port", str(p["action-server"])),
+            probe=("health", f"127.0.0.1:{p['action-server']}", "--service", ACTION_SERVER_SERVICE),
+            published=(p["action-server"],),
+        )
+    )
+    supervise = [
+        "supervise",
+        "--host",
+        where.bind,
+        "--port",
+        str(p["supervisor"]),
+        "--rest-port",
+        str(p["supervisor-rest"]),
+        "--references",
+        "references",
+        "--checkpoint-dir",
+        "checkpoints",
+    ]
+    supervisor_env = {}
+    if where.bind != "127.0.0.1":
+        # Beyond loopback the REST API needs a token; compose refuses to start without one.
+        supervisor_env["AGENTIC_EXEC_SUPERVISOR_API_TOKEN"] = (
+            "${API_TOKEN:?set API_TOKEN for the supervisor's REST API}"
+        )
+    depends = ()
+    if cfg.training:
+        out.append(
+            Service(
+                "trainer",
+                (
+                    "trainer",
+                    "--host",
+                    where.bind,
+                    "--port",
+                    str(p["trainer"]),
+                    "--checkpoint-dir",
+                    "checkpoints/trainer",
+                    "--task-id",
+                    f"{cfg.suite}/{cfg.tasks}",
+                ),
+                probe=("health", f"127.0.0.1:{p['trainer']}", "--service", TRAINER_SERVICE),
+                volumes=("checkpoints",),
+            )
+        )
+        supervise += ["--policy", "always-execute", "--trainer", where.address("trainer")]
+        depends = ("trainer",)
+    else:
+        supervise += ["--policy", cfg.policy]
+    out.append(
+        Service(
+            "supervisor",
+            tuple(supervise),
+            probe=("health", f"127.0.0.1:{p['supervisor']}", "--service", SUPERVISOR_SERVICE),
+            depends_on=depends,
+            published=(p["supervisor"], p["supervisor-rest"]),
+            volumes=("references", "checkpoints"),
+            environment=supervisor_env,
+        )
+    )
+    worker = [
+        "worker",
+        "--policy-server",
+        where.address("action-server"),
+        "--supervisor-server",
+        where.address("supervisor"),
+        "--suite",
+        cfg.suite,
+        "--tasks",
+        cfg.tasks,
+        "--run-dir",
+        "runs/workers",
+    ]
+    if cfg.training:
+        worker.append("--explore")
+    if cfg.max_steps is not None:
+        worker += ["--max-steps", str(cfg.max_steps)]
+    out.append(
+        Service(
+            "sim-worker",
+            tuple(worker),
+            depends_on=("action-server", "supervisor"),
+            volumes=("runs",),
+            replicated=True,
+        )
+    )
+    return out
+
+
+def compose_dict(cfg: TopologyConfig | None = None) -> dict:
+    """docker-compose.yml as a dict: one image built from the Dockerfile, healthchecks with
+    `agentic-exec health`, depends_on service_healthy, named volumes, workers from ${WORKERS}."""
+    cfg = cfg or TopologyConfig()
+    build = {
+        "context": ".",
+        "args": {
+            "BASE_IMAGE": "${BASE_IMAGE:-python:3.11-slim}",
+            "TORCH_INDEX": "${TORCH_INDEX:-https://download.pytorch.org/whl/cpu}",
+        },
+    }
+    out: dict = {}
+    for svc in services(cfg, COMPOSE):
+        # A copy per service: shared objects would become YAML anchors.
+        entry: dict = {
+            "image": "${IMAGE:-agentic-exec:latest}",
+            "build": copy.deepcopy(build),
+            "command": list(svc.command),
+        }
+        if svc.probe is not None:
+            entry["healthcheck"] = {
+                "test": ["CMD", "agentic-exec", *svc.probe],
+                "interval": "5s",
+                "timeout": "10s",
+                "retries": 12,
+                "start_period": "60s",
+            }
+        if svc.depends_on:
+            entry["depends_on"] = {name: {"condition": "service_healthy"} for name in svc.depends_on}
+        if svc.published:
+            entry["ports"] = [f"{port}:{port}" for port in svc.published]
+        if svc.volumes:
+            entry["volumes"] = [f"{name}:{VOLUMES[name]}" for name in svc.volumes]
+        if svc.environment:
+            entry["environment"] = dict(svc.environment)
+        if svc.replicated:
+            entry["deploy"] = {"replicas": f"${{WORKERS:-{cfg.workers}}}"}
+        entry["restart"] = "unless-stopped"
+        entry["stop_grace_period"] = "30s"
+        out[svc.name] = entry
+    return {"name": "agentic-exec", "services": out, "volumes": {name: {} for name in VOLUMES}}
+
+
+HEADER = """\
+# Generated from agentic_exec/topology.py by `agentic-exec up --write-compose docker-compose.yml`;
+# do not edit by hand (tests/unit/test_topology.py checks this file against the topology).
+#   API_TOKEN=... WORKERS=8 docker compose up --build
+# A CUDA image: BASE_IMAGE=<CUDA image with Python 3.11> TORCH_INDEX=https://download.pytorch.org/whl/cu126
+"""
+
+
+def compose_yaml(cfg: TopologyConfig | None = None) -> str:
+    import yaml
+
+    return HEADER + yaml.safe_dump(compose_dict(cfg), sort_keys=False, width=120)

@@ -1,0 +1,73 @@
+"""The committed docker-compose.yml is the topology's (agentic_exec/topology.py), and every
+command in it is a real `agentic-exec` invocation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from agentic_exec.cli import build_parser, main
+from agentic_exec.topology import COMPOSE, Placement, TopologyConfig, compose_dict, services
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _compose() -> dict:
+    return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+
+
+def test_the_committed_compose_file_is_generated_from_the_topology():
+    assert _compose() == compose_dict(), "regenerate: agentic-exec up --write-compose docker-compose.yml"
+
+
+def test_every_command_and_probe_is_a_real_cli_invocation():
+    parser = build_parser()
+    for name, service in _compose()["services"].items():
+        parser.parse_args(service["command"])  # SystemExit (a test failure) on an unknown option
+        if "healthcheck" in service:
+            cmd, program, *probe = service["healthcheck"]["test"]
+            assert (cmd, program) == ("CMD", "agentic-exec"), name
+            assert parser.parse_args(probe).command == "health"
+    for cfg in (TopologyConfig(), TopologyConfig(training=False, max_steps=10)):
+        for where in (COMPOSE, Placement()):
+            for svc in services(cfg, where):
+                parser.parse_args(list(svc.command))
+
+
+def test_compose_shape_workers_scale_and_wait_for_healthy_peers():
+    compose = _compose()
+    svcs = compose["services"]
+    assert set(svcs) == {"action-server", "supervisor", "trainer", "sim-worker"}
+    assert svcs["sim-worker"]["deploy"]["replicas"] == "${WORKERS:-2}"
+    assert "container_name" not in svcs["sim-worker"] and "hostname" not in svcs["sim-worker"]
+    assert svcs["sim-worker"]["depends_on"] == {
+        "action-server": {"condition": "service_healthy"},
+        "supervisor": {"condition": "service_healthy"},
+    }
+    assert svcs["supervisor"]["depends_on"] == {"trainer": {"condition": "service_healthy"}}
+    assert set(compose["volumes"]) == {"runs", "references", "checkpoints"}
+    images = {s["image"] for s in svcs.values()}
+    assert len(images) == 1 and all(s["build"]["context"] == "." for s in svcs.values())
+    # Beyond loopback the supervisor's REST API needs a token: compose refuses to start without one.
+    assert "API_TOKEN:?" in svcs["supervisor"]["environment"]["AGENTIC_EXEC_SUPERVISOR_API_TOKEN"]
+
+
+def test_check_compose_tells_a_drifted_file(tmp_path, capsys):
+    assert main(["up", "--check-compose", str(ROOT / "docker-compose.yml")]) == 0
+    drifted = _compose()
+    drifted["services"]["action-server"]["command"][-1] = "1"
+    (tmp_path / "c.yml").write_text(yaml.safe_dump(drifted))
+    assert main(["up", "--check-compose", str(tmp_path / "c.yml")]) == 1
+    assert "differs" in capsys.readouterr().out
+
+
+def test_bad_topology_settings_are_one_line(capsys):
+    assert main(["up", "--workers", "0", "--write-compose", "/dev/null"]) == 2
+    assert "workers must be >= 1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["health", "127.0.0.1:1", "--timeout", "0.5", "--quiet"]])
+def test_health_of_nothing_listening_is_exit_1(argv):
+    assert main(argv) == 1
