@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from agentic_exec.v1 import tensor_pb2 as agentic__exec_dot_v1_dot_tensor__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n!agentic_exec/v1/observation.proto\x12\x0f\x61gentic_exec.v1\x1a\x1c\x61gentic_exec/v1/tensor.proto\"\x8d\x03\n\x0bObservation\x12\x38\n\x06images\x18\x01 \x03(\x0b\x32(.agentic_exec.v1.Observation.ImagesEntry\x12&\n\x05state\x18\x02 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\x13\n\x0binstruction\x18\x03 \x01(\t\x12\x0f\n\x07task_id\x18\x04 \x01(\t\x12\x12\n\nepisode_id\x18\x05 \x01(\t\x12\x0c\n\x04step\x18\x06 \x01(\x05\x12@\n\nprivileged\x18\x07 \x03(\x0b\x32,.agentic_exec.v1.Observation.PrivilegedEntry\x1a\x46\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12&\n\x05value\x18\x02 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor:\x02\x38\x01\x1aJ\n\x0fPrivilegedEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12&\n\x05value\x18\x02 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor:\x02\x38\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n!agentic_exec/v1/observation.proto\x12\x0f\x61gentic_exec.v1\x1a\x1c\x61gentic_exec/v1/tensor.proto\"\xdc\x03\n\x0bObservation\x12\x38\n\x06images\x18\x01 \x03(\x0b\x32(.agentic_exec.v1.Observation.ImagesEntry\x12&\n\x05state\x18\x02 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\x13\n\x0binstruction\x18\x03 \x01(\t\x12\x0f\n\x07task_id\x18\x04 \x01(\t\x12\x12\n\nepisode_id\x18\x05 \x01(\t\x12\x0c\n\x04step\x18\x06 \x01(\x05\x12@\n\nprivileged\x18\x07 \x03(\x0b\x32,.agentic_exec.v1.Observation.PrivilegedEntry\x12\x32\n\x11privileged_packed\x18\x08 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\x19\n\x11privileged_layout\x18\t \x01(\t\x1a\x46\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12&\n\x05value\x18\x02 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor:\x02\x38\x01\x1aJ\n\x0fPrivilegedEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12&\n\x05value\x18\x02 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor:\x02\x38\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -37,9 +37,9 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_OBSERVATION_PRIVILEGEDENTRY']._loaded_options = None
   _globals['_OBSERVATION_PRIVILEGEDENTRY']._serialized_options = b'8\001'
   _globals['_OBSERVATION']._serialized_start=85
-  _globals['_OBSERVATION']._serialized_end=482
-  _globals['_OBSERVATION_IMAGESENTRY']._serialized_start=336
-  _globals['_OBSERVATION_IMAGESENTRY']._serialized_end=406
-  _globals['_OBSERVATION_PRIVILEGEDENTRY']._serialized_start=408
-  _globals['_OBSERVATION_PRIVILEGEDENTRY']._serialized_end=482
+  _globals['_OBSERVATION']._serialized_end=561
+  _globals['_OBSERVATION_IMAGESENTRY']._serialized_start=415
+  _globals['_OBSERVATION_IMAGESENTRY']._serialized_end=485
+  _globals['_OBSERVATION_PRIVILEGEDENTRY']._serialized_start=487
+  _globals['_OBSERVATION_PRIVILEGEDENTRY']._serialized_end=561
 # @@protoc_insertion_point(module_scope)

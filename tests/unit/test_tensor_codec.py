@@ -159,7 +159,39 @@ def test_observation_state_dim_none_accepts_any_length() -> None:
 
 
 def test_observation_rejects_malformed_privileged() -> None:
+    """The map form (older senders) is still read and checked."""
     wire = observation_to_proto(_obs())
+    wire.ClearField("privileged_packed")
+    wire.privileged["bowl_pos"].CopyFrom(encode_tensor(np.zeros(3, np.float32)))
     wire.privileged["bowl_pos"].data = b"\0"
     with pytest.raises(TensorError, match=r"privileged\['bowl_pos'\]"):
+        observation_from_proto(wire)
+
+
+def test_privileged_state_travels_packed_in_one_tensor_and_reads_back_as_the_dict() -> None:
+    privileged = {
+        "bowl_1/pos": np.array([0.1, 0.2, 0.3], np.float32),
+        "bowl_1/quat": np.array([0, 0, 0, 1], np.float32),
+        "drawer/qpos": np.array([0.05], np.float32),
+        "table/bbox": np.arange(6, dtype=np.float32).reshape(2, 3),
+        "scalar": np.float32(7.0),
+    }
+    wire = observation_to_proto(_obs(privileged=privileged))
+    assert len(wire.privileged) == 0 and tuple(wire.privileged_packed.shape) == (15,)
+    assert wire.privileged_layout == "bowl_1/pos:3;bowl_1/quat:4;drawer/qpos:1;table/bbox:2x3;scalar:"
+    back = observation_from_proto(wire).privileged
+    assert list(back) == list(privileged)
+    for key, value in privileged.items():
+        np.testing.assert_array_equal(back[key], value)
+        assert back[key].shape == np.shape(value)
+
+
+@pytest.mark.parametrize(
+    ("layout", "match"),
+    [("a:3;b", "not NAME:DIMS"), ("a:3;b:x", "not NAME:DIMS"), ("a:2", r"shape \[3\], expected \[2\]")],
+)
+def test_a_malformed_privileged_layout_is_refused(layout: str, match: str) -> None:
+    wire = observation_to_proto(_obs(privileged={"a": np.zeros(3, np.float32)}))
+    wire.privileged_layout = layout
+    with pytest.raises(TensorError, match=match):
         observation_from_proto(wire)
