@@ -226,6 +226,20 @@ def compose_dict(cfg: TopologyConfig | None = None) -> dict:
     return {"name": "agentic-exec", "services": out, "volumes": {name: {} for name in VOLUMES}}
 
 
+def stack_dict(cfg: TopologyConfig | None = None) -> dict:
+    """The compose file as a Swarm stack file (`docker stack deploy -c`): what Swarm ignores or
+    older CLIs' version-3 schema refuses is left out (`name`, `build`, `depends_on`,
+    `restart`); `deploy.restart_policy` restarts exited tasks instead. Every service waits for
+    and reconnects to its peers on its own, so no start order is needed."""
+    out = compose_dict(cfg)
+    for entry in out["services"].values():
+        for key in ("build", "depends_on", "restart"):
+            entry.pop(key, None)
+        entry["image"] = "${IMAGE:?set IMAGE to a pushed image}"
+        entry.setdefault("deploy", {})["restart_policy"] = {"condition": "any", "delay": "5s"}
+    return {"version": "3.8", "services": out["services"], "volumes": out["volumes"]}
+
+
 HEADER = """\
 # Generated from agentic_exec/topology.py by `agentic-exec up --write-compose docker-compose.yml`;
 # do not edit by hand (tests/unit/test_topology.py checks this file against the topology).
@@ -234,7 +248,11 @@ HEADER = """\
 """
 
 
-def compose_yaml(cfg: TopologyConfig | None = None) -> str:
+def compose_yaml(cfg: TopologyConfig | None = None, stack: bool = False) -> str:
+    """docker-compose.yml (or, with `stack`, the Swarm stack file) as text."""
     import yaml
 
+    if stack:
+        header = "# Generated from agentic_exec/topology.py by `agentic-exec up --write-stack`; do not edit by hand.\n"
+        return header + yaml.safe_dump(stack_dict(cfg), sort_keys=False, width=120)
     return HEADER + yaml.safe_dump(compose_dict(cfg), sort_keys=False, width=120)

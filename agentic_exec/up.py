@@ -40,6 +40,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     add_model_options(p, TopologyConfig)
     p.add_argument("--write-compose", type=Path, metavar="PATH", help="write docker-compose.yml to PATH and exit")
+    p.add_argument(
+        "--write-stack", type=Path, metavar="PATH", help="write the Swarm stack file (docker stack deploy) and exit"
+    )
     p.add_argument("--check-compose", type=Path, metavar="PATH", help="exit 1 when PATH differs from the topology")
     p.add_argument("--free-ports", action="store_true", help="use free ports instead of 50051-50053 and 8052")
     p.add_argument("--logs", type=Path, default=Path("runs/up"), help="directory of the services' logs")
@@ -196,6 +199,10 @@ def run(args: argparse.Namespace) -> int:
     if args.write_compose is not None:
         args.write_compose.write_text(compose_yaml(cfg))
         print(f"wrote {args.write_compose}")
+        return 0
+    if args.write_stack is not None:
+        args.write_stack.write_text(compose_yaml(cfg, stack=True))
+        print(f"wrote {args.write_stack}")
         return 0
     if args.check_compose is not None:
         import yaml

@@ -63,6 +63,16 @@ def test_check_compose_tells_a_drifted_file(tmp_path, capsys):
     assert "differs" in capsys.readouterr().out
 
 
+def test_the_swarm_stack_file_drops_what_swarm_ignores(tmp_path):
+    assert main(["up", "--write-stack", str(tmp_path / "stack.yml")]) == 0
+    stack = yaml.safe_load((tmp_path / "stack.yml").read_text())
+    for name, service in stack["services"].items():
+        assert not {"build", "depends_on", "restart"} & set(service), name
+        assert service["deploy"]["restart_policy"]["condition"] == "any"
+        assert service["command"] == _compose()["services"][name]["command"]
+    assert "name" not in stack and stack["services"]["sim-worker"]["deploy"]["replicas"] == "${WORKERS:-2}"
+
+
 def test_bad_topology_settings_are_one_line(capsys):
     assert main(["up", "--workers", "0", "--write-compose", "/dev/null"]) == 2
     assert "workers must be >= 1" in capsys.readouterr().err
