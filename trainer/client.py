@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import grpc
-
 from agentic_exec.v1 import trainer_pb2, trainer_pb2_grpc
 from services.grpc_serving import channel_options, open_channel
 
