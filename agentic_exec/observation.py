@@ -49,7 +49,8 @@ def observation_to_proto(obs: Observation) -> observation_pb2.Observation:
         values = [np.asarray(v, dtype=np.float32) for v in obs.privileged.values()]
         layout = _layout_string(tuple((k, v.shape) for k, v in zip(obs.privileged, values, strict=True)))
         if layout is None:  # a name the layout string cannot carry: the map form
-            message.privileged.update({k: encode_tensor(v) for k, v in zip(obs.privileged, values, strict=True)})
+            for k, v in zip(obs.privileged, values, strict=True):
+                message.privileged[k].CopyFrom(encode_tensor(v))
         else:
             message.privileged_packed.CopyFrom(encode_tensor(np.concatenate([v.ravel() for v in values])))
             message.privileged_layout = layout

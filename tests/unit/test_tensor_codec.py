@@ -186,6 +186,12 @@ def test_privileged_state_travels_packed_in_one_tensor_and_reads_back_as_the_dic
         assert back[key].shape == np.shape(value)
 
 
+def test_names_the_layout_cannot_carry_travel_in_the_map_form() -> None:
+    wire = observation_to_proto(_obs(privileged={"a:b": np.ones(2, np.float32)}))
+    assert not wire.HasField("privileged_packed") and list(wire.privileged) == ["a:b"]
+    np.testing.assert_array_equal(observation_from_proto(wire).privileged["a:b"], np.ones(2, np.float32))
+
+
 @pytest.mark.parametrize(
     ("layout", "match"),
     [("a:3;b", "not NAME:DIMS"), ("a:3;b:x", "not NAME:DIMS"), ("a:2", r"shape \[3\], expected \[2\]")],
