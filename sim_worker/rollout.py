@@ -297,17 +297,19 @@ def resume(cfg: RolloutConfig, run_dir: RunDir, jobs: list[list[EpisodeSpec]]) -
                 "resume it with the same settings or choose another --run-dir"
             )
     planned = {s.episode_id for job in jobs for s in job}
-    kept: dict[str, dict] = {}
+    rows: dict[str, dict] = {}
     for line in run_dir.episodes_log.read_text().splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
             continue
-        if isinstance(row, dict) and row.get("episode_id") in planned:
-            kept.setdefault(row["episode_id"], row)
+        if isinstance(row, dict) and "episode_id" in row:
+            rows.setdefault(row["episode_id"], row)
+    # Every intact row stays in the log (also ones this plan does not hold); only planned ones count.
     tmp = run_dir.episodes_log.with_suffix(".jsonl.tmp")
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in kept.values()))
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows.values()))
     os.replace(tmp, run_dir.episodes_log)
+    kept = {k: r for k, r in rows.items() if k in planned}
     if kept:
         log.warning("resuming %s: %d of %d episodes already finished", run_dir.path, len(kept), len(planned))
     left = [[s for s in job if s.episode_id not in kept] for job in jobs]

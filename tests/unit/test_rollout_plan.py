@@ -82,3 +82,41 @@ def test_action_queue_refuses_a_malformed_chunk():
 
     with pytest.raises(ValueError, match="chunk, action_dim"):
         ActionQueue(Flat()).next(None)
+
+
+def test_resume_keeps_finished_episodes_and_plans_only_the_missing_ones(tmp_path):
+    import json
+
+    from sim_worker.rollout import RolloutError, resume
+    from sim_worker.run_dir import RunDir
+
+    cfg = RolloutConfig(tasks=[0, 1], episodes=3, workers=1, backend="constant", run_dir=tmp_path)
+    jobs = plan_jobs(cfg)
+    first, second = jobs[0][0], jobs[1][2]
+    rows = [
+        {"episode_id": first.episode_id, "task_index": 0, "seed": first.seed},
+        {"episode_id": "other/run/0/1", "task_index": 5, "seed": 1},
+        {"episode_id": second.episode_id, "task_index": 1, "seed": second.seed},
+        {"episode_id": first.episode_id, "task_index": 0, "seed": first.seed},  # reported twice: counted once
+    ]
+    (tmp_path / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"episode_id": "tor')
+    (tmp_path / "config.json").write_text(json.dumps(cfg.to_dict()))
+    done, left = resume(cfg, RunDir(tmp_path), jobs)
+    assert [r["episode_id"] for r in done] == [first.episode_id, second.episode_id]
+    remaining = [s.episode_id for job in left for s in job]
+    assert len(remaining) == 4 and first.episode_id not in remaining and second.episode_id not in remaining
+    assert {s.seed for job in left for s in job} == {s.seed for job in jobs for s in job} - {first.seed, second.seed}
+    log = (tmp_path / "episodes.jsonl").read_text()
+    assert log.endswith("\n") and "tor" not in log and "other/run/0/1" in log  # torn line dropped, others kept
+
+    (tmp_path / "config.json").write_text(json.dumps({**cfg.to_dict(), "seed": 3}))
+    with pytest.raises(RolloutError, match=r"other settings \(seed\)"):
+        resume(cfg, RunDir(tmp_path), jobs)
+
+
+def test_a_fresh_run_directory_runs_everything(tmp_path):
+    from sim_worker.rollout import resume
+    from sim_worker.run_dir import RunDir
+
+    cfg = RolloutConfig(tasks=[0], episodes=2, workers=1, backend="constant", run_dir=tmp_path)
+    assert resume(cfg, RunDir(tmp_path), plan_jobs(cfg)) == ([], plan_jobs(cfg))
