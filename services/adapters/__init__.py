@@ -76,17 +76,18 @@ def parse_target(target: str) -> tuple[str | None, dict[str, Any]]:
     return backend, options
 
 
-def backend_for_target(target: str, timeout_s: float = 10.0) -> PolicyBackend:
+def backend_for_target(target: str, timeout_s: float = 10.0, ready_timeout_s: float | None = None) -> PolicyBackend:
     """Connect to (or load) the policy named by `target` (module docstring).
 
-    `timeout_s` is the deadline of each call unless the target's options set `timeout_s`. Raises
+    `timeout_s` is the deadline of each call unless the target's options set `timeout_s`;
+    `ready_timeout_s` how long our own ActionServer is waited for (default 3 x timeout_s). Raises
     ValueError for a malformed target, RemotePolicyError (or ActionServerError for gRPC) when
     the server cannot be reached."""
     backend, options = parse_target(target)
     if backend is None:
         from services.action_server.client import RemoteBackend
 
-        return RemoteBackend(target, timeout_s=timeout_s)
+        return RemoteBackend(target, timeout_s=timeout_s, ready_timeout_s=ready_timeout_s)
     from services.action_server.backend import create_backend
 
     if backend != "lerobot":
