@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: setup
-	$(VENV)/bin/agentic-exec rollout --suite libero_spatial --tasks 0-9 --episodes 5
+	$(VENV)/bin/agentic-exec train --suite libero_spatial --task 0
 
 test: setup
 	$(PY) scripts/gen_protos.py --check
