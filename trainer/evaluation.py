@@ -28,16 +28,23 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
 
 
 def paired_difference(a: list[bool], b: list[bool], z: float = Z95) -> tuple[float, float, float]:
-    """Mean of a - b over paired episodes and its 95% interval (normal approximation of the mean
-    per-episode difference; exact pairs, so episode-to-episode variation cancels)."""
+    """Mean of a - b over paired binary outcomes and its 95% interval.
+
+    The interval is Agresti and Min's for paired proportions: half an observation is added to
+    each cell of the 2 x 2 table of outcomes before the Wald interval is taken. Unlike the plain
+    Wald interval it does not collapse to a point when no pair differs (10 of 10 equal pairs do
+    not prove the policies equal), and it covers well at small n."""
     if len(a) != len(b):
         raise ValueError(f"paired samples differ in length: {len(a)} vs {len(b)}")
     if not a:
         return (0.0, -1.0, 1.0)
-    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
-    mean = float(d.mean())
-    half = z * float(d.std(ddof=1)) / math.sqrt(len(d)) if len(d) > 1 else 1.0
-    return (mean, max(-1.0, mean - half), min(1.0, mean + half))
+    x, y = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
+    mean = float(x.mean() - y.mean())
+    only_a, only_b = float(np.sum(x & ~y)) + 0.5, float(np.sum(~x & y)) + 0.5
+    n = len(x) + 2.0
+    diff = (only_a - only_b) / n
+    half = z * math.sqrt(max((only_a + only_b) - (only_a - only_b) ** 2 / n, 0.0)) / n
+    return (mean, max(-1.0, diff - half), min(1.0, diff + half))
 
 
 def outcomes_by_episode(episodes: list[dict]) -> dict[str, bool]:

@@ -1,0 +1,49 @@
+"""Paired evaluation statistics: Wilson intervals, the paired difference and its interval, and
+the comparison rows built from episode logs."""
+
+from __future__ import annotations
+
+import pytest
+
+from trainer.evaluation import compare, paired_difference, wilson_interval
+
+
+def test_wilson_interval_matches_the_textbook_values_and_stays_inside_0_1():
+    lo, hi = wilson_interval(35, 50)
+    assert lo == pytest.approx(0.5625, abs=1e-4) and hi == pytest.approx(0.8090, abs=1e-4)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_paired_difference_counts_only_discordant_pairs_and_never_collapses():
+    a = [True] * 6 + [False] * 4
+    b = [True] * 4 + [False] * 6
+    mean, lo, hi = paired_difference(a, b)
+    assert mean == pytest.approx(0.2) and lo < 0.2 < hi
+    same = [True, False] * 5
+    mean, lo, hi = paired_difference(same, same)
+    assert mean == 0.0 and lo < -0.1 and hi > 0.1  # ten equal pairs do not prove equality
+    with pytest.raises(ValueError):
+        paired_difference([True], [True, False])
+
+
+def _row(i: int, success: bool) -> dict:
+    return {
+        "episode_id": f"e{i}",
+        "success": success,
+        "steps": 100,
+        "recoveries": {"RETRY": 1, "REPAIR": 0, "RESET": 0},
+    }
+
+
+def test_compare_pairs_episodes_by_id_and_keeps_only_common_ones():
+    results = {
+        "standard": {
+            "learned": [_row(i, i < 8) for i in range(10)],
+            "always-execute": [_row(i, i < 5) for i in range(9)],  # e9 never finished
+        }
+    }
+    rows = {r["policy"]: r for r in compare(results)}
+    assert rows["learned"]["episodes"] == 9 and rows["learned"]["successes"] == 8
+    assert rows["learned"]["delta"] == pytest.approx(3 / 9) and "delta" not in rows["always-execute"]
+    assert rows["learned"]["recoveries"]["RETRY"] == 9
