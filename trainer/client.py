@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 from agentic_exec.v1 import trainer_pb2, trainer_pb2_grpc
 from services.grpc_serving import channel_options, open_channel
 
@@ -17,6 +20,35 @@ class TrainerClient:
 
     def submit(self, episode: trainer_pb2.TrainingEpisode) -> trainer_pb2.SubmitReply:
         return self.stub.SubmitEpisode(episode, timeout=self.timeout_s, wait_for_ready=True)
+
+    def current_policy(self) -> trainer_pb2.PolicyUpdate:
+        """The policy the trainer publishes now (the first message of a WatchPolicy stream)."""
+        call = self.stub.WatchPolicy(
+            trainer_pb2.WatchPolicyRequest(have_generation=0, have_version=-1),
+            timeout=self.timeout_s,
+            wait_for_ready=True,
+        )
+        try:
+            return next(iter(call))
+        finally:
+            call.cancel()
+
+    def save_current_policy(self, path: Path) -> Path:
+        """Write the current policy's checkpoint file to `path` (atomic); returns the path."""
+        data = self.current_policy().checkpoint
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+        return path
+
+    def current_policy_meta(self):
+        """The CheckpointMeta of the current policy (its network sizes, version, generation)."""
+        import tempfile
+
+        from agentic_exec.method.network import load_checkpoint
+
+        with tempfile.TemporaryDirectory() as tmp:
+            return load_checkpoint(self.save_current_policy(Path(tmp) / "policy.safetensors"))[1]
 
     def close(self) -> None:
         self._channel.close()

@@ -14,6 +14,7 @@ on the same episodes, with always-execute and the threshold rule.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -45,8 +46,8 @@ class TrainConfig(Config):
     learns both when to recover and when to leave a healthy episode alone."""
     eval_episodes: int = Field(default=10, ge=1)
     """Evaluation episodes per setting and policy (initial states 0, 1, ...)."""
-    workers: int = Field(default=2, ge=1)
-    """Simulation worker processes."""
+    workers: int = Field(default=2, ge=0)
+    """Simulation worker processes (0: every episode in this process, for debugging and tests)."""
     backend: str = "scripted"
     """Frozen low-level policy (an action-server backend)."""
     backend_options: dict[str, Any] = Field(default_factory=dict)
@@ -65,6 +66,10 @@ class TrainConfig(Config):
     """Output directory (default runs/<time>-train-<suite>)."""
     max_steps: int | None = Field(default=None, ge=1)
     """Step budget override (smoke tests); None: the suite's."""
+    trainer: str | None = None
+    """HOST:PORT of a running trainer to join (its own checkpoints and settings); None starts one."""
+    policy_server: str | None = None
+    """HOST:PORT (or openpi://, openvla://, lerobot://) of a running frozen policy; None starts an action server."""
 
 
 def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
@@ -72,7 +77,6 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     import sim_worker.env  # noqa: F401 - quiets robosuite's import-time warnings before anything loads LIBERO
     from agentic_exec.method.references import library_filename
-    from agentic_exec.processes import started_process
     from sim_worker.collect import CollectConfig, collect_references
     from sim_worker.disturbance import DisturbanceConfig
     from sim_worker.rollout import RolloutConfig, run_rollout
@@ -85,6 +89,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     run.write_json(run.config, cfg.model_dump(mode="json"))
     timings: dict[str, float] = {}
     common = dict(
+        policy_server=cfg.policy_server,
         suite=cfg.suite,
         tasks=[cfg.task],
         workers=cfg.workers,
@@ -92,6 +97,10 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         backend_options=cfg.backend_options,
         max_steps=cfg.max_steps,
     )
+
+    privileged_dim = _critic_dim(cfg.suite, cfg.task)
+    if cfg.trainer is not None:  # fail before minutes of reference collection
+        _check_trainer(cfg, privileged_dim)
 
     # 1. reference libraries
     t0 = time.perf_counter()
@@ -110,46 +119,27 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     # 2. training
     t0 = time.perf_counter()
-    privileged_dim = _critic_dim(cfg.suite, cfg.task)
     train_disturbance = {
         "standard": DisturbanceConfig(),
         "disturbance": DisturbanceConfig(enabled=True),
         "mix": DisturbanceConfig(enabled=True, probability=0.5),
     }[cfg.train_setting]
-    trainer_args = [
-        "trainer",
-        "--port",
-        "0",
-        "--checkpoint-dir",
-        str(run.path / "checkpoints"),
-        "--log-dir",
-        str(run.path / "tensorboard"),
-        "--privileged-dim",
-        str(privileged_dim),
-        "--ppo",
-        json.dumps({"batch_decisions": cfg.batch_decisions}),
-        "--hidden",
-        json.dumps(list(cfg.hidden)),
-        "--task-id",
-        f"{cfg.suite}/{cfg.task}",
-        "--seed",
-        str(cfg.seed),
-    ]
-    with started_process(*trainer_args, log_file=run.path / "trainer.log") as (_, trainer):
+    with _trainer(cfg, run, privileged_dim) as trainer:
         from trainer.client import TrainerClient
 
         client = TrainerClient(trainer)
+        start = client.status().decisions  # a joined trainer may have trained before
         bar = tqdm(total=cfg.decisions, desc="training", unit="decision", disable=not progress, dynamic_ncols=True)
 
         def budget_reached() -> bool:
             status = client.status()
-            bar.n = min(status.decisions, cfg.decisions)
+            bar.n = min(status.decisions - start, cfg.decisions)
             bar.set_postfix(version=status.policy_version, pending=status.pending_decisions)
             bar.refresh()
-            return status.decisions >= cfg.decisions
+            return status.decisions - start >= cfg.decisions
 
         # Enough episodes for the budget at ~20 decisions an episode; the run stops when it is spent.
-        episodes = max(cfg.workers, math.ceil(cfg.decisions / 10))
+        episodes = max(cfg.workers, 1, math.ceil(cfg.decisions / 10))
         train_cfg = RolloutConfig(
             **common,
             episodes=episodes,
@@ -167,12 +157,11 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             train_cfg = _next_round(train_cfg, episodes)
         bar.close()
         status = client.status()
+        # the trainer's newest version, as every supervisor receives it: the same file whether it
+        # was started here or joined
+        learned = str(client.save_current_policy(run.path / "policy.safetensors"))
         client.close()
     timings["training_s"] = time.perf_counter() - t0
-    from trainer.checkpoint import POLICY_FILE, checkpoints
-
-    newest = checkpoints(run.path / "checkpoints")[-1]
-    learned = str(newest / POLICY_FILE)
 
     # 3. paired evaluation
     t0 = time.perf_counter()
@@ -219,6 +208,51 @@ def _next_round(cfg, episodes: int):
     """The next training round: later initial states and seeds, its own directory."""
     index = int(cfg.run_dir.name.removeprefix("round")) + 1
     return cfg.replace(first_episode=cfg.first_episode + episodes, run_dir=cfg.run_dir.with_name(f"round{index:02d}"))
+
+
+@contextlib.contextmanager
+def _trainer(cfg: TrainConfig, run, privileged_dim: int):
+    """The trainer's address: cfg.trainer (checked to fit this task's critic input) or a trainer
+    process started here on <run>/checkpoints, stopped on exit."""
+    from agentic_exec.processes import started_process
+
+    if cfg.trainer is not None:
+        _check_trainer(cfg, privileged_dim)
+        yield cfg.trainer
+        return
+    args = [
+        "trainer",
+        "--port",
+        "0",
+        "--checkpoint-dir",
+        str(run.path / "checkpoints"),
+        "--log-dir",
+        str(run.path / "tensorboard"),
+        "--privileged-dim",
+        str(privileged_dim),
+        "--ppo",
+        json.dumps({"batch_decisions": cfg.batch_decisions}),
+        "--hidden",
+        json.dumps(list(cfg.hidden)),
+        "--task-id",
+        f"{cfg.suite}/{cfg.task}",
+        "--seed",
+        str(cfg.seed),
+    ]
+    with started_process(*args, log_file=run.path / "trainer.log") as (_, address):
+        yield address
+
+
+def _check_trainer(cfg: TrainConfig, privileged_dim: int) -> None:
+    """A joined trainer must train a critic of this task's input size; ValueError otherwise."""
+    from trainer.client import TrainerClient
+
+    with TrainerClient(cfg.trainer) as client:
+        have = client.current_policy_meta().network.privileged_dim
+    if have != privileged_dim:
+        raise ValueError(
+            f"trainer {cfg.trainer} has a critic input of {have}; {cfg.suite} task {cfg.task} needs {privileged_dim}"
+        )
 
 
 def _critic_dim(suite: str, task: int) -> int:

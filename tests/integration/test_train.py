@@ -1,0 +1,64 @@
+"""`agentic-exec train` end to end on real LIBERO episodes: references collected, a trainer
+process trained from supervised episodes, the paired evaluation, its table and plots; and
+joining a running trainer whose critic does not fit the task is refused clearly."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from trainer.server import start_trainer
+from trainer.settings import TrainerSettings
+from trainer.train import TrainConfig, run_train
+
+pytestmark = pytest.mark.slow
+
+
+def test_train_collects_references_trains_and_evaluates_paired(tmp_path):
+    cfg = TrainConfig(
+        decisions=30,
+        batch_decisions=15,
+        eval_episodes=1,
+        reference_successes=2,
+        workers=0,
+        hidden=(16, 16),
+        backend_options={"noise": 0.0},
+        references=tmp_path / "references",
+        run_dir=tmp_path / "run",
+    )
+    summary = run_train(cfg, progress=False)
+    run = tmp_path / "run"
+    assert (tmp_path / "references" / "scripted__libero_spatial__task00.npz").is_file()
+    assert summary["decisions"] >= 30 and summary["policy_version"] >= 2 and summary["dropped"]["generation"] == 0
+    rows = {(r["setting"], r["policy"]): r for r in summary["rows"]}
+    assert set(rows) == {
+        (s, p) for s in ("standard", "disturbance") for p in ("learned", "always-execute", "threshold")
+    }
+    assert all(r["episodes"] == 1 for r in rows.values())  # the same episode for every policy
+    assert "delta" in rows[("standard", "learned")] and "delta" not in rows[("standard", "always-execute")]
+    for name in ("success.png", "training_curve.png", "policy.safetensors", "summary.json", "trainer.log"):
+        assert (run / name).is_file(), name
+    metrics = (run / "checkpoints" / "metrics.jsonl").read_text().splitlines()
+    assert len(metrics) == summary["policy_version"] and "losses/policy_loss" in json.loads(metrics[-1])
+    assert any((run / "tensorboard").iterdir())
+    # the learned policy evaluated is the one the trainer published last
+    assert json.loads((run / "summary.json").read_text())["checkpoint"].endswith("policy.safetensors")
+
+
+def test_joining_a_trainer_with_another_critic_size_is_refused(tmp_path):
+    trainer = start_trainer(TrainerSettings(port=0, checkpoint_dir=tmp_path / "ckpt", privileged_dim=3, hidden=(8, 8)))
+    try:
+        cfg = TrainConfig(
+            decisions=10,
+            workers=0,
+            trainer=trainer.address,
+            references=tmp_path / "refs",
+            reference_successes=2,
+            backend_options={"noise": 0.0},
+            run_dir=tmp_path / "run",
+        )
+        with pytest.raises(ValueError, match="critic input of 3"):
+            run_train(cfg, progress=False)
+    finally:
+        trainer.stop(0)
