@@ -16,6 +16,18 @@ rest of the observation):
 - `"<object>/joints"` [n]: positions of the non-free joints of articulated objects and
   fixtures (drawer slides, door and knob hinges), in the order `env.get_object(name).joints`
   lists them; absent for rigid objects.
+- `"<object>/joint_axes"` [n, 3], `"<object>/joint_anchors"` [n, 3]: world axis (unit) and
+  anchor point of each of those joints, same order.
+- `"<object>/joint_hinge"` [n]: 1 for a hinge (door, knob; radians), 0 for a slide (drawer;
+  metres). `"<object>/joint_ranges"` [n, 2]: the joints' (lower, upper) limits.
+- `"<object>/joint_parts"` [n, 6]: world axis-aligned box (min xyz, max xyz) of the collision
+  geoms each joint moves (the drawer box, the door, the knob).
+- `"<object>/joint_handles"` [n, 6]: world box of the handle of that part: the moved collision
+  geom whose centre lies farthest out along the slide axis from the object's box centre
+  (a drawer's handle bar) or farthest from the hinge axis (a door's handle), chosen once.
+- `"<site>/joint_index"` [k]: for region sites that belong to an articulated part (drawer
+  regions), the indices into their parent's `/joints` of the joints LIBERO's `Open`/`Close`
+  test for that region.
 - `"robot0_base/pos"` [3]: the robot's base (constant); grasp choices avoid folding the
   arm onto it.
 - `"<site>/pos"` [3], `"<site>/quat"` [4], `"<site>/size"` [3]: every region site of the
@@ -52,8 +64,14 @@ class _Index:
     site_quat_keys: list[str]
     #: "<name>/joints" -> qpos addresses of its non-free joints.
     joint_addresses: dict[str, np.ndarray]
+    #: "<name>" -> joint ids of its non-free joints (same order as its "/joints").
+    joint_ids: dict[str, np.ndarray]
+    #: "<name>" -> for each of those joints, the collision geoms it moves, and its handle geom.
+    part_geoms: dict[str, list[np.ndarray]]
+    handle_geoms: dict[str, np.ndarray]
     #: constant entries (bboxes, site sizes), copied into every result.
     constants: dict[str, np.ndarray]
+    model: object = None
 
 
 def privileged_state(env) -> dict[str, np.ndarray]:
@@ -82,7 +100,31 @@ def privileged_state(env) -> dict[str, np.ndarray]:
 
     for key, addresses in index.joint_addresses.items():
         out[key] = data.qpos[addresses].astype(np.float32)
+    for name, joint_ids in index.joint_ids.items():
+        out[f"{name}/joint_axes"] = data.xaxis[joint_ids].astype(np.float32)
+        out[f"{name}/joint_anchors"] = data.xanchor[joint_ids].astype(np.float32)
+        out[f"{name}/joint_parts"] = np.stack([_world_box(data, index.model, g) for g in index.part_geoms[name]])
+        out[f"{name}/joint_handles"] = np.stack([_world_box(data, index.model, [g]) for g in index.handle_geoms[name]])
     return out
+
+
+_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+
+
+def _geom_corners(data, model, geoms) -> np.ndarray:
+    """World corners [8 * len(geoms), 3] of the geoms' local bounding boxes."""
+    geoms = np.asarray(geoms, dtype=np.int64)
+    aabb = model.geom_aabb[geoms]  # [g, 6]: centre, half-size in the geom frame
+    local = aabb[:, None, :3] + _SIGNS[None] * aabb[:, None, 3:]
+    rot = data.geom_xmat[geoms].reshape(-1, 3, 3)
+    return (data.geom_xpos[geoms][:, None, :] + np.einsum("gkj,gij->gki", local, rot)).reshape(-1, 3)
+
+
+def _world_box(data, model, geoms) -> np.ndarray:
+    if len(geoms) == 0:
+        return np.zeros(6, dtype=np.float32)
+    corners = _geom_corners(data, model, geoms)
+    return np.concatenate([corners.min(axis=0), corners.max(axis=0)]).astype(np.float32)
 
 
 def _mat_to_quat_xyzw(mats: np.ndarray) -> np.ndarray:
@@ -129,15 +171,56 @@ def _build_index(env) -> _Index:
         constants[f"{name}/size"] = np.asarray(size, dtype=np.float32).reshape(3)
 
     joint_addresses: dict[str, np.ndarray] = {}
-    for name in body_names:
-        addresses = []
+    joint_ids: dict[str, np.ndarray] = {}
+    joint_names: dict[str, list[str]] = {}
+    part_geoms: dict[str, list[np.ndarray]] = {}
+    handle_geoms: dict[str, np.ndarray] = {}
+    collides = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
+    for name, body_id in zip(body_names, body_ids, strict=True):
+        addresses, ids, names = [], [], []
         for joint in getattr(env.get_object(name), "joints", []) or []:
             joint_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint)
             if joint_id < 0 or model.jnt_type[joint_id] == mujoco.mjtJoint.mjJNT_FREE:
                 continue
             addresses.append(model.jnt_qposadr[joint_id])
-        if addresses:
-            joint_addresses[f"{name}/joints"] = np.array(addresses, dtype=np.int64)
+            ids.append(joint_id)
+            names.append(joint)
+        if not addresses:
+            continue
+        joint_addresses[f"{name}/joints"] = np.array(addresses, dtype=np.int64)
+        joint_ids[name] = np.array(ids, dtype=np.int64)
+        joint_names[name] = names
+        hinge = np.array([model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE for j in ids], dtype=np.float32)
+        constants[f"{name}/joint_hinge"] = hinge
+        constants[f"{name}/joint_ranges"] = model.jnt_range[ids].astype(np.float32)
+        box = constants[f"{name}/bbox"]
+        root_rot = data.xmat[body_id].reshape(3, 3)
+        root_center = data.xpos[body_id] + root_rot @ ((box[:3] + box[3:]) / 2)
+        parts, handles = [], []
+        for joint_id, is_hinge in zip(ids, hinge, strict=True):
+            geoms = np.flatnonzero(_in_subtree(model, int(model.jnt_bodyid[joint_id]))[model.geom_bodyid] & collides)
+            parts.append(geoms)
+            if geoms.size == 0:
+                handles.append(-1)
+                continue
+            centres = data.geom_xpos[geoms]
+            axis, anchor = data.xaxis[joint_id], data.xanchor[joint_id]
+            if is_hinge:  # farthest from the hinge line
+                offset = centres - anchor
+                reach = np.linalg.norm(offset - np.outer(offset @ axis, axis), axis=1)
+            else:  # farthest out of the object along the slide
+                reach = np.abs((centres - root_center) @ axis)
+            handles.append(int(geoms[int(np.argmax(reach))]))
+        part_geoms[name] = parts
+        handle_geoms[name] = np.array(handles, dtype=np.int64)
+
+    for site_name in site_names:
+        parent = getattr(env.object_sites_dict[site_name], "parent_name", None)
+        site_joints = getattr(env.object_sites_dict[site_name], "joints", None) or []
+        if parent in joint_names and site_joints:
+            positions = [joint_names[parent].index(j) for j in site_joints if j in joint_names[parent]]
+            if positions:
+                constants[f"{site_name}/joint_index"] = np.array(positions, dtype=np.float32)
 
     for value in constants.values():
         value.setflags(write=False)
@@ -151,8 +234,21 @@ def _build_index(env) -> _Index:
         site_pos_keys=[f"{name}/pos" for name in site_names],
         site_quat_keys=[f"{name}/quat" for name in site_names],
         joint_addresses=joint_addresses,
+        joint_ids=joint_ids,
+        part_geoms=part_geoms,
+        handle_geoms=handle_geoms,
         constants=constants,
+        model=model,
     )
+
+
+def _in_subtree(model, root_id: int) -> np.ndarray:
+    """Boolean mask over bodies: `root_id` and its descendants."""
+    in_subtree = np.zeros(model.nbody, dtype=bool)
+    in_subtree[root_id] = True
+    for body in range(root_id + 1, model.nbody):  # MuJoCo orders parents before children
+        in_subtree[body] = in_subtree[model.body_parentid[body]]
+    return in_subtree
 
 
 def _body_frame_bbox(model, data, root_id: int) -> np.ndarray:
@@ -161,10 +257,7 @@ def _body_frame_bbox(model, data, root_id: int) -> np.ndarray:
     Uses the current pose of the subtree, so articulated fixtures are measured as they
     stand when the index is built (their moving parts are reported by `/joints`).
     """
-    in_subtree = np.zeros(model.nbody, dtype=bool)
-    in_subtree[root_id] = True
-    for body in range(root_id + 1, model.nbody):  # MuJoCo orders parents before children
-        in_subtree[body] = in_subtree[model.body_parentid[body]]
+    in_subtree = _in_subtree(model, root_id)
     collides = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
     geoms = np.flatnonzero(in_subtree[model.geom_bodyid] & collides)
     if geoms.size == 0:

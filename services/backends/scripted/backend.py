@@ -19,8 +19,9 @@ from agentic_exec.observation import Observation
 from services.action_server.backend import BackendError, BackendMetadata, PolicyBackend
 
 from .control import action_for
-from .goals import SUPPORTED, GoalError, TaskGoal, load_goal
+from .goals import SUPPORTED, GoalError, JointGoal, TaskGoal, load_goal
 from .grasps import choose_grasp_angle, grasp_kind
+from .joints import JointStateError
 from .noise import PerceptionNoise
 from .phases import Percept, Phase, Plan, active_subgoal, decide, finished
 from .scene import Scene, SceneError, quat_to_mat
@@ -113,7 +114,7 @@ class ScriptedBackend(PolicyBackend):
         with episode.lock:
             try:
                 action = self._step(episode, obs)
-            except SceneError as error:
+            except (SceneError, JointStateError) as error:
                 raise BackendError(f"scripted backend: {error.args[0]}") from None
         return np.repeat(action[None, :], self.chunk_size, axis=0)
 
@@ -143,7 +144,7 @@ class ScriptedBackend(PolicyBackend):
         episode.last_width, episode.last_height, episode.last_step = width, float(obs.part("eef_pos")[2]), obs.step
         scene = Scene(obs.privileged)
 
-        subgoal = active_subgoal(scene, episode.goal, percept)
+        subgoal = active_subgoal(scene, episode.goal, percept, episode.plan.subgoal if episode.plan else None)
         if subgoal is None:  # everything achieved
             decision = finished(percept)
             episode.last_phase = decision.phase
@@ -163,6 +164,8 @@ class ScriptedBackend(PolicyBackend):
 
     def _new_plan(self, episode: _Episode, scene: Scene, subgoal: int) -> Plan:
         goal = episode.goal
+        if isinstance(goal.subgoals[subgoal], JointGoal):  # handles and knobs: no grasp-side choice
+            return Plan(subgoal=subgoal, noise=episode.noise.draw())
         obj_name = goal.subgoals[subgoal].obj
         obj = scene.body(obj_name)
         others = [body for body in scene.bodies({obj_name}) if "table" not in body.name and "floor" not in body.name]

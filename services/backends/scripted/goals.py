@@ -1,9 +1,14 @@
-"""Task goals for the scripted expert: task id -> BDDL file -> pick-and-place subgoals.
+"""Task goals for the scripted expert: task id -> BDDL file -> ordered subgoals.
 
 The backend process has no simulator, so goals come from the BDDL file that the LIBERO
 benchmark names for a task id "<suite>/<task index>" (e.g. "libero_spatial/3"). Parsed
-goals are cached per task id. Only `On` and `In` goals are supported; any other predicate
-(`Open`, `Close`, `Turnon`, ...) makes `load_goal` raise GoalError naming what is.
+goals are cached per task id. Supported predicates: `On`, `In` (pick and place) and `Open`,
+`Close`, `Turnon`, `Turnoff` of LIBERO's articulated fixtures (drawers, the microwave door,
+stove knobs; `joints.ARTICULATED`); anything else makes `load_goal` raise GoalError.
+
+Order and preconditions come from the goal itself: `In(x, <region of an articulated
+fixture>)` needs that region open, so an `Open` precondition subgoal goes before it (pending
+only while the `In` is); a `Close` of a fixture goes after every placement into it.
 """
 
 from __future__ import annotations
@@ -12,12 +17,17 @@ import functools
 import threading
 from dataclasses import dataclass
 
+from .joints import ARTICULATED, KNOBS, fixture_of
+
 #: What the expert can do, quoted in every refusal.
 SUPPORTED = (
-    "goals made only of On(<object>, <object or region>) and In(<object>, <region>) predicates "
-    "(all of libero_spatial and libero_object, part of libero_goal and libero_10)"
+    "goals made of On(<object>, <object or region>), In(<object>, <region>) and Open/Close/Turnon/Turnoff"
+    "(<articulated fixture or its region>) predicates (all 40 tasks of libero_spatial, libero_object, "
+    "libero_goal and libero_10)"
 )
-SUPPORTED_PREDICATES = ("on", "in")
+PLACE_PREDICATES = ("on", "in")
+JOINT_PREDICATES = ("open", "close", "turnon", "turnoff")
+SUPPORTED_PREDICATES = PLACE_PREDICATES + JOINT_PREDICATES
 
 
 class GoalError(ValueError):
@@ -39,12 +49,31 @@ class PlaceGoal:
 
 
 @dataclass(frozen=True)
+class JointGoal:
+    """Open, Close, Turnon or Turnoff `target` (an articulated fixture or one of its regions).
+
+    `fixture` is the fixture whose joints move; `precondition_of` is the index of the subgoal
+    this one only enables (an `Open` before an `In`), None for the task's own goals.
+    """
+
+    relation: str
+    target: str
+    fixture: str
+    precondition_of: int | None = None
+
+    @property
+    def obj(self) -> str:
+        """What the hand works on (the fixture), for code that asks any subgoal for it."""
+        return self.fixture
+
+
+@dataclass(frozen=True)
 class TaskGoal:
     """A task's conjunctive goal as ordered subgoals, plus the scene's object categories."""
 
     task_id: str
     instruction: str
-    subgoals: tuple[PlaceGoal, ...]
+    subgoals: tuple[PlaceGoal | JointGoal, ...]
     #: object name -> BDDL category (e.g. "akita_black_bowl_1" -> "akita_black_bowl").
     categories: dict[str, str]
     #: names declared as fixtures in the BDDL (tables, cabinets, stoves).
@@ -72,25 +101,67 @@ def parse_goal(task_id: str, path: str, instruction: str = "") -> TaskGoal:
     categories.update({name: category for category, names in problem["fixtures"].items() for name in names})
     regions = set(problem["regions"])
 
-    subgoals = []
+    places: list[PlaceGoal] = []
+    joint_goals: list[JointGoal] = []
     for predicate in problem["goal_state"]:
         name, *args = (str(part).lower() for part in predicate)
-        if name not in SUPPORTED_PREDICATES or len(args) != 2:
+        arity = 2 if name in PLACE_PREDICATES else 1
+        if name not in SUPPORTED_PREDICATES or len(args) != arity:
             raise GoalError(
                 f"task {task_id} needs {name.capitalize()}({', '.join(args)}), which the scripted expert "
                 f"cannot do; it supports {SUPPORTED}"
             )
+        if name in JOINT_PREDICATES:
+            joint_goals.append(_joint_goal(task_id, name, args[0], categories))
+            continue
         obj, target = args
         if obj not in categories or obj in fixture_names:
             raise GoalError(f"task {task_id}: {name}({obj}, {target}) moves {obj!r}, which is not a movable object")
-        subgoals.append(PlaceGoal(name, obj, target, target_is_site=target in regions and target not in categories))
+        places.append(PlaceGoal(name, obj, target, target_is_site=target in regions and target not in categories))
     return TaskGoal(
         task_id=task_id,
         instruction=instruction or problem.get("language_instruction", ""),
-        subgoals=tuple(subgoals),
+        subgoals=order_subgoals(places, joint_goals, categories),
         categories=categories,
         fixtures=frozenset(fixture_names),
     )
+
+
+def _joint_goal(task_id: str, relation: str, target: str, categories: dict[str, str]) -> JointGoal:
+    fixture = fixture_of(target, categories)
+    if fixture is None:
+        known = ", ".join(sorted(ARTICULATED))
+        raise GoalError(
+            f"task {task_id} needs {relation.capitalize()}({target}), but {target!r} is not an articulated "
+            f"fixture the scripted expert knows (it knows {known})"
+        )
+    knob = categories[fixture] in KNOBS
+    if knob != (relation in ("turnon", "turnoff")):
+        what = "a knob, which turns on and off" if knob else "a door or drawer, which opens and closes"
+        raise GoalError(f"task {task_id} needs {relation.capitalize()}({target}), but {fixture!r} is {what}")
+    return JointGoal(relation, target, fixture)
+
+
+def order_subgoals(
+    places: list[PlaceGoal], joint_goals: list[JointGoal], categories: dict[str, str]
+) -> tuple[PlaceGoal | JointGoal, ...]:
+    """Subgoals in the order the expert works on them.
+
+    Opening, turning on/off and the placements keep the BDDL order, an `Open` precondition
+    goes right before each `In` into a region of an articulated fixture (unless the goal
+    itself opens it), and each `Close` goes after the placements into its fixture.
+    """
+    closes = [goal for goal in joint_goals if goal.relation == "close"]
+    ordered: list[PlaceGoal | JointGoal] = [goal for goal in joint_goals if goal.relation != "close"]
+    opened = {goal.target for goal in ordered if goal.relation == "open"}
+    for place in places:
+        fixture = fixture_of(place.target, categories) if place.relation == "in" else None
+        if fixture is not None and categories[fixture] not in KNOBS and place.target not in opened:
+            target = place.target if place.target.startswith(fixture + "_") and "_region" in place.target else fixture
+            ordered.append(JointGoal("open", target, fixture, precondition_of=len(ordered) + 1))
+        ordered.append(place)
+    ordered.extend(closes)
+    return tuple(ordered)
 
 
 _lock = threading.Lock()

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .goals import PlaceGoal, TaskGoal
+from .goals import JointGoal, PlaceGoal, TaskGoal
 from .grasps import Grasp, grasp_kind, plan_grasp
 from .noise import NoiseDraw
 from .scene import Body, Scene, subgoal_satisfied, target_point
@@ -52,6 +52,11 @@ class Phase(enum.IntEnum):
     LOWER = 6
     RELEASE = 7
     RETREAT = 8
+    # Articulated-object primitives (`articulated.py`); they rank above CLOSE, so falling
+    # back from them to reaching counts as a regression (a re-plan), like losing a grasp.
+    PULL = 9
+    PUSH = 10
+    TURN = 11
 
 
 @dataclass(frozen=True)
@@ -97,12 +102,28 @@ class Decision:
     speed: float = 1.0
 
 
-def active_subgoal(scene: Scene, goal: TaskGoal, percept: Percept) -> int | None:
+def active_subgoal(scene: Scene, goal: TaskGoal, percept: Percept, current: int | None = None) -> int | None:
     """Index of the subgoal to work on: the one whose object is in the hand, else the first
-    not yet achieved; None when all are achieved."""
-    pending = [k for k, sub in enumerate(goal.subgoals) if not subgoal_satisfied(scene, sub)]
+    not yet achieved; None when all are achieved.
+
+    An articulated subgoal (`JointGoal`) counts as achieved by LIBERO's test, except the
+    `current` one (the plan's), which is worked on until the expert's margin past it; a
+    precondition (an `Open` before an `In`) is pending only while the subgoal it enables is.
+    """
+    from .articulated import joint_goal_done  # articulated builds on this module
+
+    def achieved(k: int) -> bool:
+        sub = goal.subgoals[k]
+        if isinstance(sub, JointGoal):
+            if sub.precondition_of is not None and achieved(sub.precondition_of):
+                return True
+            return joint_goal_done(scene, goal, sub, with_margin=k == current)
+        return subgoal_satisfied(scene, sub)
+
+    pending = [k for k in range(len(goal.subgoals)) if not achieved(k)]
     for k in pending:
-        if object_in_hand(scene.body(goal.subgoals[k].obj), percept):
+        sub = goal.subgoals[k]
+        if isinstance(sub, PlaceGoal) and object_in_hand(scene.body(sub.obj), percept):
             return k
     return pending[0] if pending else None
 
@@ -129,9 +150,14 @@ def noisy_grasp(scene: Scene, goal: TaskGoal, plan: Plan) -> tuple[Grasp, float]
 
 
 def decide(percept: Percept, scene: Scene, goal: TaskGoal, plan: Plan) -> Decision:
-    """The phase for this step and its end-effector target (see the module docstring)."""
+    """The phase for this step and its end-effector target (see the module docstring);
+    articulated subgoals are decided by `articulated.decide_joint`."""
     p = percept.eef_pos
     sub = goal.subgoals[plan.subgoal]
+    if isinstance(sub, JointGoal):
+        from .articulated import decide_joint
+
+        return decide_joint(percept, scene, goal, plan)
     obj = scene.body(sub.obj)
     in_hand = object_in_hand(obj, percept)
     closed = percept.width < OPEN_WIDTH
@@ -163,7 +189,7 @@ def _reach(percept: Percept, scene: Scene, goal: TaskGoal, plan: Plan, obj: Body
     """Fingers open: go to the grasp point from above and close there."""
     p = percept.eef_pos
     grasp, yaw = noisy_grasp(scene, goal, plan)
-    safe_z = max(_obstacle_top(scene, p[:2], grasp.point[:2], exclude=set()) + CLEARANCE, grasp.point[2] + 0.08)
+    safe_z = max(obstacle_top(scene, p[:2], grasp.point[:2], exclude=set()) + CLEARANCE, grasp.point[2] + 0.08)
     xy_error = float(np.linalg.norm(p[:2] - grasp.point[:2]))
     descending = p[2] < safe_z - 0.02
     if xy_error < 0.006 or (descending and xy_error < 0.015):
@@ -185,7 +211,7 @@ def _carry(percept: Percept, scene: Scene, sub: PlaceGoal, obj: Body, plan: Plan
     goal_xy = goal_xy + plan.noise.place_offset
     hand_offset = obj.pos[:2] - p[:2]  # measured, so a sloppy grasp is compensated
     xy_error = float(np.linalg.norm(obj.pos[:2] - goal_xy))
-    carry_bottom = max(_obstacle_top(scene, obj.pos[:2], goal_xy, exclude={sub.obj}), support) + CARRY_CLEARANCE
+    carry_bottom = max(obstacle_top(scene, obj.pos[:2], goal_xy, exclude={sub.obj}), support) + CARRY_CLEARANCE
     release_bottom = support + (0.01 if sub.relation == "on" else 0.03)
     lowering = obj.bottom < carry_bottom - 0.025  # below the carry height, with hysteresis
     eef_xy = goal_xy - hand_offset
@@ -205,7 +231,7 @@ def _carry(percept: Percept, scene: Scene, sub: PlaceGoal, obj: Body, plan: Plan
     return Decision(Phase.TRANSPORT, plan.subgoal, target, None, 1.0, speed=1.0)
 
 
-def _obstacle_top(scene: Scene, start: np.ndarray, end: np.ndarray, exclude: set[str], margin: float = 0.05) -> float:
+def obstacle_top(scene: Scene, start: np.ndarray, end: np.ndarray, exclude: set[str], margin: float = 0.05) -> float:
     """The highest top among bodies whose footprint comes within `margin` of the segment
     start-end (tables and floors are not obstacles); -inf when none."""
     samples = start + np.linspace(0.0, 1.0, 12)[:, None] * (end - start)

@@ -111,6 +111,11 @@ class Scene:
         self.body_names = sorted({key[: -len("/bbox")] for key in privileged if key.endswith("/bbox")})
 
     @property
+    def raw(self) -> dict[str, np.ndarray]:
+        """The privileged state as received (for the articulated-joint entries, `joints.py`)."""
+        return self._raw
+
+    @property
     def robot_base(self) -> np.ndarray | None:
         """The robot base position, when the privileged state has it."""
         base = self._raw.get("robot0_base/pos")
