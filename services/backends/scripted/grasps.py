@@ -12,6 +12,9 @@ strategies cover LIBERO's movable objects:
   way; tall objects are held 3 cm below their top (the fingers are short) and flat ones as
   low as the fingertips allow.
 
+- HANDLE (moka pots): the pot is wider than the open fingers, so its handle, which sticks out
+  along the body's +y axis, is pinched across its thin side (the body's x axis).
+
 Either way the choice (`angle`) is made once per plan by `choose_grasp_angle` and the grasp
 itself is recomputed every step from the object's current pose (closed loop).
 """
@@ -50,10 +53,18 @@ _BODY_ANGLES = np.deg2rad([0, 15, -15, 30, -30, 45, -45, 90])
 class GraspKind(enum.Enum):
     RIM = "rim"
     BODY = "body"
+    HANDLE = "handle"
+
+
+_HANDLE_WORDS = ("moka_pot",)
+#: HANDLE grasp: the grip point's distance in from the body's +y end and down from its top.
+HANDLE_IN, HANDLE_DOWN = 0.017, 0.045
 
 
 def grasp_kind(category: str) -> GraspKind:
     """The strategy for a BDDL object category (e.g. "akita_black_bowl" -> RIM)."""
+    if any(word in category for word in _HANDLE_WORDS):
+        return GraspKind.HANDLE
     return GraspKind.RIM if any(word in category for word in _RIM_WORDS) else GraspKind.BODY
 
 
@@ -85,6 +96,11 @@ def plan_grasp(kind: GraspKind, obj: Body, angle: float = 0.0) -> Grasp:
     """
     if kind is GraspKind.RIM:
         return _rim_grasp(obj, angle)
+    if kind is GraspKind.HANDLE:
+        lo, hi = obj.bbox[:3], obj.bbox[3:]
+        local = np.array([(lo[0] + hi[0]) / 2, hi[1] - HANDLE_IN, hi[2] - HANDLE_DOWN])
+        closing = obj.rot[:2, 0] / max(float(np.linalg.norm(obj.rot[:2, 0])), 1e-9)
+        return Grasp(point=obj.pos + obj.rot @ local, closing_xy=closing, width=0.013)
     (axis_a, half_a), (axis_b, half_b) = obj.horizontal_axes()
     if half_a > half_b:
         (axis_a, half_a), (axis_b, half_b) = (axis_b, half_b), (axis_a, half_a)
@@ -103,6 +119,8 @@ def choose_grasp_angle(kind: GraspKind, obj: Body, others: list[Body], robot_bas
     than the fingers open are skipped; grasp points within MIN_REACH of `robot_base` lose by
     how much nearer they are. What the object stands on is not an obstacle.
     """
+    if kind is GraspKind.HANDLE:
+        return 0.0  # one handle, one way to hold it
     candidates = _RIM_ANGLES if kind is GraspKind.RIM else _BODY_ANGLES
     others = [other for other in others if not _supports(other, obj)]
     best, best_clearance = float(candidates[0]), -np.inf
