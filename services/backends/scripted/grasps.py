@@ -58,7 +58,7 @@ class GraspKind(enum.Enum):
 
 _HANDLE_WORDS = ("moka_pot",)
 #: HANDLE grasp: the grip point's distance in from the body's +y end and down from its top.
-HANDLE_IN, HANDLE_DOWN = 0.017, 0.045
+HANDLE_IN, HANDLE_DOWN = 0.017, 0.035
 
 
 def grasp_kind(category: str) -> GraspKind:

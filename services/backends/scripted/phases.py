@@ -38,6 +38,8 @@ STILL_WIDTH = 0.0015
 CLEARANCE = 0.06
 #: Clearance (m) of the object's bottom over obstacles and the target while carried.
 CARRY_CLEARANCE = 0.05
+#: Spacing (m) of objects put on one shared region (a moka pot's body is 8.2 cm wide).
+SLOT_SPACING = 0.09
 
 
 class Phase(enum.IntEnum):
@@ -179,7 +181,7 @@ def decide(percept: Percept, scene: Scene, goal: TaskGoal, plan: Plan) -> Decisi
         if (closing and at_grasp) or (in_hand and percept.width_change < -STILL_WIDTH):
             return stay(Phase.CLOSE, 1.0)
         if in_hand and percept.width > 0.001:
-            return _carry(percept, scene, sub, obj, plan)
+            return _carry(percept, scene, sub, obj, plan, place_slot(goal, plan.subgoal))
         return stay(Phase.REOPEN, -1.0)
 
     return _reach(percept, scene, goal, plan, obj)
@@ -204,11 +206,26 @@ def _reach(percept: Percept, scene: Scene, goal: TaskGoal, plan: Plan, obj: Body
     return Decision(Phase.APPROACH, plan.subgoal, np.array([*grasp.point[:2], safe_z]), yaw, -1.0)
 
 
-def _carry(percept: Percept, scene: Scene, sub: PlaceGoal, obj: Body, plan: Plan) -> Decision:
-    """Object in hand: lift, carry over the target, lower and release."""
+def place_slot(goal: TaskGoal, k: int) -> np.ndarray:
+    """World xy offset of subgoal k's place point from its target's centre: zero, except when
+    several `On` subgoals share one region (both moka pots on the stove's cook region); they
+    then stand side by side along world x, SLOT_SPACING apart, in subgoal order."""
+    sub = goal.subgoals[k]
+    shared = [
+        j
+        for j, other in enumerate(goal.subgoals)
+        if isinstance(other, PlaceGoal) and other.relation == "on" and other.target_is_site and other.target == sub.target
+    ]
+    if len(shared) < 2:
+        return np.zeros(2)
+    return np.array([(shared.index(k) - (len(shared) - 1) / 2) * SLOT_SPACING, 0.0])
+
+
+def _carry(percept: Percept, scene: Scene, sub: PlaceGoal, obj: Body, plan: Plan, slot: np.ndarray) -> Decision:
+    """Object in hand: lift, carry over the target (plus its slot offset), lower and release."""
     p = percept.eef_pos
     goal_xy, support, tolerance = target_point(scene, sub)
-    goal_xy = goal_xy + plan.noise.place_offset
+    goal_xy = goal_xy + slot + plan.noise.place_offset
     hand_offset = obj.pos[:2] - p[:2]  # measured, so a sloppy grasp is compensated
     xy_error = float(np.linalg.norm(obj.pos[:2] - goal_xy))
     carry_bottom = max(obstacle_top(scene, obj.pos[:2], goal_xy, exclude={sub.obj}), support) + CARRY_CLEARANCE
