@@ -30,6 +30,9 @@ from .phases import CLEARANCE, OPEN_WIDTH, STILL_WIDTH, Decision, Percept, Phase
 PUSH_STANDOFF, FINGER_HALF = 0.03, 0.012
 #: How far ahead of the hand a pull or push target is put each step (m).
 LEAD = 0.04
+#: Pushes lean the fingers this far (rad) into the push, so the wrist and forearm stay back,
+#: clear of the top of the cabinet or microwave whose front is being pushed.
+PUSH_TILT = 0.6
 #: Knob turn per step at most (rad), and the grip depth below the knob's top (m).
 TURN_STEP, KNOB_DEPTH = 0.35, 0.02
 
@@ -149,21 +152,22 @@ def _push(percept: Percept, scene, sub: JointGoal, plan: Plan, joint: JointState
     closing_xy = np.array([-push[1], push[0]])  # the hand's narrow side leads
     yaw = Grasp(point=ready, closing_xy=closing_xy, width=0.0).yaw
     gripper = 1.0  # closed fingers make a stiffer pusher; they close on the way
+    tilt = np.cross([0.0, 0.0, -1.0], push) * PUSH_TILT  # turns "down" towards the push
     along = float((p - contact) @ push)
     lateral = p - contact - along * push
     lateral[2] = 0.0
     engaged = -0.08 < along < 0.03 and np.linalg.norm(lateral) < 0.025 and abs(p[2] - contact[2]) < 0.025
     if engaged and percept.width < OPEN_WIDTH:
         target = contact + push * LEAD
-        return Decision(Phase.PUSH, plan.subgoal, target, yaw, gripper, speed=0.5)
+        return Decision(Phase.PUSH, plan.subgoal, target, yaw, gripper, speed=0.5, tilt=tilt)
     safe_z = max(obstacle_top(scene, p[:2], ready[:2], exclude=set()) + CLEARANCE, ready[2] + 0.08)
     xy_error = float(np.linalg.norm(p[:2] - ready[:2]))
     if xy_error < 0.008 or (p[2] < safe_z - 0.02 and xy_error < 0.015):
-        return Decision(Phase.DESCEND, plan.subgoal, ready, yaw, gripper, speed=0.6)
+        return Decision(Phase.DESCEND, plan.subgoal, ready, yaw, gripper, speed=0.6, tilt=tilt)
     if p[2] < safe_z - 0.02:  # low and off to the side: rise first
         xy = ready[:2] if xy_error < 0.03 else p[:2]
-        return Decision(Phase.APPROACH, plan.subgoal, np.array([*xy, safe_z]), yaw, gripper, speed=0.6)
-    return Decision(Phase.APPROACH, plan.subgoal, np.array([*ready[:2], safe_z]), yaw, gripper)
+        return Decision(Phase.APPROACH, plan.subgoal, np.array([*xy, safe_z]), yaw, gripper, speed=0.6, tilt=tilt)
+    return Decision(Phase.APPROACH, plan.subgoal, np.array([*ready[:2], safe_z]), yaw, gripper, tilt=tilt)
 
 
 def _turn(percept: Percept, scene, sub: JointGoal, plan: Plan, joint: JointState) -> Decision:

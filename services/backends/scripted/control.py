@@ -27,6 +27,16 @@ def yaw_rotation(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def axis_angle_rotation(vector: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (axis times angle), by Rodrigues' formula."""
+    angle = float(np.linalg.norm(vector))
+    if angle < 1e-9:
+        return np.eye(3)
+    k = np.asarray(vector, dtype=float) / angle
+    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+
+
 def nearest_symmetric_yaw(target: float, current: float, wrist: float | None = None) -> float:
     """Of target and target +- pi (the gripper is symmetric), the one nearest `current`
     that the wrist joint can reach.
@@ -68,6 +78,8 @@ def action_for(decision: Decision, percept: Percept) -> np.ndarray:
 
     yaw = percept.yaw if decision.yaw is None else nearest_symmetric_yaw(decision.yaw, percept.yaw, percept.wrist)
     desired = yaw_rotation(yaw) @ DOWN
+    if decision.tilt is not None:
+        desired = axis_angle_rotation(decision.tilt) @ desired
     error = rotation_vector(desired @ percept.eef_rot.T)
     action[3:6] = np.clip(error * ROTATION_GAIN, -1.0, 1.0)
     action[6] = decision.gripper

@@ -94,7 +94,8 @@ class Plan:
 @dataclass(frozen=True)
 class Decision:
     """The phase and what to do: grip-site target, gripper yaw target (None: keep the
-    current yaw), gripper command (-1 open, +1 close), and the speed limit in [0, 1]."""
+    current yaw), gripper command (-1 open, +1 close), the speed limit in [0, 1] and an
+    optional tilt."""
 
     phase: Phase
     subgoal: int
@@ -102,6 +103,9 @@ class Decision:
     yaw: float | None
     gripper: float
     speed: float = 1.0
+    #: Tilt of the gripper away from pointing straight down, as a world rotation vector
+    #: applied after the yaw (None: straight down); pushes lean the fingers into the push.
+    tilt: np.ndarray | None = None
 
 
 def active_subgoal(scene: Scene, goal: TaskGoal, percept: Percept, current: int | None = None) -> int | None:
