@@ -33,6 +33,12 @@ LEAD = 0.04
 #: Pushes lean the fingers this far (rad) into the push, so the wrist and forearm stay back,
 #: clear of the top of the cabinet or microwave whose front is being pushed.
 PUSH_TILT = 0.6
+#: Pulls: fingers pre-shaped to the handle plus this (m); the approach starts this far in
+#: front of the handle (m); the lean into the fixture (rad), steeper under another handle.
+PRESHAPE_MARGIN, APPROACH_OFFSET = 0.007, 0.05
+PULL_TILT = 1.35
+#: After a pull the hand counts as holding the handle while this near it (m).
+RELEASE_DISTANCE = 0.04
 #: Knob turn per step at most (rad), and the grip depth below the knob's top (m).
 TURN_STEP, KNOB_DEPTH = 0.35, 0.02
 
@@ -52,14 +58,26 @@ def margin(joint: JointState, relation: str, kind: str) -> float:
     return float(max(0.0, min(MARGIN[kind], 0.5 * abs(limit - threshold))))
 
 
-def joint_goal_done(scene, goal: TaskGoal, sub: JointGoal, with_margin: bool = False) -> bool:
-    """LIBERO's test of the subgoal; `with_margin` also asks for the expert's margin past it."""
+def joint_goal_done(
+    scene, goal: TaskGoal, sub: JointGoal, with_margin: bool = False, percept: Percept | None = None
+) -> bool:
+    """LIBERO's test of the subgoal; `with_margin` also asks for the expert's margin past it
+    and, after a pull, for the hand to have let go of the handle (opening the fingers fully
+    next to it would push the drawer back in)."""
     joints = target_joints(scene, goal, sub)
     if not with_margin:
         return relation_holds(sub.relation, joints)
     joint = acting_joint(sub.relation, joints)
     kind = _kind(goal, sub, joint)
-    return relation_holds(sub.relation, joints, margin(joint, sub.relation, kind))
+    if not relation_holds(sub.relation, joints, margin(joint, sub.relation, kind)):
+        return False
+    return percept is None or kind == "knob" or sub.relation != "open" or not _at_handle(percept, joint)
+
+
+def _at_handle(percept: Percept, joint: JointState) -> bool:
+    """Whether the hand is still at a handle it pulled, fingers not yet open."""
+    distance = float(np.linalg.norm(percept.eef_pos - joint.handle_center))
+    return percept.width < OPEN_WIDTH and distance < RELEASE_DISTANCE
 
 
 def decide_joint(percept: Percept, scene, goal: TaskGoal, plan: Plan) -> Decision:
@@ -72,6 +90,13 @@ def decide_joint(percept: Percept, scene, goal: TaskGoal, plan: Plan) -> Decisio
     p = percept.eef_pos
     closed = percept.width < OPEN_WIDTH
     if relation_holds(sub.relation, joints, margin(joint, sub.relation, kind)):
+        if kind != "knob" and sub.relation == "open" and _at_handle(percept, joint):
+            # Let go of a pulled handle: open only to the pre-shape, then lift off it.
+            thickness = float(np.abs(joint.handle[3:] - joint.handle[:3]) @ np.abs(joint.axis))
+            if percept.width < thickness + PRESHAPE_MARGIN:
+                return Decision(Phase.RELEASE, plan.subgoal, p.copy(), None, -1.0, speed=0.0)
+            lift = p + np.array([0.0, 0.0, 0.06]) + joint.motion(joint.handle_center, +1) * 0.01
+            return Decision(Phase.RETREAT, plan.subgoal, lift, None, 0.0, speed=0.4)
         if closed:
             return Decision(Phase.RELEASE, plan.subgoal, p.copy(), None, -1.0, speed=0.0)
         return Decision(Phase.RETREAT, plan.subgoal, p + np.array([0.0, 0.0, 0.05]), None, -1.0, speed=0.5)
@@ -126,18 +151,49 @@ def _holding(percept: Percept, plan: Plan, grasp: Grasp) -> Decision | None:
 
 
 def _pull(percept: Percept, scene, sub: JointGoal, plan: Plan, joint: JointState) -> Decision:
-    """Grasp the handle with the fingers closing along the pull, then pull it open."""
+    """Grasp the handle with the fingers closing along the pull, then pull it open.
+
+    The hand leans PULL_TILT into the fixture, nearly level, so the fingers close above and
+    below a handle bar (from above, the rear finger would have to fit between bar and front,
+    and the drawer above's handle is in the way); it comes in from the front with the fingers
+    pre-shaped to the handle plus PRESHAPE_MARGIN.
+    """
+    p = percept.eef_pos
     handle = joint.handle_center + plan.noise.grasp_offset
     pull = _turned(joint.motion(joint.handle_center, +1), plan.noise.grasp_yaw)
-    grasp = Grasp(point=handle, closing_xy=pull[:2], width=float(np.abs(joint.handle[3:] - joint.handle[:3]) @ pull))
-    if percept.width >= OPEN_WIDTH:
-        return _reach(percept, scene, plan, grasp, exclude=set())
-    held = _holding(percept, plan, grasp)
-    if held is not None:
-        return held
-    target = percept.eef_pos + pull * LEAD
-    target[2] = handle[2]
-    return Decision(Phase.PULL, plan.subgoal, target, grasp.yaw, 1.0, speed=0.5)
+    thickness = float(np.abs(joint.handle[3:] - joint.handle[:3]) @ np.abs(pull))
+    grasp = Grasp(point=handle, closing_xy=pull[:2], width=thickness)  # closing turns vertical with the tilt
+    tilt = np.cross([0.0, 0.0, -1.0], -pull) * PULL_TILT
+    preshape = thickness + PRESHAPE_MARGIN
+    near = np.linalg.norm(p[:2] - handle[:2]) < 0.02 and abs(p[2] - handle[2]) < 0.02
+    holding = near and 0.003 < percept.width < thickness + 0.006 and abs(percept.width_change) < STILL_WIDTH
+    if holding:
+        target = p + pull * LEAD
+        target[2] = handle[2]
+        return Decision(Phase.PULL, plan.subgoal, target, grasp.yaw, 1.0, speed=0.5, tilt=tilt)
+    if near and (percept.width < preshape + 0.004 or percept.width_change < -STILL_WIDTH / 3):
+        return Decision(Phase.CLOSE, plan.subgoal, handle.copy(), grasp.yaw, 1.0, speed=0.3, tilt=tilt)
+    # Pre-shape: close or open towards the handle's thickness, hold when there.
+    error = percept.width - preshape
+    gripper = 1.0 if error > 0.004 else (-1.0 if error < -0.004 else 0.0)
+    shaped = abs(error) < 0.008
+    # Fingers nearly level, above and below the handle: come in from the front.
+    front = handle + pull * APPROACH_OFFSET
+    safe_z = max(obstacle_top(scene, p[:2], front[:2], exclude=set()) + CLEARANCE, handle[2] + 0.08)
+    along = float((p - handle) @ pull)
+    lateral = p - handle - along * pull
+    lateral[2] = 0.0
+    level = float(np.linalg.norm(lateral)) < 0.012 and abs(p[2] - handle[2]) < 0.015
+    if level and -0.005 < along < APPROACH_OFFSET + 0.02:  # in front of the handle: move in
+        speed = 0.3 if shaped else 0.0
+        return Decision(Phase.DESCEND, plan.subgoal, handle.copy(), grasp.yaw, gripper, speed=speed, tilt=tilt)
+    xy_error = float(np.linalg.norm(p[:2] - front[:2]))
+    if xy_error < 0.01 or (p[2] < safe_z - 0.02 and xy_error < 0.02):
+        return Decision(Phase.DESCEND, plan.subgoal, front.copy(), grasp.yaw, gripper, speed=0.6, tilt=tilt)
+    if p[2] < safe_z - 0.02:  # low and off to the side: back off from the fixture and rise
+        target = np.array([*(p[:2] + pull[:2] * 0.02), safe_z])
+        return Decision(Phase.APPROACH, plan.subgoal, target, grasp.yaw, gripper, speed=0.6, tilt=tilt)
+    return Decision(Phase.APPROACH, plan.subgoal, np.array([*front[:2], safe_z]), grasp.yaw, gripper, tilt=tilt)
 
 
 def _push(percept: Percept, scene, sub: JointGoal, plan: Plan, joint: JointState) -> Decision:

@@ -110,8 +110,18 @@ def joint_states(raw: dict[str, np.ndarray], target: str, fixture: str, category
     sign, open_at, closed_at = ARTICULATED[category]
     return [
         JointState(
-            fixture, k, float(positions[k]), bool(hinge[k] > 0.5), axes[k], anchors[k], handles[k], parts[k],
-            limits[k], sign, open_at, closed_at,
+            fixture,
+            k,
+            float(positions[k]),
+            bool(hinge[k] > 0.5),
+            axes[k],
+            anchors[k],
+            handles[k],
+            parts[k],
+            limits[k],
+            sign,
+            open_at,
+            closed_at,
         )
         for k in indices
     ]

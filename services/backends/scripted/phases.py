@@ -123,7 +123,7 @@ def active_subgoal(scene: Scene, goal: TaskGoal, percept: Percept, current: int 
         if isinstance(sub, JointGoal):
             if sub.precondition_of is not None and achieved(sub.precondition_of):
                 return True
-            return joint_goal_done(scene, goal, sub, with_margin=k == current)
+            return joint_goal_done(scene, goal, sub, with_margin=k == current, percept=percept)
         return subgoal_satisfied(scene, sub)
 
     pending = [k for k in range(len(goal.subgoals)) if not achieved(k)]
@@ -218,7 +218,8 @@ def place_slot(goal: TaskGoal, k: int) -> np.ndarray:
     shared = [
         j
         for j, other in enumerate(goal.subgoals)
-        if isinstance(other, PlaceGoal) and other.relation == "on" and other.target_is_site and other.target == sub.target
+        if isinstance(other, PlaceGoal) and other.relation == "on" and other.target_is_site
+        if other.target == sub.target
     ]
     if len(shared) < 2:
         return np.zeros(2)
@@ -253,8 +254,9 @@ def _carry(percept: Percept, scene: Scene, sub: PlaceGoal, obj: Body, plan: Plan
 
 
 def obstacle_top(scene: Scene, start: np.ndarray, end: np.ndarray, exclude: set[str], margin: float = 0.05) -> float:
-    """The highest top among bodies whose footprint comes within `margin` of the segment
-    start-end (tables and floors are not obstacles); -inf when none."""
+    """The highest top among bodies and moving parts (drawers, doors) whose footprint comes
+    within `margin` of the segment start-end (tables and floors are not obstacles); -inf
+    when none."""
     samples = start + np.linspace(0.0, 1.0, 12)[:, None] * (end - start)
     top = -np.inf
     for body in scene.bodies(exclude):
@@ -263,4 +265,8 @@ def obstacle_top(scene: Scene, start: np.ndarray, end: np.ndarray, exclude: set[
         lo, hi = body.lo[:2] - margin, body.hi[:2] + margin
         if np.any(np.all((samples >= lo) & (samples <= hi), axis=1)):
             top = max(top, body.top)
+    for box in scene.moving_parts(exclude):
+        lo, hi = box[:2] - margin, box[3:5] + margin
+        if np.any(np.all((samples >= lo) & (samples <= hi), axis=1)):
+            top = max(top, float(box[5]))
     return top

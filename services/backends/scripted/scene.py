@@ -152,6 +152,15 @@ class Scene:
     def bodies(self, exclude: set[str] = frozenset()) -> list[Body]:
         return [self.body(name) for name in self.body_names if name not in exclude]
 
+    def moving_parts(self, exclude: set[str] = frozenset()) -> list[np.ndarray]:
+        """World boxes (min xyz, max xyz) of the articulated parts as they stand now (an open
+        drawer juts out of its cabinet's body box, which was measured closed)."""
+        boxes = []
+        for key, value in self._raw.items():
+            if key.endswith("/joint_parts") and key[: -len("/joint_parts")] not in exclude:
+                boxes.extend(np.asarray(value, dtype=float).reshape(-1, 6))
+        return boxes
+
 
 def subgoal_satisfied(scene: Scene, goal: PlaceGoal) -> bool:
     """Whether `goal` looks achieved, by LIBERO's geometric tests without the contact test.
