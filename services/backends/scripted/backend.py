@@ -169,6 +169,7 @@ class ScriptedBackend(PolicyBackend):
         obj_name = goal.subgoals[subgoal].obj
         obj = scene.body(obj_name)
         others = [body for body in scene.bodies({obj_name}) if "table" not in body.name and "floor" not in body.name]
+        others += scene.part_bodies()  # an open drawer or door juts out of its fixture's box
         kind = grasp_kind(goal.categories.get(obj_name, obj_name))
         angle = choose_grasp_angle(kind, obj, others, scene.robot_base)
         return Plan(subgoal=subgoal, noise=episode.noise.draw(), grasp_angle=angle)

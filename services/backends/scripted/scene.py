@@ -152,6 +152,14 @@ class Scene:
     def bodies(self, exclude: set[str] = frozenset()) -> list[Body]:
         return [self.body(name) for name in self.body_names if name not in exclude]
 
+    def part_bodies(self) -> list[Body]:
+        """The moving parts (`moving_parts`) as axis-aligned Bodies, for clearance checks."""
+        bodies = []
+        for k, box in enumerate(self.moving_parts()):
+            center, half = (box[:3] + box[3:]) / 2, (box[3:] - box[:3]) / 2
+            bodies.append(Body(f"part_{k}", center, np.eye(3), np.concatenate([-half, half])))
+        return bodies
+
     def moving_parts(self, exclude: set[str] = frozenset()) -> list[np.ndarray]:
         """World boxes (min xyz, max xyz) of the articulated parts as they stand now (an open
         drawer juts out of its cabinet's body box, which was measured closed)."""
