@@ -34,6 +34,12 @@ def test_privileged_state_is_documented_float32_and_matches_the_simulator(spatia
         assert state[f"{name}/bbox"].shape == (6,)
     assert state["main_table_plate_region/size"].shape == (3,)
     assert "wooden_cabinet_1/joints" in state  # the drawers' slides
+    for key in ("joint_axes", "joint_anchors"):
+        assert state[f"wooden_cabinet_1/{key}"].shape == (3, 3)
+    for key in ("joint_handles", "joint_parts"):
+        assert state[f"wooden_cabinet_1/{key}"].shape == (3, 6)
+    assert state["flat_stove_1/joint_hinge"].tolist() == [1.0]
+    assert state["wooden_cabinet_1_middle_region/joint_index"].tolist() == [1.0]
     assert all(value.dtype == np.float32 for value in state.values())
     raw = spatial_env.raw
     bowl = raw.sim.data.body_xpos[raw.obj_body_id["akita_black_bowl_1"]]
@@ -48,7 +54,7 @@ def test_noise_free_expert_solves_libero_spatial_task_0(spatial_env):
     assert np.all(np.abs(record.policy_actions) <= 1.0)
 
 
-def test_unsupported_goal_is_refused_before_the_episode():
+def test_unknown_task_is_refused_before_the_episode():
     backend = ScriptedBackend()
-    with pytest.raises(BackendError, match=r"Turnon\(flat_stove_1\).*supports"):
-        backend.reset("it", "libero_goal/7")  # "turn on the stove"
+    with pytest.raises(BackendError, match="libero_10 has tasks 0-9; got 12"):
+        backend.reset("it", "libero_10/12")

@@ -254,8 +254,9 @@ def test_decide_is_pure():
 
 def test_unsupported_task_fails_in_reset_naming_what_is_supported():
     backend = ScriptedBackend()
-    with pytest.raises(BackendError, match=r"Open\(wooden_cabinet_1_middle_region\).*supports.*On.*In"):
-        backend.reset("e", "libero_goal/0")  # "open the middle drawer of the cabinet"
+    backend.reset("e", "libero_goal/0")  # "open the middle drawer of the cabinet": supported since Open is
+    with pytest.raises(BackendError, match="libero_goal has tasks 0-9; got 10"):
+        backend.reset("e", "libero_goal/10")
     with pytest.raises(BackendError, match="not '<suite>/<index>'"):
         backend.reset("e", "spatial-zero")
     with pytest.raises(BackendError, match="unknown suite 'libero_nothing'; choose one of libero_spatial"):

@@ -27,7 +27,10 @@ from .joints import KNOBS, MARGIN, JointState, acting_joint, joint_states, relat
 from .phases import CLEARANCE, OPEN_WIDTH, STILL_WIDTH, Decision, Percept, Phase, Plan, obstacle_top
 
 #: Pusher standoff behind the contact face before a push (m), and the finger half thickness.
-PUSH_STANDOFF, FINGER_HALF = 0.03, 0.012
+PUSH_STANDOFF, FINGER_HALF = 0.05, 0.012
+#: Where a door is pushed: this fraction of the way from its hinge to its handle, which
+#: lies on the door's outer face for LIBERO's microwave.
+HINGE_PUSH_AT = 0.55
 #: How far ahead of the hand a pull or push target is put each step (m).
 LEAD = 0.04
 #: Pushes lean the fingers this far (rad) into the push, so the wrist and forearm stay back,
@@ -199,9 +202,15 @@ def _pull(percept: Percept, scene, sub: JointGoal, plan: Plan, joint: JointState
 def _push(percept: Percept, scene, sub: JointGoal, plan: Plan, joint: JointState) -> Decision:
     """Closed fingers behind the handle's back face, then push along the closing motion."""
     p = percept.eef_pos
-    center = joint.handle_center + plan.noise.grasp_offset
-    push = _turned(joint.motion(joint.handle_center, -1), plan.noise.grasp_yaw)
-    half = 0.5 * float(np.abs(joint.handle[3:] - joint.handle[:3]) @ np.abs(push))
+    if joint.hinge:  # a door: push its face partway out from the hinge (the handle edge is out of reach)
+        center = joint.anchor + (joint.handle_center - joint.anchor) * HINGE_PUSH_AT
+        center[2] = joint.handle_center[2]
+        half = 0.0
+    else:  # a drawer: push the handle's front face
+        center = joint.handle_center.copy()
+        half = 0.5 * float(np.abs(joint.handle[3:] - joint.handle[:3]) @ np.abs(joint.axis))
+    push = _turned(joint.motion(center, -1), plan.noise.grasp_yaw)
+    center = center + plan.noise.grasp_offset
     contact = center - push * half
     contact[2] = center[2]
     ready = contact - push * (FINGER_HALF + PUSH_STANDOFF)
