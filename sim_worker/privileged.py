@@ -35,9 +35,11 @@ rest of the observation):
   `flat_stove_1_cook_region`, drawer regions ...); size is the half-extent LIBERO's `In`/`On`
   checks use.
 
-Cost: ids, joint addresses and the constant arrays are computed once per MjSim and cached
-on the env object; a call is then a few fancy-indexed reads (about 0.05 ms for a LIBERO
-scene). The cache is rebuilt when LIBERO replaces the MjSim (hard reset).
+Cost: ids, joint addresses, the geoms of each moving part, handle choices and the constant
+arrays are computed once per MjSim and cached on the env object; a call is then a few
+fancy-indexed reads plus the world boxes of the moving parts (about 0.3 ms for the
+libero_goal scene with a three-drawer cabinet and a stove, against ~30 ms per `env.step`).
+The cache is rebuilt when LIBERO replaces the MjSim (hard reset).
 """
 
 from __future__ import annotations

@@ -7,6 +7,10 @@ that with ONE setting, `noise` (metres, the standard deviation of its position e
 - grasp yaw: Gaussian offset N(0, (YAW_PER_METRE * noise)^2) radians;
 - place point: Gaussian offset N(0, noise^2) on x and y of where the object is released.
 
+The articulated-object primitives (`articulated.py`) read the same draw: the grasp-point
+offset moves the handle, push point or knob they believe in, and the grasp-yaw offset turns
+the joint's believed motion direction (pull, push) and the closing axis about z.
+
 One draw is held for a whole attempt and redrawn only when the expert re-plans (its phase
 regresses, e.g. a grasp slipped or a rollback put the robot back), so the error is a
 consistent misjudgement, not per-step jitter a closed loop would average away. Draws come

@@ -15,7 +15,9 @@ Pick and place, as decided each step:
     fingers closed on nothing       -> REOPEN (open in place, then approach again)
     subgoal achieved, fingers open  -> next subgoal, or RETREAT when all are done
 
-`control.py` turns the Decision into an OSC_POSE action.
+Articulated subgoals (Open, Close, Turnon, Turnoff) are decided by `articulated.py` with
+the same contract; `active_subgoal` picks which subgoal is worked on. `control.py` turns the
+Decision into an OSC_POSE action.
 """
 
 from __future__ import annotations
