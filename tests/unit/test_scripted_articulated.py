@@ -206,7 +206,7 @@ def test_push_leans_into_the_drawer_and_pushes_it_shut():
 
 def test_turn_grasps_across_the_lever_and_turns_the_wrist():
     goal = load_goal("libero_goal/7")
-    grasp = np.array([*KNOB_AT[:2], 0.955 - 0.02])
+    grasp = np.array([KNOB_AT[0] - 0.02, KNOB_AT[1], 0.955 - 0.02])  # 2 cm out along the lever (towards -x)
     reach = decide(percept(grasp + [0.0, 0.0, 0.1], 0.078), Scene(stove_state()), goal, Plan(subgoal=0))
     assert reach.phase is Phase.DESCEND and reach.gripper == -1.0
     assert reach.yaw == pytest.approx(0.0, abs=1e-6)  # lever along x: fingers close along y

@@ -44,6 +44,8 @@ PULL_TILT = 1.35
 RELEASE_DISTANCE = 0.04
 #: Knob turn per step at most (rad), and the grip depth below the knob's top (m).
 TURN_STEP, KNOB_DEPTH = 0.35, 0.02
+#: Knob grip point's distance from the axis along the lever (m).
+KNOB_OFFSET = 0.02
 
 
 def target_joints(scene, goal: TaskGoal, sub: JointGoal) -> list[JointState]:
@@ -236,11 +238,21 @@ def _push(percept: Percept, scene, sub: JointGoal, plan: Plan, joint: JointState
 
 
 def _turn(percept: Percept, scene, sub: JointGoal, plan: Plan, joint: JointState) -> Decision:
-    """Grasp the knob across its lever at the axis, then turn the wrist about the axis."""
+    """Grasp the knob across its lever next to the axis, then turn the wrist about the axis."""
     lever = joint.handle_center[:2] - joint.anchor[:2]
     lever = lever / max(float(np.linalg.norm(lever)), 1e-9)
     closing = _turned(np.array([-lever[1], lever[0], 0.0]), plan.noise.grasp_yaw)
-    point = np.array([*joint.anchor[:2], joint.part[5] - KNOB_DEPTH]) + plan.noise.grasp_offset
+    # Off the axis along the lever, on the side away from the robot: LIBERO's stoves stand
+    # close to the base, where reaching down to the axis itself runs the elbow into its limit.
+    # The point turns with the lever, so holding it while turning follows the arc.
+    side = 1.0
+    base = scene.robot_base
+    if base is not None and np.linalg.norm(joint.anchor[:2] - lever * 0.01 - base[:2]) > np.linalg.norm(
+        joint.anchor[:2] + lever * 0.01 - base[:2]
+    ):
+        side = -1.0
+    xy = joint.anchor[:2] + side * lever * KNOB_OFFSET
+    point = np.array([*xy, joint.part[5] - KNOB_DEPTH]) + plan.noise.grasp_offset
     grasp = Grasp(point=point, closing_xy=closing[:2], width=0.025)
     if percept.width >= OPEN_WIDTH:
         return _reach(percept, scene, plan, grasp, exclude=set())
