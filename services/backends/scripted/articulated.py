@@ -176,6 +176,12 @@ def _pull(percept: Percept, scene, sub: JointGoal, plan: Plan, joint: JointState
         target = p + pull * LEAD
         target[2] = handle[2]
         return Decision(Phase.PULL, plan.subgoal, target, grasp.yaw, 1.0, speed=0.5, tilt=tilt)
+    opening = percept.width_change > STILL_WIDTH / 3
+    empty = percept.width < 0.003 and abs(percept.width_change) < STILL_WIDTH
+    if near and percept.width < preshape and (opening or empty):
+        # Closed on nothing (the handle is not where it was believed): open again; falling
+        # back to REOPEN re-plans with a fresh noise draw.
+        return Decision(Phase.REOPEN, plan.subgoal, p.copy(), None, -1.0, speed=0.0)
     if near and (percept.width < preshape + 0.004 or percept.width_change < -STILL_WIDTH / 3):
         return Decision(Phase.CLOSE, plan.subgoal, handle.copy(), grasp.yaw, 1.0, speed=0.3, tilt=tilt)
     # Pre-shape: close or open towards the handle's thickness, hold when there.
