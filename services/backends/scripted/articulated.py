@@ -3,9 +3,11 @@ a knob. Like `phases.decide`, `decide_joint` is a pure function of one step's pe
 scene (joint positions, axes and handles from the privileged state, see `joints.py`) and
 the plan; it never looks at elapsed time.
 
-    PULL (Open a drawer or door): fingers open -> APPROACH above the handle, DESCEND, CLOSE
-        on it; holding it -> PULL along the part's motion (the slide axis, or the tangent of
-        the door's arc) until the joint is MARGIN past LIBERO's open threshold; RELEASE.
+    PULL (Open a drawer or door): hand leaning nearly level into the fixture, fingers
+        pre-shaped to the handle -> APPROACH in front of it, DESCEND to its height and move
+        in, CLOSE above and below it; holding it -> PULL along the part's motion (the slide
+        axis, or the tangent of the door's arc) until the joint is MARGIN past LIBERO's open
+        threshold; RELEASE to the pre-shape only, then lift off. Closed on nothing -> REOPEN.
     PUSH (Close): fingers closed into a pusher -> APPROACH above a point just behind the
         handle's back face (seen from where it must go), DESCEND to handle height, PUSH along
         the closing motion, the contact point re-read every step, until closed; RELEASE.
@@ -37,7 +39,8 @@ LEAD = 0.04
 #: clear of the top of the cabinet or microwave whose front is being pushed.
 PUSH_TILT = 0.6
 #: Pulls: fingers pre-shaped to the handle plus this (m); the approach starts this far in
-#: front of the handle (m); the lean into the fixture (rad), steeper under another handle.
+#: front of the handle (m); the lean into the fixture (rad): nearly level, so the fingers
+#: close above and below the bar and the hand stays in front of the drawer above.
 PRESHAPE_MARGIN, APPROACH_OFFSET = 0.007, 0.05
 PULL_TILT = 1.35
 #: After a pull the hand counts as holding the handle while this near it (m).
