@@ -15,7 +15,9 @@ Pick and place, as decided each step:
     fingers closed on nothing       -> REOPEN (open in place, then approach again)
     subgoal achieved, fingers open  -> next subgoal, or RETREAT when all are done
 
-`control.py` turns the Decision into an OSC_POSE action.
+Articulated subgoals (Open, Close, Turnon, Turnoff) are decided by `articulated.py` with
+the same contract; `active_subgoal` picks which subgoal is worked on. `control.py` turns the
+Decision into an OSC_POSE action.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .goals import PlaceGoal, TaskGoal
+from .goals import JointGoal, PlaceGoal, TaskGoal
 from .grasps import Grasp, grasp_kind, plan_grasp
 from .noise import NoiseDraw
 from .scene import Body, Scene, subgoal_satisfied, target_point
@@ -38,6 +40,8 @@ STILL_WIDTH = 0.0015
 CLEARANCE = 0.06
 #: Clearance (m) of the object's bottom over obstacles and the target while carried.
 CARRY_CLEARANCE = 0.05
+#: Spacing (m) of objects put on one shared region (a moka pot's body is 8.2 cm wide).
+SLOT_SPACING = 0.09
 
 
 class Phase(enum.IntEnum):
@@ -52,6 +56,11 @@ class Phase(enum.IntEnum):
     LOWER = 6
     RELEASE = 7
     RETREAT = 8
+    # Articulated-object primitives (`articulated.py`); they rank above CLOSE, so falling
+    # back from them to reaching counts as a regression (a re-plan), like losing a grasp.
+    PULL = 9
+    PUSH = 10
+    TURN = 11
 
 
 @dataclass(frozen=True)
@@ -87,7 +96,8 @@ class Plan:
 @dataclass(frozen=True)
 class Decision:
     """The phase and what to do: grip-site target, gripper yaw target (None: keep the
-    current yaw), gripper command (-1 open, +1 close), and the speed limit in [0, 1]."""
+    current yaw), gripper command (-1 open, +1 close), the speed limit in [0, 1] and an
+    optional tilt."""
 
     phase: Phase
     subgoal: int
@@ -95,14 +105,33 @@ class Decision:
     yaw: float | None
     gripper: float
     speed: float = 1.0
+    #: Tilt of the gripper away from pointing straight down, as a world rotation vector
+    #: applied after the yaw (None: straight down); pushes lean the fingers into the push.
+    tilt: np.ndarray | None = None
 
 
-def active_subgoal(scene: Scene, goal: TaskGoal, percept: Percept) -> int | None:
+def active_subgoal(scene: Scene, goal: TaskGoal, percept: Percept, current: int | None = None) -> int | None:
     """Index of the subgoal to work on: the one whose object is in the hand, else the first
-    not yet achieved; None when all are achieved."""
-    pending = [k for k, sub in enumerate(goal.subgoals) if not subgoal_satisfied(scene, sub)]
+    not yet achieved; None when all are achieved.
+
+    An articulated subgoal (`JointGoal`) counts as achieved by LIBERO's test, except the
+    `current` one (the plan's), which is worked on until the expert's margin past it; a
+    precondition (an `Open` before an `In`) is pending only while the subgoal it enables is.
+    """
+    from .articulated import joint_goal_done  # articulated builds on this module
+
+    def achieved(k: int) -> bool:
+        sub = goal.subgoals[k]
+        if isinstance(sub, JointGoal):
+            if sub.precondition_of is not None and achieved(sub.precondition_of):
+                return True
+            return joint_goal_done(scene, goal, sub, with_margin=k == current, percept=percept)
+        return subgoal_satisfied(scene, sub)
+
+    pending = [k for k in range(len(goal.subgoals)) if not achieved(k)]
     for k in pending:
-        if object_in_hand(scene.body(goal.subgoals[k].obj), percept):
+        sub = goal.subgoals[k]
+        if isinstance(sub, PlaceGoal) and object_in_hand(scene.body(sub.obj), percept):
             return k
     return pending[0] if pending else None
 
@@ -129,9 +158,14 @@ def noisy_grasp(scene: Scene, goal: TaskGoal, plan: Plan) -> tuple[Grasp, float]
 
 
 def decide(percept: Percept, scene: Scene, goal: TaskGoal, plan: Plan) -> Decision:
-    """The phase for this step and its end-effector target (see the module docstring)."""
+    """The phase for this step and its end-effector target (see the module docstring);
+    articulated subgoals are decided by `articulated.decide_joint`."""
     p = percept.eef_pos
     sub = goal.subgoals[plan.subgoal]
+    if isinstance(sub, JointGoal):
+        from .articulated import decide_joint
+
+        return decide_joint(percept, scene, goal, plan)
     obj = scene.body(sub.obj)
     in_hand = object_in_hand(obj, percept)
     closed = percept.width < OPEN_WIDTH
@@ -153,7 +187,7 @@ def decide(percept: Percept, scene: Scene, goal: TaskGoal, plan: Plan) -> Decisi
         if (closing and at_grasp) or (in_hand and percept.width_change < -STILL_WIDTH):
             return stay(Phase.CLOSE, 1.0)
         if in_hand and percept.width > 0.001:
-            return _carry(percept, scene, sub, obj, plan)
+            return _carry(percept, scene, sub, obj, plan, place_slot(goal, plan.subgoal))
         return stay(Phase.REOPEN, -1.0)
 
     return _reach(percept, scene, goal, plan, obj)
@@ -163,7 +197,7 @@ def _reach(percept: Percept, scene: Scene, goal: TaskGoal, plan: Plan, obj: Body
     """Fingers open: go to the grasp point from above and close there."""
     p = percept.eef_pos
     grasp, yaw = noisy_grasp(scene, goal, plan)
-    safe_z = max(_obstacle_top(scene, p[:2], grasp.point[:2], exclude=set()) + CLEARANCE, grasp.point[2] + 0.08)
+    safe_z = max(obstacle_top(scene, p[:2], grasp.point[:2], exclude=set()) + CLEARANCE, grasp.point[2] + 0.08)
     xy_error = float(np.linalg.norm(p[:2] - grasp.point[:2]))
     descending = p[2] < safe_z - 0.02
     if xy_error < 0.006 or (descending and xy_error < 0.015):
@@ -178,14 +212,30 @@ def _reach(percept: Percept, scene: Scene, goal: TaskGoal, plan: Plan, obj: Body
     return Decision(Phase.APPROACH, plan.subgoal, np.array([*grasp.point[:2], safe_z]), yaw, -1.0)
 
 
-def _carry(percept: Percept, scene: Scene, sub: PlaceGoal, obj: Body, plan: Plan) -> Decision:
-    """Object in hand: lift, carry over the target, lower and release."""
+def place_slot(goal: TaskGoal, k: int) -> np.ndarray:
+    """World xy offset of subgoal k's place point from its target's centre: zero, except when
+    several `On` subgoals share one region (both moka pots on the stove's cook region); they
+    then stand side by side along world x, SLOT_SPACING apart, in subgoal order."""
+    sub = goal.subgoals[k]
+    shared = [
+        j
+        for j, other in enumerate(goal.subgoals)
+        if isinstance(other, PlaceGoal) and other.relation == "on" and other.target_is_site
+        if other.target == sub.target
+    ]
+    if len(shared) < 2:
+        return np.zeros(2)
+    return np.array([(shared.index(k) - (len(shared) - 1) / 2) * SLOT_SPACING, 0.0])
+
+
+def _carry(percept: Percept, scene: Scene, sub: PlaceGoal, obj: Body, plan: Plan, slot: np.ndarray) -> Decision:
+    """Object in hand: lift, carry over the target (plus its slot offset), lower and release."""
     p = percept.eef_pos
     goal_xy, support, tolerance = target_point(scene, sub)
-    goal_xy = goal_xy + plan.noise.place_offset
+    goal_xy = goal_xy + slot + plan.noise.place_offset
     hand_offset = obj.pos[:2] - p[:2]  # measured, so a sloppy grasp is compensated
     xy_error = float(np.linalg.norm(obj.pos[:2] - goal_xy))
-    carry_bottom = max(_obstacle_top(scene, obj.pos[:2], goal_xy, exclude={sub.obj}), support) + CARRY_CLEARANCE
+    carry_bottom = max(obstacle_top(scene, obj.pos[:2], goal_xy, exclude={sub.obj}), support) + CARRY_CLEARANCE
     release_bottom = support + (0.01 if sub.relation == "on" else 0.03)
     lowering = obj.bottom < carry_bottom - 0.025  # below the carry height, with hysteresis
     eef_xy = goal_xy - hand_offset
@@ -205,9 +255,10 @@ def _carry(percept: Percept, scene: Scene, sub: PlaceGoal, obj: Body, plan: Plan
     return Decision(Phase.TRANSPORT, plan.subgoal, target, None, 1.0, speed=1.0)
 
 
-def _obstacle_top(scene: Scene, start: np.ndarray, end: np.ndarray, exclude: set[str], margin: float = 0.05) -> float:
-    """The highest top among bodies whose footprint comes within `margin` of the segment
-    start-end (tables and floors are not obstacles); -inf when none."""
+def obstacle_top(scene: Scene, start: np.ndarray, end: np.ndarray, exclude: set[str], margin: float = 0.05) -> float:
+    """The highest top among bodies and moving parts (drawers, doors) whose footprint comes
+    within `margin` of the segment start-end (tables and floors are not obstacles); -inf
+    when none."""
     samples = start + np.linspace(0.0, 1.0, 12)[:, None] * (end - start)
     top = -np.inf
     for body in scene.bodies(exclude):
@@ -216,4 +267,8 @@ def _obstacle_top(scene: Scene, start: np.ndarray, end: np.ndarray, exclude: set
         lo, hi = body.lo[:2] - margin, body.hi[:2] + margin
         if np.any(np.all((samples >= lo) & (samples <= hi), axis=1)):
             top = max(top, body.top)
+    for box in scene.moving_parts(exclude):
+        lo, hi = box[:2] - margin, box[3:5] + margin
+        if np.any(np.all((samples >= lo) & (samples <= hi), axis=1)):
+            top = max(top, float(box[5]))
     return top

@@ -111,6 +111,11 @@ class Scene:
         self.body_names = sorted({key[: -len("/bbox")] for key in privileged if key.endswith("/bbox")})
 
     @property
+    def raw(self) -> dict[str, np.ndarray]:
+        """The privileged state as received (for the articulated-joint entries, `joints.py`)."""
+        return self._raw
+
+    @property
     def robot_base(self) -> np.ndarray | None:
         """The robot base position, when the privileged state has it."""
         base = self._raw.get("robot0_base/pos")
@@ -146,6 +151,23 @@ class Scene:
 
     def bodies(self, exclude: set[str] = frozenset()) -> list[Body]:
         return [self.body(name) for name in self.body_names if name not in exclude]
+
+    def part_bodies(self) -> list[Body]:
+        """The moving parts (`moving_parts`) as axis-aligned Bodies, for clearance checks."""
+        bodies = []
+        for k, box in enumerate(self.moving_parts()):
+            center, half = (box[:3] + box[3:]) / 2, (box[3:] - box[:3]) / 2
+            bodies.append(Body(f"part_{k}", center, np.eye(3), np.concatenate([-half, half])))
+        return bodies
+
+    def moving_parts(self, exclude: set[str] = frozenset()) -> list[np.ndarray]:
+        """World boxes (min xyz, max xyz) of the articulated parts as they stand now (an open
+        drawer juts out of its cabinet's body box, which was measured closed)."""
+        boxes = []
+        for key, value in self._raw.items():
+            if key.endswith("/joint_parts") and key[: -len("/joint_parts")] not in exclude:
+                boxes.extend(np.asarray(value, dtype=float).reshape(-1, 6))
+        return boxes
 
 
 def subgoal_satisfied(scene: Scene, goal: PlaceGoal) -> bool:
