@@ -13,7 +13,6 @@ from services.backends.scripted.backend import ScriptedBackend
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.env import LiberoEnv, LiberoEnvConfig
 from sim_worker.episode import EpisodeSpec, run_episode
-from sim_worker.policy import LocalActionSource
 
 pytestmark = pytest.mark.slow
 
@@ -21,7 +20,7 @@ pytestmark = pytest.mark.slow
 def _episode(suite: str, task: int, init_state: int):
     env = LiberoEnv(LiberoEnvConfig(suite, task, privileged=True))
     try:
-        source = LocalActionSource(ScriptedBackend(noise=0.0))
+        source = ScriptedBackend(noise=0.0)
         spec = EpisodeSpec(suite, task, init_state, seed=0)
         return run_episode(env, source, spec, DisturbanceConfig())
     finally:
