@@ -11,6 +11,11 @@ setting must not be silently ignored.
 
 from __future__ import annotations
 
+import json
+import os
+import types
+import typing
+from collections.abc import Mapping
 from typing import Any, Self
 
 from pydantic import BaseModel, ConfigDict, model_validator
@@ -37,3 +42,33 @@ class Config(BaseModel):
     def to_dict(self) -> dict:
         """JSON-able form; `type(self)(**to_dict())` gives an equal object."""
         return self.model_dump(mode="json")
+
+    @classmethod
+    def values_from_env(cls, prefix: str, environ: Mapping[str, str] | None = None) -> dict[str, Any]:
+        """The fields set by `<prefix><FIELD>` environment variables (docker compose sets these):
+        dict, list and tuple fields take JSON, an optional field takes "" or "none" for None.
+        An unknown variable with the prefix is an error: a misspelt setting must not be silently
+        ignored."""
+        environ = os.environ if environ is None else environ
+        values: dict[str, Any] = {}
+        for key, raw in environ.items():
+            if not key.startswith(prefix):
+                continue
+            name = key[len(prefix) :].lower()
+            if name not in cls.model_fields:
+                known = ", ".join(prefix + f.upper() for f in cls.model_fields)
+                raise ValueError(f"unknown setting {key}; known: {known}")
+            annotation = cls.model_fields[name].annotation
+            args = typing.get_args(annotation)
+            optional = typing.get_origin(annotation) in (typing.Union, types.UnionType) and type(None) in args
+            inner = [a for a in args if a is not type(None)] if optional else [annotation]
+            if optional and raw.strip().lower() in ("", "none"):
+                values[name] = None
+            elif any(typing.get_origin(a) in (dict, list, tuple) or a in (dict, list, tuple) for a in inner):
+                try:
+                    values[name] = json.loads(raw)
+                except json.JSONDecodeError as exc:
+                    raise ValueError(f"{key} must be JSON: {exc}") from exc
+            else:
+                values[name] = raw
+        return values

@@ -6,8 +6,6 @@ fields take JSON. The CLI (`agentic-exec trainer`) derives its options and help 
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
@@ -90,20 +88,6 @@ class TrainerSettings(TlsServerSettings):
     def from_env(cls, environ: Mapping[str, str] | None = None, **overrides: Any) -> TrainerSettings:
         """Settings from AGENTIC_EXEC_TRAINER_* variables, then `overrides` (None values ignored).
         An unknown variable with the prefix is an error."""
-        environ = os.environ if environ is None else environ
-        values: dict[str, Any] = {}
-        for key, raw in environ.items():
-            if not key.startswith(ENV_PREFIX):
-                continue
-            name = key[len(ENV_PREFIX) :].lower()
-            if name not in cls.model_fields:
-                raise ValueError(
-                    f"unknown setting {key}; known: {', '.join(ENV_PREFIX + f.upper() for f in cls.model_fields)}"
-                )
-            if name in ("ppo", "rewards", "hidden"):
-                raw = json.loads(raw)
-            elif name in ("log_dir", "tls_cert", "tls_key", "tls_client_ca") and raw.strip().lower() in ("", "none"):
-                raw = None
-            values[name] = raw
+        values = cls.values_from_env(ENV_PREFIX, environ)
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)

@@ -7,8 +7,6 @@ method's configs are imported where they are built.
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -96,35 +94,7 @@ class SupervisorSettings(TlsServerSettings):
         """Settings from AGENTIC_EXEC_SUPERVISOR_* variables, then `overrides` (None values are
         ignored, so a CLI can pass every option); `no_rest` turns the REST API off. An unknown
         variable with the prefix is an error: a misspelt setting must not be silently ignored."""
-        environ = os.environ if environ is None else environ
-        values: dict[str, Any] = {}
-        for key, raw in environ.items():
-            if not key.startswith(ENV_PREFIX):
-                continue
-            name = key[len(ENV_PREFIX) :].lower()
-            if name not in cls.model_fields:
-                known = ", ".join(ENV_PREFIX + f.upper() for f in cls.model_fields)
-                raise ValueError(f"unknown setting {key}; known: {known}")
-            if name in ("quality", "recovery", "threshold"):
-                try:
-                    raw = json.loads(raw)
-                except json.JSONDecodeError as exc:
-                    raise ValueError(f"{key} must be a JSON object: {exc}") from exc
-            elif name in (
-                "references_dir",
-                "rest_port",
-                "api_token",
-                "trainer",
-                "checkpoint_dir",
-                "tls_cert",
-                "tls_key",
-                "tls_client_ca",
-            ) and raw.strip().lower() in (
-                "",
-                "none",
-            ):
-                raw = None
-            values[name] = raw
+        values = cls.values_from_env(ENV_PREFIX, environ)
         values.update({k: v for k, v in overrides.items() if v is not None})
         if no_rest:
             values["rest_port"] = None
