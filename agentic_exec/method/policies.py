@@ -56,6 +56,8 @@ class AgenticPolicy:
     kind: str = "abstract"
     #: Version published with every decision; 0 for the fixed rules.
     version: int = 0
+    #: Generation of the trainer that published it; 0 for a policy no trainer published.
+    generation: int = 0
 
     def new_state(self) -> Any:
         """Per-session memory; None for a memoryless policy."""
@@ -207,6 +209,7 @@ class LearnedPolicy(AgenticPolicy):
         self.network = network.eval()
         self.meta = meta
         self.version = meta.policy_version
+        self.generation = meta.generation
         self.source = source
 
     @classmethod
@@ -277,7 +280,7 @@ def make_policy(spec: str, *, threshold: ThresholdConfig | None = None, **expect
 
 
 def _rank(policy: AgenticPolicy) -> tuple[int, int]:
-    return (getattr(getattr(policy, "meta", None), "generation", 0), policy.version)
+    return (policy.generation, policy.version)
 
 
 class PolicyHolder:

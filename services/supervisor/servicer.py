@@ -82,7 +82,7 @@ class SupervisorServicer(supervisor_pb2_grpc.SupervisorServicer):
             history_length=cfg.history_length,
             policy=policy.kind,
             policy_version=version,
-            generation=getattr(getattr(policy, "meta", None), "generation", 0),
+            generation=policy.generation,
         )
 
     def Supervise(

@@ -262,7 +262,6 @@ class SupervisionSession:
 
     def _decide(self, record: StepRecord, t0: float) -> Decision:
         policy, version = self.holder.current()
-        generation = getattr(getattr(policy, "meta", None), "generation", 0)
         if self._policy_state is None or self._policy_state[0] is not policy:
             # first decision, or the holder swapped policies: the new one starts with fresh memory
             self._policy_state = (policy, policy.new_state())
@@ -288,7 +287,7 @@ class SupervisionSession:
             q_local=self.monitor.q_local,
             q_global=self.monitor.q_global,
             policy_version=version,
-            generation=generation,
+            generation=policy.generation,
             actor_obs=obs,
             log_prob=float(log_prob),
             value=float(value),

@@ -152,7 +152,7 @@ class TrainerLink:
         delay = 0.1
         while not self._stop.is_set():
             policy, _ = self.holder.current()
-            have = (getattr(getattr(policy, "meta", None), "generation", 0), policy.version)
+            have = (policy.generation, policy.version)
             request = trainer_pb2.WatchPolicyRequest(have_generation=have[0], have_version=have[1])
             try:
                 self._call = self._stub.WatchPolicy(request, wait_for_ready=True)
