@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agentic_exec.contract import RECOVERY_MODE_NAMES
+
 Z95 = 1.959963984540054
 
 
@@ -58,7 +60,8 @@ def compare(results: dict[str, dict[str, list[dict]]], baseline: str = "always-e
     rows = []
     for setting, by_policy in results.items():
         outcome = {p: outcomes_by_episode(eps) for p, eps in by_policy.items()}
-        common = sorted(set.intersection(*(set(o) for o in outcome.values()))) if outcome else []
+        common_ids = set.intersection(*(set(o) for o in outcome.values())) if outcome else set()
+        common = sorted(common_ids)
         base = [outcome[baseline][e] for e in common] if baseline in outcome else None
         for policy, eps in by_policy.items():
             wins = [outcome[policy][e] for e in common]
@@ -69,8 +72,8 @@ def compare(results: dict[str, dict[str, list[dict]]], baseline: str = "always-e
             if base is not None and policy != baseline:
                 mean, dlo, dhi = paired_difference(wins, base)
                 row.update(delta=mean, delta_ci=[dlo, dhi])
-            kept = [r for r in eps if r["episode_id"] in set(common)]
-            row["recoveries"] = {m: sum(r["recoveries"][m] for r in kept) for m in ("RETRY", "REPAIR", "RESET")}
+            kept = [r for r in eps if r["episode_id"] in common_ids]
+            row["recoveries"] = {m: sum(r["recoveries"][m] for r in kept) for m in RECOVERY_MODE_NAMES}
             row["mean_steps"] = float(np.mean([r["steps"] for r in kept])) if kept else 0.0
             rows.append(row)
     return rows

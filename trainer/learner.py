@@ -62,6 +62,7 @@ class Learner:
 
             self.writer = SummaryWriter(str(settings.log_dir))
         self._t0 = time.perf_counter() - state.wall_s
+        self._last_update: float | None = None  # end of the previous update, for decisions per second
 
     @property
     def version(self) -> int:
@@ -135,9 +136,9 @@ class Learner:
                 "charts/episode_length": float(np.mean([e.steps for e in episodes])),
                 "charts/episode_return": float(np.mean([e.rewards.sum() for e in episodes])),
                 "charts/recovery_steps": float(np.mean([e.recovery_steps for e in episodes])),
-                "charts/decisions_per_s": n / max(time.perf_counter() - self._last_update, 1e-9)
-                if hasattr(self, "_last_update")
-                else 0.0,
+                "charts/decisions_per_s": 0.0
+                if self._last_update is None
+                else n / max(time.perf_counter() - self._last_update, 1e-9),
                 "charts/update_s": time.perf_counter() - t0,
                 "lag/version_lag": float(np.mean(lag)) if lag else 0.0,
             }

@@ -81,6 +81,10 @@ class TrainerCore:
                 self.updates_failed += 1
                 log.exception("PPO update failed; its episodes are dropped")
 
+    @property
+    def stopping(self) -> bool:
+        return self._stopping.is_set()
+
     def wake(self) -> None:
         self._wake.set()
 
@@ -113,7 +117,7 @@ class TrainerServicer(trainer_pb2_grpc.TrainerServicer):
 
     def WatchPolicy(self, request: trainer_pb2.WatchPolicyRequest, context: grpc.ServicerContext):
         have = (request.have_generation, request.have_version)
-        while context.is_active() and not self.core._stopping.is_set():
+        while context.is_active() and not self.core.stopping:
             newer = self.core.wait_newer(have, timeout=1.0)
             if newer is None:
                 continue
