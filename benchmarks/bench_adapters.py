@@ -23,14 +23,15 @@ import contextlib
 import multiprocessing as mp
 import os
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # the fake servers live with the tests
+
+from bench_action_server import _time  # noqa: E402 - the same timing loop as the native round-trip benchmark
 
 from agentic_exec.contract import STATE_DIM  # noqa: E402
 from agentic_exec.observation import Observation  # noqa: E402
@@ -87,18 +88,6 @@ def _fake_server(kind: str) -> Iterator[int]:
         process.join(10)
         if process.is_alive():
             process.kill()
-
-
-def _time(call: Callable[[], object], n: int, warmup: int) -> list[float]:
-    """Milliseconds per call, after `warmup` untimed calls."""
-    for _ in range(warmup):
-        call()
-    samples = []
-    for _ in range(n):
-        start = time.perf_counter_ns()
-        call()
-        samples.append((time.perf_counter_ns() - start) / 1e6)
-    return samples
 
 
 def measure(n: int, warmup: int) -> list[tuple[str, list[float]]]:
