@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import types
 import typing
 from pathlib import Path
 from typing import Any
@@ -30,13 +31,11 @@ def _kind(annotation) -> tuple[type | None, tuple | None]:
     origin = typing.get_origin(annotation)
     if origin is typing.Literal:
         return str, typing.get_args(annotation)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+    if origin in (typing.Union, types.UnionType):
         inner = [a for a in typing.get_args(annotation) if a is not type(None)]
         return _kind(inner[0]) if len(inner) == 1 else (str, None)
     if origin in (dict, tuple, list) or annotation in (dict, tuple, list):
         return _json, None
-    if annotation is typing.Annotated or origin is typing.Annotated:
-        return _kind(typing.get_args(annotation)[0])
     if annotation in (int, float, str, Path):
         return annotation, None
     if annotation is bool:

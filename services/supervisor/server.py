@@ -104,18 +104,22 @@ def start_supervisor(settings: SupervisorSettings, holder: PolicyHolder | None =
     )
     supervisor_pb2_grpc.add_SupervisorServicer_to_server(servicer, server)
     health_servicer = add_standard_services(server, SERVICE_NAME)
-    port = bind(server, settings.host, settings.port, settings.server_credentials())
-    server.start()
-    running = RunningSupervisor(server, port, settings, registry, holder, servicer, health_servicer, trainer_link=link)
-    if settings.rest_port is not None:
-        from services.supervisor.rest import start_rest_server
+    try:
+        port = bind(server, settings.host, settings.port, settings.server_credentials())
+        server.start()
+        running = RunningSupervisor(
+            server, port, settings, registry, holder, servicer, health_servicer, trainer_link=link
+        )
+        if settings.rest_port is not None:
+            from services.supervisor.rest import start_rest_server
 
-        try:
             running.rest = start_rest_server(settings, registry, holder, ready=lambda: not running._stopped)
-        except Exception:
-            server.stop(0)
-            raise
-        log.info("supervisor REST API on %s", running.rest.url)
+            log.info("supervisor REST API on %s", running.rest.url)
+    except BaseException:  # nothing started here may outlive a failed start: the trainer link's threads too
+        server.stop(0)
+        if link is not None:
+            link.close()
+        raise
     log.info(
         "supervisor listening on %s (policy=%s version=%d K=%d L=%d references=%s)",
         running.address,
