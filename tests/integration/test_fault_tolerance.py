@@ -196,12 +196,17 @@ def test_collect_references_survives_a_killed_worker(tmp_path):
         while len(_children(proc.pid)) < 2:
             assert proc.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
             time.sleep(0.2)
-        time.sleep(8.0)  # the workers are into their first episodes
-        os.kill(_children(proc.pid)[0], signal.SIGKILL)
+        # Right away: a round of two noise-free episodes can end within seconds on a fast machine,
+        # and its workers with it; a worker killed while it builds its env is as much a dead worker.
+        time.sleep(0.5)
+        workers = _children(proc.pid)
+        assert workers and not _rows(run_dir / "round00"), "the first round ended before a worker could be killed"
+        os.kill(workers[0], signal.SIGKILL)
         assert _finish(proc) == 0, log.read_text()[-3000:]
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+    assert "exited with code -9" in log.read_text()
     assert len(list(out.glob("*"))) == 1
     rows = [r for sub in run_dir.glob("round*") for r in _rows(sub)]
     assert len({r["episode_id"] for r in rows}) == len(rows)
