@@ -18,6 +18,8 @@ COMMANDS = {
     "rollout": "sim_worker.cli",
     "supervise": "services.supervisor.cli",
     "collect-references": "sim_worker.collect",
+    "record-demos": "sim_worker.record",
+    "train-policy": "services.backends.diffusion.cli",
     "trainer": "trainer.cli",
     "train": "trainer.train_cli",
     "worker": "sim_worker.worker_cli",

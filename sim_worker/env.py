@@ -166,6 +166,10 @@ class LiberoEnv(gym.Env):
         vector = critic_vector(privileged_state(self.raw), self.contact.in_contact()[0])
         return np.append(vector, np.float32(self.step_count / self.cfg.max_steps))
 
+    def sim_state(self) -> np.ndarray:
+        """The flattened MuJoCo state (time, qpos, qvel), as LIBERO's datasets store `states`."""
+        return np.asarray(self.raw.sim.get_state().flatten())
+
     def state_of_robot(self) -> np.ndarray:
         """The current proprioceptive state vector (no rendering, no copy of images)."""
         return _proprio(self._raw_obs)

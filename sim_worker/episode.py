@@ -34,7 +34,8 @@ class EpisodeEnv(Protocol):
     "success" (bool), "contact" (bool, force over threshold) and "contact_force" (N).
     `step_count` counts control steps since reset; `max_steps` is the step budget; `timings`
     holds at least "reset_s" and "settle_s" of the last reset; `critic_state()` is the flat
-    privileged vector the critic sees in training (object poses, contact)."""
+    privileged vector the critic sees in training (object poses, contact); `sim_state()` (needed
+    only to record demonstrations) is the flattened simulator state."""
 
     step_count: int
     timings: dict
@@ -47,6 +48,8 @@ class EpisodeEnv(Protocol):
     def step(self, action) -> tuple[Observation, float, bool, bool, dict]: ...
 
     def critic_state(self) -> np.ndarray: ...
+
+    def sim_state(self) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -101,6 +104,10 @@ class EpisodeRecord:
     #: Non-EXECUTE directives carried out, in order (mode, q scores, rollback outcome).
     decisions: list[dict] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    #: With `record`: `agentic_exec.demos.demo_observation` of the observation before each
+    #: step, stacked [T, ...] per key, and the flattened MuJoCo state before each step [T, n].
+    observations: dict[str, np.ndarray] | None = None
+    sim_states: np.ndarray | None = None
 
     def summary(self) -> dict:
         """JSON-able one-line description (no arrays)."""
@@ -136,6 +143,8 @@ class EpisodeRecord:
             success=np.bool_(self.success),
             disturbed_at=np.int64(-1 if self.disturbed_at is None else self.disturbed_at),
             summary=np.array(json.dumps(self.summary())),
+            **({f"obs.{k}": v for k, v in self.observations.items()} if self.observations is not None else {}),
+            **({"sim_states": self.sim_states} if self.sim_states is not None else {}),
         )
         return path
 
@@ -148,6 +157,7 @@ def run_episode(
     supervisor: SupervisorLink | None = None,
     rollback: RollbackConfig | None = None,
     explore: bool = False,
+    record: bool = False,
 ) -> EpisodeRecord:
     """Run one episode to success, the step budget or a RESET directive.
 
@@ -157,7 +167,8 @@ def run_episode(
     low-level actions are dropped and the frozen policy's episode is Reset with a fresh attempt
     seed (`attempt_seed`); RESET ends the episode as a failure. The disturbance applies at its
     control steps, whatever runs then. `explore` asks the supervisor to sample modes (training);
-    then the critic's privileged state goes with every step record.
+    then the critic's privileged state goes with every step record. `record` keeps every step's
+    demonstration observation and simulator state (`agentic-exec record-demos`).
     """
     t_start = time.perf_counter()
     obs, info = env.reset(seed=spec.seed, options={"init_state": spec.init_state, "episode_id": spec.episode_id})
@@ -175,6 +186,10 @@ def run_episode(
     actions, policy_actions, proprio, contact, force, recovery = [], [], [obs.state], [], [], []
     env_ms = 0.0
     reason = "budget"
+    recorded: list[dict[str, np.ndarray]] = []
+    sim_states: list[np.ndarray] = []
+    if record:
+        from agentic_exec.demos import demo_observation
     try:
         while True:
             servo_action = servo.next_action(_pose(obs)) if servo is not None else None
@@ -189,6 +204,9 @@ def run_episode(
             in_recovery = servo_action is not None
             policy_action = servo_action if in_recovery else queue.next(obs)
             action, _ = schedule.apply(env.step_count, policy_action)
+            if record:
+                recorded.append(demo_observation(obs, images=True))
+                sim_states.append(env.sim_state())
             t0 = time.perf_counter()
             obs, _, terminated, truncated, info = env.step(action)
             env_ms += (time.perf_counter() - t0) * 1e3
@@ -250,6 +268,8 @@ def run_episode(
         end_reason=reason,
         decisions=decisions,
         timings=timings,
+        observations={k: np.stack([row[k] for row in recorded]) for k in recorded[0]} if recorded else None,
+        sim_states=np.asarray(sim_states) if record and sim_states else None,
     )
 
 

@@ -76,6 +76,11 @@ class RolloutConfig(Config):
     """Training episodes: the supervisor samples modes and the critic's privileged state is sent."""
     trainer: str | None = None
     """HOST:PORT of a trainer for the supervisor started here (training)."""
+    record: bool = False
+    """Keep every step's demonstration observation and simulator state in the episode files
+    (`agentic-exec record-demos`)."""
+    record_cameras: dict[str, tuple[int, int]] = Field(default_factory=dict)
+    """Cameras rendered for the recording besides those the policy asks for (camera -> (height, width))."""
 
     def __init__(self, **data: Any):
         # TaskSelectionError, not a ValidationError: callers tell a bad selection from bad settings
@@ -179,7 +184,7 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, superv
                         LiberoEnvConfig(
                             spec.suite,
                             spec.task_index,
-                            cameras=dict(meta.cameras),
+                            cameras={**cfg.record_cameras, **meta.cameras},
                             privileged=meta.requires_privileged_state,
                             max_steps=cfg.max_steps,
                         )
@@ -189,7 +194,7 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, superv
                     emit("startup", {"worker": worker_id, "connect_s": connect_s, "policy": policy, **env.timings})
                 record = run_surviving(
                     lambda spec=spec, env=env: run_episode(
-                        env, source, spec, cfg.disturbance, supervisor=link, explore=cfg.explore
+                        env, source, spec, cfg.disturbance, supervisor=link, explore=cfg.explore, record=cfg.record
                     ),
                     wait_for_services,
                     cfg.reconnect_s,
@@ -282,7 +287,7 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True, until=None) -> dict:
 
 
 #: Settings that decide which episodes a run holds and how they ran; a resumed run must match them.
-_RUN_IDENTITY = ("suite", "seed", "disturbance", "max_steps", "explore", "supervisor", "backend_options")
+_RUN_IDENTITY = ("suite", "seed", "disturbance", "max_steps", "explore", "supervisor", "backend_options", "record")
 
 
 def resume(cfg: RolloutConfig, run_dir: RunDir, jobs: list[list[EpisodeSpec]]) -> tuple[list[dict], list]:

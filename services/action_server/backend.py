@@ -30,6 +30,8 @@ BackendFactory = Callable[..., PolicyBackend]
 _REGISTRY: dict[str, str | BackendFactory] = {
     "scripted": "services.backends.scripted.backend:ScriptedBackend",
     "constant": "services.backends.constant:ConstantBackend",
+    # A Diffusion Policy trained with `agentic-exec train-policy diffusion` (docs/diffusion_policy.md).
+    "diffusion": "services.backends.diffusion.backend:DiffusionBackend",
     # Adapters for policy servers people already run (services.adapters): `serve --backend openpi`
     # re-exposes one as an ActionServer.
     "openpi": "services.adapters.openpi:OpenpiBackend",

@@ -1,0 +1,1 @@
+"""The Diffusion Policy backend (`diffusion`): network, model, training, backend (docs/diffusion_policy.md)."""

@@ -1,0 +1,124 @@
+"""Settings of the Diffusion Policy: what a trained policy is (`DiffusionConfig`, stored in a
+checkpoint's config.json) and how one is trained (`TrainPolicyConfig`, the options of
+`agentic-exec train-policy diffusion`). No torch here, so the command line starts fast.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+
+from agentic_exec.config import Config
+
+
+class DiffusionConfig(Config):
+    """What a trained policy is: its inputs, horizons, network and noise schedule."""
+
+    obs_keys: list[str]
+    """Observation keys (agentic_exec.demos.demo_observation), concatenated in this order."""
+    obs_dim: int = Field(gt=0)
+    """Size of one step's observation vector."""
+    action_dim: int = 7
+    obs_horizon: int = Field(default=2, ge=1)
+    """Observations the policy conditions on: the current one and obs_horizon - 1 earlier ones."""
+    obs_stride: int = Field(default=8, ge=1)
+    """Control steps between those observations. The policy sees only the observation at the start of each
+    chunk (the worker asks when its queue runs dry), so this equals action_horizon: the earlier one is the
+    previous chunk's."""
+    pred_horizon: int = Field(default=16, ge=1)
+    """Actions predicted per sample, from the current step on."""
+    action_horizon: int = Field(default=8, ge=1)
+    """Actions executed of each prediction (the backend's chunk size)."""
+    channels: tuple[int, ...] = (64, 128, 256)
+    """U-Net channels per level."""
+    step_embed_dim: int = 128
+    kernel_size: int = 5
+    train_timesteps: int = Field(default=100, ge=2)
+    """DDPM diffusion steps of training."""
+    inference_steps: int = Field(default=10, ge=1)
+    """DDIM denoising steps when sampling."""
+    beta_schedule: str = "squaredcos_cap_v2"
+
+    def check(self) -> list[str]:
+        problems = []
+        if self.action_horizon > self.pred_horizon:
+            problems.append(f"action_horizon ({self.action_horizon}) must be <= pred_horizon ({self.pred_horizon})")
+        levels = 2 ** (len(self.channels) - 1)
+        if self.pred_horizon % levels:
+            problems.append(
+                f"pred_horizon {self.pred_horizon} must be divisible by {levels} for channels {self.channels}"
+            )
+        if self.inference_steps > self.train_timesteps:
+            problems.append(f"inference_steps must be <= train_timesteps ({self.train_timesteps})")
+        return problems
+
+    def unet(self):
+        """The network's `UNetConfig`."""
+        from services.backends.diffusion.network import UNetConfig
+
+        return UNetConfig(
+            action_dim=self.action_dim,
+            cond_dim=self.obs_horizon * self.obs_dim,
+            channels=tuple(self.channels),
+            step_embed_dim=self.step_embed_dim,
+            kernel_size=self.kernel_size,
+        )
+
+    def scheduler_config(self) -> dict:
+        """The diffusers scheduler arguments shared by training (DDPM) and sampling (DDIM)."""
+        return {
+            "num_train_timesteps": self.train_timesteps,
+            "beta_schedule": self.beta_schedule,
+            "clip_sample": True,
+            "prediction_type": "epsilon",
+        }
+
+
+class TrainPolicyConfig(Config):
+    """A Diffusion Policy training run on one demonstration file."""
+
+    demos: Path
+    """Demonstration file (record-demos output, or a LIBERO / robomimic low-dim HDF5 file)."""
+    out: Path
+    """Output directory: config.json + model.safetensors (the checkpoint), loss_curve.png, losses.jsonl."""
+    steps: int = Field(default=4000, gt=0)
+    """Gradient steps (fewer when time_limit_s runs out first)."""
+    time_limit_s: float = Field(default=1680.0, gt=0)
+    """Wall-clock limit of the training loop, seconds (default 28 min: the whole command within 30 on 2 cores)."""
+    batch_size: int = Field(default=256, gt=0)
+    lr: float = Field(default=1e-4, gt=0)
+    """Peak learning rate (AdamW, betas 0.95/0.999, weight decay 1e-6, as the reference)."""
+    warmup_steps: int = Field(default=200, ge=0)
+    ema_power: float = Field(default=0.75, gt=0)
+    """EMA warm-up power: decay = 1 - (1 + step) ** -power, capped at 0.9999."""
+    obs_keys: list[str] | None = None
+    """Observation keys; None: the file's proprioceptive keys then its object keys (DemoSet.default_policy_keys)."""
+    channels: tuple[int, ...] = (64, 128, 256)
+    """U-Net channels per level."""
+    kernel_size: int = 5
+    step_embed_dim: int = 128
+    obs_horizon: int = 2
+    pred_horizon: int = 16
+    action_horizon: int = 8
+    inference_steps: int = 10
+    """DDIM steps the saved policy samples with."""
+    threads: int = Field(default=2, ge=1)
+    """torch CPU threads."""
+    seed: int = 0
+    save_every_s: float = Field(default=120.0, gt=0)
+    """Seconds between checkpoints written during training (the last one is written at the end)."""
+
+    def policy_config(self, obs_keys: list[str], obs_dim: int) -> DiffusionConfig:
+        return DiffusionConfig(
+            obs_keys=obs_keys,
+            obs_dim=obs_dim,
+            obs_horizon=self.obs_horizon,
+            obs_stride=self.action_horizon,
+            pred_horizon=self.pred_horizon,
+            action_horizon=self.action_horizon,
+            channels=self.channels,
+            step_embed_dim=self.step_embed_dim,
+            kernel_size=self.kernel_size,
+            inference_steps=self.inference_steps,
+        )

@@ -1,0 +1,187 @@
+"""Training a Diffusion Policy on one task's demonstrations (`agentic-exec train-policy diffusion`).
+
+Samples are windows of a demonstration: at step t, the observations at t - k * obs_stride
+(k = obs_horizon - 1 ... 0; before the start, the first one) and the actions t ... t +
+pred_horizon - 1 (after the end, the last one), for every t from 0 to T - action_horizon, so
+each window's executed part lies inside the demonstration (the reference implementation's
+padding). The objective is DDPM's (`DiffusionPolicy.loss`); AdamW with warm-up and a cosine
+learning rate; EMA weights (`diffusers.training_utils.EMAModel`, warm-up power 0.75 as in the
+reference) are the ones saved. The schedule's progress is the larger of steps done / `steps`
+and time spent / `time_limit_s`, so a slow machine still anneals and ends within the limit.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agentic_exec.demos import DemoSet, load_demos, observation_matrix
+from services.backends.diffusion.policy import DiffusionPolicy, MinMaxNormalizer, save_policy
+from services.backends.diffusion.settings import DiffusionConfig, TrainPolicyConfig
+
+log = logging.getLogger(__name__)
+
+
+class WindowSampler:
+    """Training windows of a demonstration set (see the module docstring), gathered by index."""
+
+    def __init__(self, demos: DemoSet, keys: list[str], config: DiffusionConfig):
+        self.config = config
+        obs = [observation_matrix(d, keys) for d in demos.demos]
+        actions = [np.asarray(d.actions, dtype=np.float32) for d in demos.demos]
+        bad = [
+            d.name for d, a in zip(demos.demos, actions, strict=True) if a.ndim != 2 or a.shape[1] != config.action_dim
+        ]
+        if bad:
+            raise ValueError(f"demonstrations {bad} do not have actions of shape [T, {config.action_dim}]")
+        self.obs = np.concatenate(obs)
+        self.actions = np.concatenate(actions)
+        index, offset = [], 0
+        for a in actions:
+            n = len(a)
+            last = max(n - config.action_horizon, 0)
+            index.append(np.stack([np.full(last + 1, offset), np.arange(last + 1), np.full(last + 1, n)], axis=1))
+            offset += n
+        self.index = np.concatenate(index)  # rows (demo start, t, demo length)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def gather(self, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """(observation histories [B, obs_horizon, obs_dim], action sequences [B, pred_horizon, 7])."""
+        c = self.config
+        start, t, n = (self.index[rows, i][:, None] for i in range(3))
+        back = np.arange(c.obs_horizon - 1, -1, -1)[None, :] * c.obs_stride
+        obs_idx = start + np.maximum(t - back, 0)
+        act_idx = start + np.minimum(t + np.arange(c.pred_horizon)[None, :], n - 1)
+        return torch.from_numpy(self.obs[obs_idx]), torch.from_numpy(self.actions[act_idx])
+
+
+def learning_rate(cfg: TrainPolicyConfig, step: int, progress: float) -> float:
+    """Linear warm-up over warmup_steps, then cosine from lr to 0 over the run's progress."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+
+
+def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
+    """Train, write the checkpoint, loss curve and log; returns a summary."""
+    from diffusers.training_utils import EMAModel
+    from tqdm import tqdm
+
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    t_start = time.perf_counter()
+    demos = load_demos(cfg.demos)
+    keys = list(cfg.obs_keys) if cfg.obs_keys else demos.default_policy_keys()
+    obs_dim = int(observation_matrix(demos.demos[0], keys).shape[1])
+    config = cfg.policy_config(keys, obs_dim)
+    sampler = WindowSampler(demos, keys, config)
+    policy = DiffusionPolicy(config, MinMaxNormalizer.fit(sampler.obs), MinMaxNormalizer.fit(sampler.actions))
+    network = policy.network.train()
+    optimizer = torch.optim.AdamW(network.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=1e-6)
+    ema = EMAModel(
+        network.parameters(), decay=0.9999, use_ema_warmup=True, inv_gamma=1.0, power=cfg.ema_power, foreach=True
+    )
+    ours = demos.attrs.get("agentic_exec")
+    notes = {
+        "demos": str(cfg.demos),
+        "demonstrations": len(demos.demos),
+        "samples": len(sampler),
+        "task_id": ours.get("task_id") if isinstance(ours, dict) else None,
+        "problem_info": demos.attrs.get("problem_info"),
+        "train": cfg.to_dict(),
+    }
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    log_file = (cfg.out / "losses.jsonl").open("w")
+    losses: list[float] = []
+    load_s = time.perf_counter() - t_start
+    t_loop = time.perf_counter()
+    last_save = t_loop
+    step = 0
+
+    def save(done: int) -> None:
+        # The EMA weights go into the checkpoint; training continues on the raw ones.
+        ema.store(network.parameters())
+        ema.copy_to(network.parameters())
+        save_policy(policy, cfg.out, {**notes, "steps_done": done, "train_s": time.perf_counter() - t_loop})
+        ema.restore(network.parameters())
+
+    bar = tqdm(total=cfg.steps, desc="train diffusion policy", unit="step", disable=not progress, dynamic_ncols=True)
+    try:
+        while step < cfg.steps:
+            elapsed = time.perf_counter() - t_loop
+            if elapsed >= cfg.time_limit_s:
+                log.warning("time limit %.0f s reached after %d of %d steps", cfg.time_limit_s, step, cfg.steps)
+                break
+            lr = learning_rate(cfg, step, max(step / cfg.steps, elapsed / cfg.time_limit_s))
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            obs, actions = sampler.gather(rng.integers(0, len(sampler), cfg.batch_size))
+            loss = policy.loss(obs, actions)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            ema.step(network.parameters())
+            step += 1
+            losses.append(loss.item())
+            log_file.write(json.dumps({"step": step, "loss": losses[-1], "lr": lr, "t": round(elapsed, 2)}) + "\n")
+            bar.update(1)
+            if step % 10 == 0:
+                bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{lr:.1e}")
+            if time.perf_counter() - last_save >= cfg.save_every_s:
+                save(step)
+                last_save = time.perf_counter()
+    finally:
+        bar.close()
+        log_file.close()
+    train_s = time.perf_counter() - t_loop
+    save(step)
+    plot_losses(losses, cfg.out / "loss_curve.png")
+    summary = {
+        "out": str(cfg.out),
+        "steps": step,
+        "train_s": train_s,
+        "s_per_step": train_s / max(step, 1),
+        "load_s": load_s,
+        "demonstrations": len(demos.demos),
+        "samples": len(sampler),
+        "obs_dim": obs_dim,
+        "obs_keys": keys,
+        "parameters": sum(p.numel() for p in network.parameters()),
+        "first_loss": float(np.mean(losses[:20])) if losses else None,
+        "final_loss": float(np.mean(losses[-100:])) if losses else None,
+    }
+    (cfg.out / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def plot_losses(losses: list[float], path: Path) -> None:
+    """Loss per step (faint) and its running mean over 50 steps, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    if losses:
+        steps = np.arange(1, len(losses) + 1)
+        ax.plot(steps, losses, alpha=0.25, lw=0.8, label="batch loss")
+        window = min(50, len(losses))
+        smooth = np.convolve(losses, np.ones(window) / window, mode="valid")
+        ax.plot(steps[window - 1 :], smooth, lw=1.5, label=f"mean of {window}")
+        ax.set_yscale("log")
+        ax.legend()
+    ax.set_xlabel("step")
+    ax.set_ylabel("DDPM noise-prediction MSE")
+    ax.set_title("Diffusion Policy training loss")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,192 @@
+"""`agentic-exec record-demos`: episodes of the scripted expert (noise 0 unless told otherwise)
+through the ordinary rollout, the successful ones written as one demonstration file per task in
+LIBERO's HDF5 layout (`agentic_exec.demos`, docs/diffusion_policy.md#demonstration-files).
+
+The rollout does the work (action server, workers, run directory, progress bar); with
+`record=True` every episode file also holds each step's `demo_observation` and simulator
+state, and this module only gathers the successful ones. Rerun with the same `--run-dir`, the
+rollout resumes: finished episodes are not run again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from agentic_exec.config import Config
+from agentic_exec.suites import SETTLE_STEPS
+from sim_worker.rollout import RolloutConfig, RolloutError, run_rollout
+from sim_worker.run_dir import RunDir
+
+log = logging.getLogger(__name__)
+
+#: Image size of `--images` when given without a value.
+DEFAULT_IMAGE_SIZE = 128
+
+
+class RecordConfig(Config):
+    """A demonstration recording. `rollout` sets suite, tasks, episodes, backend and run dir."""
+
+    rollout: RolloutConfig
+    """The episodes (record=True is set here)."""
+    out_dir: Path = Path("demos")
+    """Directory of the demonstration files, one per task: <suite>_t<TT>_demo.hdf5."""
+    image_size: int | None = Field(default=None, gt=0)
+    """Also store agentview and wrist images of this size (square, uint8); None: low-dimensional only."""
+
+    def demo_path(self, task: int) -> Path:
+        return self.out_dir / f"{self.rollout.suite}_t{task:02d}_demo.hdf5"
+
+
+def file_attrs(suite: str, task: int, meta: dict, settings: dict) -> dict:
+    """The `data` attributes of a task's file: LIBERO's env_args / problem_info / bddl_file_name
+    and ours under `agentic_exec`."""
+    from libero.libero.envs.bddl_utils import get_problem_info
+
+    from agentic_exec.suites import task_info
+
+    info = task_info(suite, task)
+    problem = get_problem_info(info.bddl_file)
+    env_kwargs = {
+        "bddl_file_name": info.bddl_file,
+        "robots": ["Panda"],
+        "controller": "OSC_POSE",
+        "control_freq": 20,
+        "hard_reset": False,
+    }
+    return {
+        "env_name": problem["problem_name"],
+        "problem_info": problem,
+        "bddl_file_name": info.bddl_file,
+        "env_args": {
+            "type": 1,
+            "env_name": problem["problem_name"],
+            "problem_name": problem["problem_name"],
+            "bddl_file": info.bddl_file,
+            "env_kwargs": env_kwargs,
+        },
+        "agentic_exec": {
+            "suite": suite,
+            "task_index": task,
+            "task_id": info.task_id,
+            "instruction": info.instruction,
+            "policy": meta,
+            "settle_steps": SETTLE_STEPS,
+            "quaternions": "xyzw",
+            "images": "rotated 180 degrees, as sim_worker.env gives them to policies",
+            **settings,
+        },
+    }
+
+
+def episode_demo(path: Path, row: dict):
+    """A `Demo` from an episode file written with record=True."""
+    from agentic_exec.demos import Demo
+
+    with np.load(path) as z:
+        obs = {k.removeprefix("obs."): z[k] for k in z.files if k.startswith("obs.")}
+        if not obs:
+            raise RolloutError(f"{path} holds no recorded observations (was it run with record=True?)")
+        states = z["sim_states"] if "sim_states" in z.files else None
+        actions = z["actions"]
+    attrs = {"episode_id": row["episode_id"], "init_state_index": row["init_state"], "seed": row["seed"]}
+    if states is not None and len(states):
+        attrs["init_state"] = states[0]
+    return Demo(actions=actions, obs=obs, states=states, attrs=attrs)
+
+
+def record_demos(cfg: RecordConfig, progress: bool = True) -> list[dict]:
+    """Run the episodes and write one file per task; returns one report row per task."""
+    from agentic_exec.demos import save_demos
+
+    cameras = {}
+    if cfg.image_size:
+        cameras = {c: (cfg.image_size, cfg.image_size) for c in ("agentview", "wrist")}
+    rollout = cfg.rollout.replace(record=True, save_episodes=True, record_cameras=cameras)
+    summary = run_rollout(rollout, progress=progress)
+    run_dir = RunDir(rollout.run_dir)
+    rows = run_dir.read_episodes()
+    report = []
+    for task in rollout.tasks:
+        kept = [r for r in rows if r["task_index"] == task and r["success"]]
+        kept.sort(key=lambda r: (r["init_state"], r["seed"]))
+        tried = sum(r["task_index"] == task for r in rows)
+        row = {"task": task, "tried": tried, "demos": len(kept), "file": None}
+        if kept:
+            demos = [episode_demo(run_dir.episode_file(r), r) for r in kept]
+            settings = {"run_dir": str(rollout.run_dir), "seed": rollout.seed}
+            attrs = file_attrs(rollout.suite, task, summary.get("policy") or {}, settings)
+            path = save_demos(cfg.demo_path(task), demos, attrs)
+            row.update(file=str(path), steps=int(sum(len(d) for d in demos)))
+        report.append(row)
+    return report
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    from sim_worker.cli import add_rollout_options
+
+    p = subparsers.add_parser(
+        "record-demos",
+        help="record demonstrations of the scripted expert as LIBERO-layout HDF5 files",
+        description="Run the scripted expert (noise 0 unless --option noise=... is given) through the ordinary "
+        "rollout and write the successful episodes of each task to <out>/<suite>_t<TT>_demo.hdf5 in the HDF5 layout "
+        "of LIBERO's datasets (docs/diffusion_policy.md). Low-dimensional observations (proprioception and the "
+        "task's object poses) always; camera images with --images.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    add_rollout_options(p)
+    p.add_argument("--episodes", type=int, default=50, help="episodes per task; the successful ones are kept")
+    p.add_argument("--out", type=Path, default=Path("demos"), help="directory of the demonstration files")
+    p.add_argument(
+        "--images",
+        type=int,
+        nargs="?",
+        const=DEFAULT_IMAGE_SIZE,
+        metavar="SIZE",
+        help=f"also store agentview and wrist images, SIZE x SIZE (default {DEFAULT_IMAGE_SIZE}; slow on a CPU)",
+    )
+    return p
+
+
+def run(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from agentic_exec.settings_cli import name_flags
+    from sim_worker.cli import cli_message, rollout_config_from_args
+
+    console = Console(stderr=True)
+    if args.backend == "scripted" and not any(o.strip().startswith("noise=") for o in args.option):
+        args.option = [*args.option, "noise=0"]
+    try:
+        rollout = rollout_config_from_args(args, default_name="record")
+        cfg = RecordConfig(rollout=rollout, out_dir=args.out, image_size=args.images)
+    except ValueError as exc:
+        console.print(f"[red]error:[/red] {name_flags(cli_message(exc), RecordConfig)}")
+        return 2
+    try:
+        report = record_demos(cfg, progress=not args.no_progress)
+    except (RolloutError, ValueError) as exc:
+        console.print(f"[red]record-demos failed:[/red] {exc}")
+        return 1
+    table = Table(title=f"demonstrations, {rollout.suite}")
+    for name in ("task", "episodes", "kept", "steps", "file"):
+        table.add_column(name)
+    for row in report:
+        table.add_row(
+            str(row["task"]),
+            str(row["tried"]),
+            str(row["demos"]),
+            str(row.get("steps", "-")),
+            row["file"] or "[red]no successful episode[/red]",
+        )
+    out = Console() if sys.stdout.isatty() else Console(width=160)
+    out.print(table)
+    out.print(f"episodes in {rollout.run_dir}; " + json.dumps({"policy": rollout.backend, **rollout.backend_options}))
+    return 0 if all(r["file"] for r in report) else 1

@@ -1,0 +1,189 @@
+"""The Diffusion Policy: network shapes, normalisation, training windows, a tiny training run,
+checkpoints, and the `diffusion` backend's observation history and errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from agentic_exec.demos import demo_observation, save_demos
+from services.action_server.backend import BackendError, create_backend
+from services.backends.diffusion.network import ConditionalUnet1D, UNetConfig, parameter_count
+from services.backends.diffusion.policy import (
+    CheckpointError,
+    DiffusionPolicy,
+    MinMaxNormalizer,
+    load_policy,
+    save_policy,
+)
+from services.backends.diffusion.settings import DiffusionConfig, TrainPolicyConfig
+from services.backends.diffusion.train import WindowSampler, train_policy
+from tests.unit.test_demos import demo_from_observations, observation
+
+TINY = {"channels": (16, 32), "step_embed_dim": 16, "kernel_size": 3}
+
+
+def tiny_policy(obs_dim=5, **kw) -> DiffusionPolicy:
+    cfg = DiffusionConfig(obs_keys=["x"], obs_dim=obs_dim, **{**TINY, **kw})
+    return DiffusionPolicy(cfg, MinMaxNormalizer(np.zeros(obs_dim), np.ones(obs_dim)), MinMaxNormalizer(-np.ones(7), np.ones(7)))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny policy trained for a few steps on two synthetic demonstrations."""
+    root = tmp_path_factory.mktemp("dp")
+    demos = [demo_from_observations(30), demo_from_observations(26, shift=0.2)]
+    path = save_demos(root / "demos.hdf5", demos, {"agentic_exec": {"task_id": "libero_spatial/0"}})
+    cfg = TrainPolicyConfig(
+        demos=path, out=root / "policy", steps=150, batch_size=64, warmup_steps=5, lr=3e-3, **TINY, save_every_s=1e9
+    )
+    return train_policy(cfg, progress=False), cfg
+
+
+@pytest.mark.parametrize("channels,horizon", [((64, 128, 256), 16), ((8, 16), 16), ((8, 16, 32), 8)])
+def test_unet_maps_a_noisy_sequence_to_the_same_shape(channels, horizon):
+    net = ConditionalUnet1D(UNetConfig(action_dim=7, cond_dim=10, channels=channels, step_embed_dim=32))
+    x = torch.randn(3, horizon, 7)
+    out = net(x, torch.tensor([0, 5, 99]), torch.randn(3, 10))
+    assert out.shape == (3, horizon, 7)
+    assert net(x[:1], 7, torch.randn(1, 10)).shape == (1, horizon, 7)  # a scalar timestep
+    assert parameter_count(net) > 0
+
+
+def test_config_refuses_horizons_the_unet_cannot_halve():
+    with pytest.raises(ValueError, match="divisible by 4"):
+        DiffusionConfig(obs_keys=["x"], obs_dim=3, pred_horizon=6, action_horizon=4)
+    with pytest.raises(ValueError, match="action_horizon"):
+        DiffusionConfig(obs_keys=["x"], obs_dim=3, pred_horizon=8, action_horizon=12)
+
+
+def test_min_max_normalisation_round_trips_and_maps_constants_to_zero():
+    data = np.array([[0.0, 5.0, -2.0], [1.0, 5.0, 2.0], [0.5, 5.0, 0.0]], np.float32)
+    norm = MinMaxNormalizer.fit(data)
+    y = norm.normalize(data)
+    np.testing.assert_allclose(y[:, 0], [-1, 1, 0], atol=1e-6)
+    np.testing.assert_allclose(y[:, 1], 0, atol=1e-6)
+    np.testing.assert_allclose(norm.unnormalize(y), data, atol=1e-6)
+    t = torch.from_numpy(data)
+    torch.testing.assert_close(norm.unnormalize(norm.normalize(t)), t)
+
+
+def test_windows_pad_observations_at_the_start_and_actions_at_the_end(tmp_path):
+    demo = demo_from_observations(20)
+    save_demos(tmp_path / "d.hdf5", [demo], {})
+    from agentic_exec.demos import load_demos
+
+    demos = load_demos(tmp_path / "d.hdf5")
+    cfg = DiffusionConfig(obs_keys=["ee_pos"], obs_dim=3, obs_stride=8, pred_horizon=16, action_horizon=8)
+    sampler = WindowSampler(demos, ["ee_pos"], cfg)
+    assert len(sampler) == 20 - 8 + 1
+    obs, actions = sampler.gather(np.array([0, 10, 12]))
+    ee = demo.obs["ee_pos"]
+    np.testing.assert_array_equal(obs[0].numpy(), ee[[0, 0]])  # t=0: the first twice
+    np.testing.assert_array_equal(obs[1].numpy(), ee[[2, 10]])  # t=10: t-8 and t
+    np.testing.assert_array_equal(actions[1].numpy(), demo.actions[np.minimum(np.arange(10, 26), 19)])
+    np.testing.assert_array_equal(actions[2, -1].numpy(), demo.actions[-1])
+
+
+def test_a_tiny_training_run_lowers_the_loss_and_writes_a_checkpoint(trained):
+    summary, cfg = trained
+    losses = [json.loads(line)["loss"] for line in (cfg.out / "losses.jsonl").read_text().splitlines()]
+    assert len(losses) == 150 and summary["steps"] == 150
+    assert np.mean(losses[-20:]) < 0.8 * np.mean(losses[:20])
+    for name in ("config.json", "model.safetensors", "loss_curve.png", "train_summary.json"):
+        assert (cfg.out / name).is_file()
+    header = json.loads((cfg.out / "config.json").read_text())
+    assert header["policy"]["obs_keys"][:4] == ["ee_pos", "ee_ori", "gripper_states", "joint_states"]
+    assert header["notes"]["task_id"] == "libero_spatial/0" and header["notes"]["steps_done"] == 150
+
+
+def test_checkpoints_load_to_the_same_samples(tmp_path):
+    policy = tiny_policy()
+    save_policy(policy, tmp_path / "ckpt")
+    loaded, header = load_policy(tmp_path / "ckpt")
+    assert loaded.config == policy.config and header["format_version"] == 1
+    obs = np.random.default_rng(0).uniform(size=(2, 2, 5))
+    a = policy.sample(obs, generator=torch.Generator().manual_seed(1))
+    b = loaded.sample(obs, generator=torch.Generator().manual_seed(1))
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    assert a.shape == (2, 16, 7)
+    assert load_policy(tmp_path / "ckpt" / "model.safetensors")[0].config == policy.config
+
+
+def test_bad_checkpoints_are_clear_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="no diffusion policy checkpoint"):
+        load_policy(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CheckpointError, match="needs config.json and model.safetensors"):
+        load_policy(tmp_path / "empty")
+    save_policy(tiny_policy(), tmp_path / "ok")
+    (tmp_path / "ok" / "model.safetensors").write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="not a safetensors file"):
+        load_policy(tmp_path / "ok")
+    save_policy(tiny_policy(), tmp_path / "other")
+    header = json.loads((tmp_path / "other" / "config.json").read_text())
+    header["policy"]["obs_dim"] = 6
+    (tmp_path / "other" / "config.json").write_text(json.dumps(header))
+    with pytest.raises(CheckpointError, match="normaliser sizes"):
+        load_policy(tmp_path / "other")
+    (tmp_path / "other" / "config.json").write_text('{"format": "something else"}')
+    with pytest.raises(CheckpointError, match="not a diffusion policy config"):
+        load_policy(tmp_path / "other")
+
+
+def test_backend_refuses_missing_and_bad_checkpoints(tmp_path):
+    with pytest.raises(BackendError, match="needs --option checkpoint"):
+        create_backend("diffusion")
+    with pytest.raises(BackendError, match="no diffusion policy checkpoint"):
+        create_backend("diffusion", checkpoint=str(tmp_path / "nothing"))
+
+
+def test_serve_with_a_bad_checkpoint_prints_one_line_and_exits_2(tmp_path, capsys):
+    from agentic_exec.cli import main
+
+    assert main(["serve", "--backend", "diffusion", "--port", "0", "--option", f"checkpoint={tmp_path}/x"]) == 2
+    err = capsys.readouterr().err
+    assert "no diffusion policy checkpoint" in err and "Traceback" not in err
+
+
+def test_backend_serves_chunks_conditioned_on_the_training_windows(trained, monkeypatch):
+    summary, cfg = trained
+    backend = create_backend("diffusion", checkpoint=str(cfg.out))
+    meta = backend.metadata()
+    assert meta.chunk_size == 8 and meta.requires_privileged_state
+    assert meta.settings["obs_keys"].split(",") == summary["obs_keys"] and meta.settings["task_id"] == "libero_spatial/0"
+    with pytest.raises(BackendError, match="unknown episode"):
+        backend.infer(observation())
+    with pytest.raises(BackendError, match="trained on libero_spatial/0"):
+        backend.reset("e", "libero_object/0")
+    backend.reset("e", "libero_spatial/0", seed=3)
+    seen = []
+    real_sample = backend.policy.sample
+    monkeypatch.setattr(backend.policy, "sample", lambda obs, generator=None: seen.append(obs) or real_sample(obs, generator))
+    # The worker asks at steps 0, 8, 16: the backend must condition as training windows do.
+    demo = demo_from_observations(30)
+    for step in (0, 8, 16):
+        actions = backend.infer(observation(step, 0.1 + step / 100))
+        assert actions.shape == (8, 7) and actions.dtype == np.float32 and np.abs(actions).max() <= 1
+    keys = summary["obs_keys"]
+    rows = np.stack([np.concatenate([demo.obs[k][t].reshape(-1) for k in keys]) for t in range(30)])
+    np.testing.assert_allclose(seen[0][0], rows[[0, 0]], atol=1e-6)
+    np.testing.assert_allclose(seen[1][0], rows[[0, 8]], atol=1e-6)
+    np.testing.assert_allclose(seen[2][0], rows[[8, 16]], atol=1e-6)
+    bare = observation(24)
+    bare.privileged = {}
+    with pytest.raises(BackendError, match="privileged is empty"):
+        backend.infer(bare)
+
+
+def test_demo_observation_is_what_the_backend_reads():
+    # One function for recording and serving: the backend has no observation code of its own.
+    import inspect
+
+    from services.backends.diffusion import backend
+
+    assert backend.demo_observation is demo_observation
+    assert "privileged[" not in inspect.getsource(backend)
