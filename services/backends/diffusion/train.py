@@ -135,6 +135,7 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
             log_file.write(json.dumps({"step": step, "loss": losses[-1], "lr": lr, "t": round(elapsed, 2)}) + "\n")
             bar.update(1)
             if step % 10 == 0:
+                log_file.flush()
                 bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{lr:.1e}")
             if time.perf_counter() - last_save >= cfg.save_every_s:
                 save(step)

@@ -1,0 +1,69 @@
+"""The Diffusion Policy end to end on real LIBERO: record two demonstrations with the scripted
+expert, train a tiny policy for a few steps, serve it through the real gRPC action server and
+run one LIBERO episode with it (it need not succeed)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from agentic_exec.demos import PROPRIO_KEYS, load_demos
+from services.action_server.server import ServerConfig, start_server
+from services.backends.diffusion.settings import TrainPolicyConfig
+from services.backends.diffusion.train import train_policy
+from sim_worker.record import RecordConfig, record_demos
+from sim_worker.rollout import RolloutConfig, run_rollout
+
+pytestmark = pytest.mark.slow
+
+
+def test_record_train_serve_and_run_an_episode(tmp_path):
+    rollout = RolloutConfig(
+        tasks=[0], episodes=2, workers=0, backend_options={"noise": 0.0}, run_dir=tmp_path / "record"
+    )
+    (row,) = record_demos(RecordConfig(rollout=rollout, out_dir=tmp_path / "demos"), progress=False)
+    assert row["demos"] == 2 and row["file"]
+    demos = load_demos(row["file"])
+    assert demos.attrs["total"] == sum(len(d) for d in demos.demos) == row["steps"]
+    assert demos.attrs["problem_info"]["language_instruction"] and demos.attrs["env_args"]["type"] == 1
+    assert demos.attrs["agentic_exec"]["task_id"] == "libero_spatial/0"
+    keys = demos.default_policy_keys()
+    assert keys[:4] == list(PROPRIO_KEYS) and "akita_black_bowl_1_pos" in keys
+    first = demos.demos[0]
+    assert first.states.shape[0] == len(first) and first.attrs["init_state"].shape == first.states[0].shape
+    assert np.abs(first.actions).max() <= 1.0
+
+    cfg = TrainPolicyConfig(
+        demos=row["file"], out=tmp_path / "policy", steps=5, batch_size=16, channels=(16, 32), step_embed_dim=16
+    )
+    summary = train_policy(cfg, progress=False)
+    assert summary["steps"] == 5
+
+    server = start_server(ServerConfig(port=0, backend="diffusion", backend_options={"checkpoint": str(cfg.out)}))
+    try:
+        result = run_rollout(
+            RolloutConfig(
+                tasks=[0], episodes=1, workers=0, policy_server=f"127.0.0.1:{server.port}", run_dir=tmp_path / "run"
+            ),
+            progress=False,
+        )
+    finally:
+        server.stop()
+    assert result["episodes"] == 1 and result["policy"]["backend"] == "diffusion"
+    episode = np.load(next((tmp_path / "run" / "episodes").glob("*.npz")))
+    assert len(episode["actions"]) > 0 and np.abs(episode["actions"]).max() <= 1.0
+
+
+def test_record_demos_command_writes_the_file(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "agentic_exec.cli", "record-demos", "--suite", "libero_object", "--tasks", "0",
+         "--episodes", "1", "--workers", "0", "--no-progress", "--run-dir", str(tmp_path / "run"),
+         "--out", str(tmp_path / "demos")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    demos = load_demos(tmp_path / "demos" / "libero_object_t00_demo.hdf5")
+    assert len(demos.demos) == 1 and demos.attrs["agentic_exec"]["policy"]["backend"] == "scripted"
