@@ -129,6 +129,7 @@ def _references_dir(args) -> Path | None:
 def run(args) -> int:
     from rich.console import Console
 
+    from agentic_exec.policy import BackendError
     from sim_worker.report import plot_success, print_report
     from sim_worker.rollout import RolloutError, run_rollout
 
@@ -140,6 +141,9 @@ def run(args) -> int:
         return 2
     try:
         summary = run_rollout(cfg, progress=not args.no_progress)
+    except BackendError as exc:  # the action server started here refused its backend options
+        console.print(f"[red]error:[/red] {exc}")
+        return 2
     except RolloutError as exc:
         console.print(f"[red]rollout failed:[/red] {exc}")
         return 1

@@ -46,6 +46,9 @@ class PointEnv:
     def critic_state(self) -> np.ndarray:
         return self.pos.astype(np.float32)
 
+    def sim_state(self) -> np.ndarray:
+        return np.r_[self.step_count, self.pos]
+
 
 class ChunkPolicy(PolicyBackend):
     """Moves +x in chunks of 4; records every reset and infer."""

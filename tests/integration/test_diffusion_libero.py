@@ -37,7 +37,13 @@ def test_record_train_serve_and_run_an_episode(tmp_path):
     assert np.abs(first.actions).max() <= 1.0
 
     cfg = TrainPolicyConfig(
-        demos=row["file"], out=tmp_path / "policy", steps=5, batch_size=16, channels=(16, 32), step_embed_dim=16
+        demos=row["file"],
+        out=tmp_path / "policy",
+        steps=5,
+        batch_size=16,
+        channels=(16, 32),
+        step_embed_dim=16,
+        threads=1,
     )
     summary = train_policy(cfg, progress=False)
     assert summary["steps"] == 5

@@ -28,7 +28,9 @@ TINY = {"channels": (16, 32), "step_embed_dim": 16, "kernel_size": 3}
 
 def tiny_policy(obs_dim=5, **kw) -> DiffusionPolicy:
     cfg = DiffusionConfig(obs_keys=["x"], obs_dim=obs_dim, **{**TINY, **kw})
-    return DiffusionPolicy(cfg, MinMaxNormalizer(np.zeros(obs_dim), np.ones(obs_dim)), MinMaxNormalizer(-np.ones(7), np.ones(7)))
+    return DiffusionPolicy(
+        cfg, MinMaxNormalizer(np.zeros(obs_dim), np.ones(obs_dim)), MinMaxNormalizer(-np.ones(7), np.ones(7))
+    )
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,15 @@ def trained(tmp_path_factory):
     demos = [demo_from_observations(30), demo_from_observations(26, shift=0.2)]
     path = save_demos(root / "demos.hdf5", demos, {"agentic_exec": {"task_id": "libero_spatial/0"}})
     cfg = TrainPolicyConfig(
-        demos=path, out=root / "policy", steps=150, batch_size=64, warmup_steps=5, lr=3e-3, **TINY, save_every_s=1e9
+        demos=path,
+        out=root / "policy",
+        steps=150,
+        batch_size=64,
+        warmup_steps=5,
+        lr=3e-3,
+        **TINY,
+        save_every_s=1e9,
+        threads=1,
     )
     return train_policy(cfg, progress=False), cfg
 
@@ -154,7 +164,9 @@ def test_backend_serves_chunks_conditioned_on_the_training_windows(trained, monk
     backend = create_backend("diffusion", checkpoint=str(cfg.out))
     meta = backend.metadata()
     assert meta.chunk_size == 8 and meta.requires_privileged_state
-    assert meta.settings["obs_keys"].split(",") == summary["obs_keys"] and meta.settings["task_id"] == "libero_spatial/0"
+    assert (
+        meta.settings["obs_keys"].split(",") == summary["obs_keys"] and meta.settings["task_id"] == "libero_spatial/0"
+    )
     with pytest.raises(BackendError, match="unknown episode"):
         backend.infer(observation())
     with pytest.raises(BackendError, match="trained on libero_spatial/0"):
@@ -162,7 +174,9 @@ def test_backend_serves_chunks_conditioned_on_the_training_windows(trained, monk
     backend.reset("e", "libero_spatial/0", seed=3)
     seen = []
     real_sample = backend.policy.sample
-    monkeypatch.setattr(backend.policy, "sample", lambda obs, generator=None: seen.append(obs) or real_sample(obs, generator))
+    monkeypatch.setattr(
+        backend.policy, "sample", lambda obs, generator=None: seen.append(obs) or real_sample(obs, generator)
+    )
     # The worker asks at steps 0, 8, 16: the backend must condition as training windows do.
     demo = demo_from_observations(30)
     for step in (0, 8, 16):
@@ -187,3 +201,12 @@ def test_demo_observation_is_what_the_backend_reads():
 
     assert backend.demo_observation is demo_observation
     assert "privileged[" not in inspect.getsource(backend)
+
+
+def test_rollout_with_a_bad_checkpoint_is_one_line_too(tmp_path, capsys):
+    from agentic_exec.cli import main
+
+    args = ["rollout", "--backend", "diffusion", "--option", f"checkpoint={tmp_path}/x", "--tasks", "0"]
+    assert main([*args, "--episodes", "1", "--workers", "0", "--run-dir", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "no diffusion policy checkpoint" in err and "Traceback" not in err

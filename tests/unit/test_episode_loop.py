@@ -104,3 +104,17 @@ def test_success_ends_the_episode_and_reports_it():
     link = ScriptedLink([])
     record = run_episode(PointEnv(goal_x=0.3), ChunkPolicy(), SPEC, DisturbanceConfig(), supervisor=link)
     assert record.success and record.end_reason == "success" and link.streams[0].ended == (True, "success")
+
+
+def test_recorded_episodes_keep_every_steps_demo_observation_and_sim_state(tmp_path):
+    import numpy as np
+
+    record = run_episode(PointEnv(max_steps=12), ChunkPolicy(), SPEC, DisturbanceConfig(), record=True)
+    assert record.observations["ee_pos"].shape == (12, 3) and record.sim_states.shape == (12, 4)
+    # Row t is the observation the action of step t was taken from.
+    np.testing.assert_allclose(record.observations["ee_pos"][1:], record.proprio[1:-1, :3])
+    np.testing.assert_array_equal(record.sim_states[:, 0], np.arange(12))
+    with np.load(record.save(tmp_path)) as z:
+        np.testing.assert_array_equal(z["obs.joint_states"], record.observations["joint_states"])
+        assert z["sim_states"].shape == (12, 4)
+    assert run_episode(PointEnv(max_steps=3), ChunkPolicy(), SPEC, DisturbanceConfig()).observations is None
