@@ -30,9 +30,9 @@ class DiffusionConfig(Config):
     """Actions predicted per sample, from the current step on."""
     action_horizon: int = Field(default=8, ge=1)
     """Actions executed of each prediction (the backend's chunk size)."""
-    channels: tuple[int, ...] = (64, 128, 256)
+    channels: tuple[int, ...] = (32, 64, 128)
     """U-Net channels per level."""
-    step_embed_dim: int = 128
+    step_embed_dim: int = 64
     kernel_size: int = 5
     train_timesteps: int = Field(default=100, ge=2)
     """DDPM diffusion steps of training."""
@@ -82,29 +82,30 @@ class TrainPolicyConfig(Config):
     """Demonstration file (record-demos output, or a LIBERO / robomimic low-dim HDF5 file)."""
     out: Path
     """Output directory: config.json + model.safetensors (the checkpoint), loss_curve.png, losses.jsonl."""
-    steps: int = Field(default=4000, gt=0)
-    """Gradient steps (fewer when time_limit_s runs out first)."""
+    steps: int = Field(default=20000, gt=0)
+    """Gradient steps (fewer when time_limit_s runs out first; about 0.07 s each on 2 quiet cores with the defaults)."""
     time_limit_s: float = Field(default=1680.0, gt=0)
     """Wall-clock limit of the training loop, seconds (default 28 min: the whole command within 30 on 2 cores)."""
-    batch_size: int = Field(default=256, gt=0)
-    lr: float = Field(default=1e-4, gt=0)
+    batch_size: int = Field(default=64, gt=0)
+    """Windows per step."""
+    lr: float = Field(default=3e-4, gt=0)
     """Peak learning rate (AdamW, betas 0.95/0.999, weight decay 1e-6, as the reference)."""
     warmup_steps: int = Field(default=200, ge=0)
     ema_power: float = Field(default=0.75, gt=0)
     """EMA warm-up power: decay = 1 - (1 + step) ** -power, capped at 0.9999."""
     obs_keys: list[str] | None = None
     """Observation keys; None: the file's proprioceptive keys then its object keys (DemoSet.default_policy_keys)."""
-    channels: tuple[int, ...] = (64, 128, 256)
-    """U-Net channels per level."""
+    channels: tuple[int, ...] = (32, 64, 128)
+    """U-Net channels per level (1.35M parameters with the defaults)."""
     kernel_size: int = 5
-    step_embed_dim: int = 128
+    step_embed_dim: int = 64
     obs_horizon: int = 2
     pred_horizon: int = 16
     action_horizon: int = 8
     inference_steps: int = 10
     """DDIM steps the saved policy samples with."""
-    threads: int = Field(default=2, ge=1)
-    """torch CPU threads."""
+    threads: int = Field(default=1, ge=1)
+    """torch CPU threads; on shared cores more than one can be many times slower (docs/diffusion_policy.md)."""
     seed: int = 0
     save_every_s: float = Field(default=120.0, gt=0)
     """Seconds between checkpoints written during training (the last one is written at the end)."""
