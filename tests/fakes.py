@@ -1,11 +1,14 @@
-"""Small fakes shared by fast tests: an environment with the episode loop's interface and a
-chunked frozen policy. Real components (servers, supervisor, trainer) are used around them."""
+"""Small fakes shared by fast tests: an environment with the episode loop's interface, a
+chunked frozen policy, and a synthetic LIBERO-like scene (observations with privileged object
+state, demonstrations recorded from them). Real components (servers, supervisor, trainer) are
+used around them."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from agentic_exec.contract import STATE, STATE_DIM, BackendMetadata
+from agentic_exec.demos import Demo, demo_observation
 from agentic_exec.observation import Observation
 from agentic_exec.policy import PolicyBackend
 
@@ -67,3 +70,26 @@ class ChunkPolicy(PolicyBackend):
     def infer(self, obs):
         self.infers += 1
         return np.tile(np.array([self.speed, 0, 0, 0, 0, 0, -1], dtype=np.float32), (4, 1))
+
+
+def scene_observation(step: int = 0, bowl_x: float = 0.1) -> Observation:
+    """A step of a scene with one object (bowl_1), one region site and the robot base."""
+    state = np.arange(STATE_DIM, dtype=np.float32) / 10 + step / 100
+    state[3:7] = [0.9999, 0.01, 0.0, 0.01]  # eef quat xyzw near a half turn about x, like LIBERO's
+    privileged = {
+        "bowl_1/pos": np.array([bowl_x, 0.2, 0.9], np.float32),
+        "bowl_1/quat": np.array([0, 0, 0, 1], np.float32),
+        "bowl_1/bbox": np.array([-0.05, -0.05, 0, 0.05, 0.05, 0.04], np.float32),
+        "plate_region/pos": np.array([0.3, 0.3, 0.9], np.float32),
+        "plate_region/size": np.array([0.1, 0.1, 0.01], np.float32),
+        "robot0_base/pos": np.zeros(3, np.float32),
+    }
+    return Observation(state=state, task_id="libero_spatial/0", episode_id="e", step=step, privileged=privileged)
+
+
+def scene_demo(n: int, shift: float = 0.0) -> Demo:
+    """A demonstration of n steps recorded from `scene_observation`s, as record-demos stores one."""
+    rows = [demo_observation(scene_observation(t, 0.1 + shift + t / 100)) for t in range(n)]
+    obs = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+    actions = np.tanh(np.linspace(-1, 1, n * 7, dtype=np.float32).reshape(n, 7) + shift)
+    return Demo(actions=actions, obs=obs, states=np.random.default_rng(n).normal(size=(n, 9)), attrs={"seed": n})

@@ -10,10 +10,8 @@ import h5py
 import numpy as np
 import pytest
 
-from agentic_exec.contract import STATE_DIM
 from agentic_exec.demos import (
     PROPRIO_KEYS,
-    Demo,
     DemoError,
     demo_observation,
     load_demos,
@@ -21,34 +19,12 @@ from agentic_exec.demos import (
     observation_vector,
     save_demos,
 )
-from agentic_exec.observation import Observation
 from services.adapters.state import quat2axisangle
-
-
-def observation(step: int = 0, bowl_x: float = 0.1) -> Observation:
-    """A step of a scene with one object (bowl_1), one region site and the robot base."""
-    state = np.arange(STATE_DIM, dtype=np.float32) / 10 + step / 100
-    state[3:7] = [0.9999, 0.01, 0.0, 0.01]  # eef quat xyzw near a half turn about x, like LIBERO's
-    privileged = {
-        "bowl_1/pos": np.array([bowl_x, 0.2, 0.9], np.float32),
-        "bowl_1/quat": np.array([0, 0, 0, 1], np.float32),
-        "bowl_1/bbox": np.array([-0.05, -0.05, 0, 0.05, 0.05, 0.04], np.float32),
-        "plate_region/pos": np.array([0.3, 0.3, 0.9], np.float32),
-        "plate_region/size": np.array([0.1, 0.1, 0.01], np.float32),
-        "robot0_base/pos": np.zeros(3, np.float32),
-    }
-    return Observation(state=state, task_id="libero_spatial/0", episode_id="e", step=step, privileged=privileged)
-
-
-def demo_from_observations(n: int, shift: float = 0.0) -> Demo:
-    rows = [demo_observation(observation(t, 0.1 + shift + t / 100)) for t in range(n)]
-    obs = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
-    actions = np.tanh(np.linspace(-1, 1, n * 7, dtype=np.float32).reshape(n, 7) + shift)
-    return Demo(actions=actions, obs=obs, states=np.random.default_rng(n).normal(size=(n, 9)), attrs={"seed": n})
+from tests.fakes import scene_demo, scene_observation
 
 
 def test_demo_observation_has_libero_keys_and_object_poses_only():
-    obs = observation()
+    obs = scene_observation()
     features = demo_observation(obs)
     assert set(features) == {*PROPRIO_KEYS, "ee_states", "bowl_1_pos", "bowl_1_quat"}
     np.testing.assert_allclose(features["ee_ori"], quat2axisangle(obs.part("eef_quat_xyzw")), rtol=1e-6)
@@ -61,7 +37,7 @@ def test_demo_observation_has_libero_keys_and_object_poses_only():
 
 
 def test_our_files_round_trip(tmp_path):
-    demos = [demo_from_observations(12), demo_from_observations(9, shift=0.3)]
+    demos = [scene_demo(12), scene_demo(9, shift=0.3)]
     attrs = {"env_args": {"type": 1, "env_name": "X"}, "problem_info": {"problem_name": "p"}, "bddl_file_name": "f"}
     path = save_demos(tmp_path / "d.hdf5", demos, attrs, mask={"train": ["demo_0"], "valid": ["demo_1"]})
     loaded = load_demos(path)

@@ -21,7 +21,7 @@ from services.backends.diffusion.policy import (
 )
 from services.backends.diffusion.settings import DiffusionConfig, TrainPolicyConfig
 from services.backends.diffusion.train import WindowSampler, train_policy
-from tests.unit.test_demos import demo_from_observations, observation
+from tests.fakes import scene_demo, scene_observation
 
 TINY = {"channels": (16, 32), "step_embed_dim": 16, "kernel_size": 3}
 
@@ -37,7 +37,7 @@ def tiny_policy(obs_dim=5, **kw) -> DiffusionPolicy:
 def trained(tmp_path_factory):
     """A tiny policy trained for a few steps on two synthetic demonstrations."""
     root = tmp_path_factory.mktemp("dp")
-    demos = [demo_from_observations(30), demo_from_observations(26, shift=0.2)]
+    demos = [scene_demo(30), scene_demo(26, shift=0.2)]
     path = save_demos(root / "demos.hdf5", demos, {"agentic_exec": {"task_id": "libero_spatial/0"}})
     cfg = TrainPolicyConfig(
         demos=path,
@@ -82,7 +82,7 @@ def test_min_max_normalisation_round_trips_and_maps_constants_to_zero():
 
 
 def test_windows_pad_observations_at_the_start_and_actions_at_the_end(tmp_path):
-    demo = demo_from_observations(20)
+    demo = scene_demo(20)
     save_demos(tmp_path / "d.hdf5", [demo], {})
     from agentic_exec.demos import load_demos
 
@@ -168,7 +168,7 @@ def test_backend_serves_chunks_conditioned_on_the_training_windows(trained, monk
         meta.settings["obs_keys"].split(",") == summary["obs_keys"] and meta.settings["task_id"] == "libero_spatial/0"
     )
     with pytest.raises(BackendError, match="unknown episode"):
-        backend.infer(observation())
+        backend.infer(scene_observation())
     with pytest.raises(BackendError, match="trained on libero_spatial/0"):
         backend.reset("e", "libero_object/0")
     backend.reset("e", "libero_spatial/0", seed=3)
@@ -178,16 +178,16 @@ def test_backend_serves_chunks_conditioned_on_the_training_windows(trained, monk
         backend.policy, "sample", lambda obs, generator=None: seen.append(obs) or real_sample(obs, generator)
     )
     # The worker asks at steps 0, 8, 16: the backend must condition as training windows do.
-    demo = demo_from_observations(30)
+    demo = scene_demo(30)
     for step in (0, 8, 16):
-        actions = backend.infer(observation(step, 0.1 + step / 100))
+        actions = backend.infer(scene_observation(step, 0.1 + step / 100))
         assert actions.shape == (8, 7) and actions.dtype == np.float32 and np.abs(actions).max() <= 1
     keys = summary["obs_keys"]
     rows = np.stack([np.concatenate([demo.obs[k][t].reshape(-1) for k in keys]) for t in range(30)])
     np.testing.assert_allclose(seen[0][0], rows[[0, 0]], atol=1e-6)
     np.testing.assert_allclose(seen[1][0], rows[[0, 8]], atol=1e-6)
     np.testing.assert_allclose(seen[2][0], rows[[8, 16]], atol=1e-6)
-    bare = observation(24)
+    bare = scene_observation(24)
     bare.privileged = {}
     with pytest.raises(BackendError, match="privileged is empty"):
         backend.infer(bare)
