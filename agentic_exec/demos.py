@@ -78,7 +78,7 @@ class DemoSet:
         """Low-dimensional observation keys present in every demonstration, in file order."""
         if not self.demos:
             return []
-        first = [k for k in self.demos[0].obs if k not in IMAGE_KEYS.values()]
+        first = [k for k, v in self.demos[0].obs.items() if np.ndim(v) <= 2 and k not in IMAGE_KEYS.values()]
         return [k for k in first if all(k in d.obs for d in self.demos)]
 
     def default_policy_keys(self) -> list[str]:
@@ -218,8 +218,8 @@ def _attr(value):
 def load_demos(path: str | Path, images: bool = False, demos: Sequence[str] | None = None) -> DemoSet:
     """Read a demonstration file: ours, a LIBERO dataset (`*_demo.hdf5`) or a robomimic low-dim
     one. Demonstrations come in natural order of their names (demo_2 before demo_10); `demos`
-    picks some by name (e.g. a mask's). Image observations (uint8 with 3 or more dimensions)
-    are skipped unless `images`, since a LIBERO file holds hundreds of MB of them. Raises
+    picks some by name (e.g. a mask's). Image observations (images and depth maps: 3 or more
+    dimensions) are skipped unless `images`, since a LIBERO file holds hundreds of MB of them. Raises
     DemoError for a missing file, a file that is not HDF5, or one without a `data` group of
     demonstrations with actions."""
     import h5py
@@ -248,8 +248,7 @@ def load_demos(path: str | Path, images: bool = False, demos: Sequence[str] | No
                 raise DemoError(f"{path}: data/{name} has no 'actions'")
             obs = {}
             for key, dataset in group["obs"].items() if "obs" in group else []:
-                is_image = dataset.dtype == np.uint8 and dataset.ndim >= 3
-                if is_image and not images:
+                if dataset.ndim >= 3 and not images:  # [T, H, W, C] images and depth maps
                     continue
                 obs[key] = dataset[()]
             out.append(

@@ -86,6 +86,7 @@ def write_libero_file(path, lengths=(7, 5, 6), size=8):
             obs.create_dataset("ee_ori", data=ee_states[:, 3:])
             obs.create_dataset("agentview_rgb", data=rng.integers(0, 255, (n, size, size, 3), dtype=np.uint8))
             obs.create_dataset("eye_in_hand_rgb", data=rng.integers(0, 255, (n, size, size, 3), dtype=np.uint8))
+            obs.create_dataset("agentview_depth", data=rng.uniform(size=(n, size, size, 1)).astype(np.float32))
             ep.create_dataset("actions", data=rng.uniform(-1, 1, (n, 7)))
             ep.create_dataset("states", data=rng.normal(size=(n, 40)))
             ep.create_dataset("robot_states", data=rng.normal(size=(n, 9)))
@@ -109,7 +110,12 @@ def test_a_libero_dataset_loads_through_the_same_reader(tmp_path):
     assert loaded.attrs["problem_info"]["problem_name"] == "libero_tabletop_manipulation"
     assert loaded.attrs["env_args"]["type"] == 1 and loaded.attrs["total"] == 18
     first = loaded.demos[0]
-    assert "agentview_rgb" not in first.obs and first.actions.dtype == np.float32 and first.states.shape == (7, 40)
+    assert (
+        "agentview_rgb" not in first.obs
+        and "agentview_depth" not in first.obs
+        and first.actions.dtype == np.float32
+        and first.states.shape == (7, 40)
+    )
     assert first.attrs["init_state"].shape == (40,) and first.attrs["model_file"] == "<mujoco/>"
     # No object poses in LIBERO's files: a policy on them sees proprioception only.
     assert loaded.default_policy_keys() == list(PROPRIO_KEYS)
