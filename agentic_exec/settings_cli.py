@@ -5,6 +5,8 @@ one check and one help text: the model's field, its default and its docstring.
 docstring, default from the model, shown but not applied: unset options stay None so that
 environment variables still apply); `model_overrides(args, Model)` collects the options given.
 Dict and tuple fields take JSON (`--ppo '{"batch_decisions": 512}'`, `--hidden '[64, 64]'`).
+The model's own fields come first in `--help`; fields it inherits from a base settings model (the
+TLS options every server carries) follow, in a group titled by the base's `cli_group`.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ def add_model_options(
     flags: dict[str, str] | None = None,
 ) -> None:
     """`flags` renames options (field -> flag, e.g. {"grace_s": "--grace"}); `skip` leaves fields out."""
-    for name, info in model.model_fields.items():
+    for name, info, group in _ordered_fields(parser, model):
         if name in skip:
             continue
         flag = (flags or {}).get(name, "--" + name.replace("_", "-"))
@@ -60,11 +62,11 @@ def add_model_options(
         help_text = (info.description or "").replace("%", "%%") + f" (default: {shown})"
         if info.is_required():
             help_text = (info.description or "").replace("%", "%%") + " (required)"
-            parser.add_argument(flag, dest=name, type=kind, choices=choices, required=True, help=help_text)
+            group.add_argument(flag, dest=name, type=kind, choices=choices, required=True, help=help_text)
         elif kind is bool:
-            parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+            group.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
         else:
-            parser.add_argument(
+            group.add_argument(
                 flag,
                 dest=name,
                 type=kind,
@@ -73,6 +75,27 @@ def add_model_options(
                 help=help_text,
                 metavar=None if choices else name.upper(),
             )
+
+
+def _ordered_fields(parser: argparse.ArgumentParser, model: type[BaseModel]):
+    """(name, field, where to add it) of every field: the model's own fields first, in declaration
+    order, then those of each base model that names a `cli_group`, in an argument group of that
+    title (pydantic lists inherited fields first, which would put e.g. TLS ahead of --port)."""
+    groups, inherited = {}, {}
+    for base in model.__mro__[1:]:
+        title = getattr(base, "cli_group", None)
+        if isinstance(title, str) and issubclass(base, BaseModel):
+            for name in base.model_fields:
+                inherited.setdefault(name, title)
+    own = [(name, info, parser) for name, info in model.model_fields.items() if name not in inherited]
+    rest = []
+    for name, info in model.model_fields.items():
+        if name in inherited:
+            title = inherited[name]
+            if title not in groups:
+                groups[title] = parser.add_argument_group(title)
+            rest.append((name, info, groups[title]))
+    return own + rest
 
 
 def model_overrides(args: argparse.Namespace, model: type[BaseModel]) -> dict[str, Any]:

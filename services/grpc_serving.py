@@ -21,7 +21,7 @@ import signal
 import threading
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
@@ -105,6 +105,9 @@ TLS_ENV = {
 
 class TlsServerSettings(Config):
     """The TLS fields every server's settings carry (module docstring)."""
+
+    #: Title of these fields' group in a CLI's --help, after the server's own options (settings_cli).
+    cli_group: ClassVar[str] = "TLS (optional; also from AGENTIC_EXEC_TLS_* variables)"
 
     tls_cert: Path | None = None
     """PEM certificate chain of the gRPC server (TLS); None: AGENTIC_EXEC_TLS_CERT, else plaintext."""
