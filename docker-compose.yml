@@ -52,6 +52,8 @@ services:
     - checkpoints/trainer
     - --task-id
     - libero_spatial/0
+    - --privileged-dim
+    - '167'
     healthcheck:
       test:
       - CMD

@@ -42,9 +42,31 @@ class TopologyConfig(Config):
     """The supervisor's agentic policy when not training."""
     max_steps: int | None = None
     """Step budget override for the workers (smoke runs); None: the suite's."""
+    privileged_dim: int | None = None
+    """Size of the trainer's critic input (the workers' privileged vector); None: derived from the task, as
+    `agentic-exec train` does (sim_worker.env.critic_dim; builds the task's env once)."""
 
     def check(self) -> list[str]:
-        return [f"workers must be >= 1, got {self.workers}"] if self.workers < 1 else []
+        problems = [f"workers must be >= 1, got {self.workers}"] if self.workers < 1 else []
+        if self.privileged_dim is not None and self.privileged_dim < 0:
+            problems.append(f"privileged_dim must be >= 0, got {self.privileged_dim}")
+        return problems
+
+    def critic_dim(self) -> int:
+        """The trainer's critic input size: `privileged_dim`, else the tasks' privileged vector size
+        (the same for every task trained, since one trainer serves them; ValueError otherwise)."""
+        if self.privileged_dim is not None:
+            return self.privileged_dim
+        from agentic_exec.suites import parse_task_range
+        from sim_worker.env import critic_dim
+
+        sizes = {task: critic_dim(self.suite, task) for task in parse_task_range(self.tasks)}
+        if len(set(sizes.values())) > 1:
+            raise ValueError(
+                f"the critic inputs of {self.suite} tasks {self.tasks} differ ({sizes}); one trainer takes one size: "
+                "deploy one topology per task (--tasks N)"
+            )
+        return next(iter(sizes.values()))
 
 
 @dataclass(frozen=True)
@@ -134,6 +156,9 @@ def services(cfg: TopologyConfig, where: Placement) -> list[Service]:
                     "checkpoints/trainer",
                     "--task-id",
                     f"{cfg.suite}/{cfg.tasks}",
+                    # The critic's input: the privileged vector the exploring workers send.
+                    "--privileged-dim",
+                    str(cfg.critic_dim()),
                 ),
                 probe=("health", f"127.0.0.1:{p['trainer']}", "--service", TRAINER_SERVICE),
                 volumes=("checkpoints",),

@@ -8,6 +8,7 @@ rendered only when asked for, so the CPU default path is state based.
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import time
@@ -189,6 +190,19 @@ class LiberoEnv(gym.Env):
             images=images,
             privileged=self._privileged_fn(self.raw) if self._privileged_fn else {},
         )
+
+
+@functools.lru_cache(maxsize=64)
+def critic_dim(suite: str, task_index: int) -> int:
+    """Size of the critic's privileged vector (`LiberoEnv.critic_state`) for a task: fixed per
+    task, it sizes the trainer's critic input (`agentic-exec train`, `agentic-exec up`). Builds a
+    state-only env once per task (a few seconds)."""
+    env = LiberoEnv(LiberoEnvConfig(suite, task_index))
+    try:
+        env.reset(options={"init_state": 0})
+        return int(env.critic_state().shape[0])
+    finally:
+        env.close()
 
 
 def _proprio(raw_obs: dict) -> np.ndarray:

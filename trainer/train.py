@@ -98,7 +98,9 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         max_steps=cfg.max_steps,
     )
 
-    privileged_dim = _critic_dim(cfg.suite, cfg.task)
+    from sim_worker.env import critic_dim
+
+    privileged_dim = critic_dim(cfg.suite, cfg.task)
     if cfg.trainer is not None:  # fail before minutes of reference collection
         _check_trainer(cfg, privileged_dim)
 
@@ -253,15 +255,3 @@ def _check_trainer(cfg: TrainConfig, privileged_dim: int) -> None:
         raise ValueError(
             f"trainer {cfg.trainer} has a critic input of {have}; {cfg.suite} task {cfg.task} needs {privileged_dim}"
         )
-
-
-def _critic_dim(suite: str, task: int) -> int:
-    """Size of the critic's privileged vector for this task (a state-only env, built once)."""
-    from sim_worker.env import LiberoEnv, LiberoEnvConfig
-
-    env = LiberoEnv(LiberoEnvConfig(suite, task))
-    try:
-        env.reset(options={"init_state": 0})
-        return int(env.critic_state().shape[0])
-    finally:
-        env.close()

@@ -81,3 +81,29 @@ def test_bad_topology_settings_are_one_line(capsys):
 @pytest.mark.parametrize("argv", [["health", "127.0.0.1:1", "--timeout", "0.5", "--quiet"]])
 def test_health_of_nothing_listening_is_exit_1(argv):
     assert main(argv) == 1
+
+
+def _trainer_arg(cfg: TopologyConfig, flag: str) -> str:
+    (trainer,) = (s for s in services(cfg, Placement()) if s.name == "trainer")
+    return trainer.command[trainer.command.index(flag) + 1]
+
+
+def test_the_trainer_takes_the_critic_input_the_workers_send():
+    from sim_worker.env import critic_dim
+
+    # As `agentic-exec train` sizes it: the task's privileged vector (LiberoEnv.critic_state).
+    assert int(_trainer_arg(TopologyConfig(), "--privileged-dim")) == critic_dim("libero_spatial", 0) > 0
+    assert _compose()["services"]["trainer"]["command"][-1] == str(critic_dim("libero_spatial", 0))
+    assert _trainer_arg(TopologyConfig(privileged_dim=12), "--privileged-dim") == "12"
+
+
+def test_tasks_whose_critic_inputs_differ_need_one_topology_each(monkeypatch, capsys):
+    import sim_worker.env
+
+    monkeypatch.setattr(sim_worker.env, "critic_dim", lambda suite, task: 100 + task)
+    with pytest.raises(ValueError, match="one trainer takes one size"):
+        TopologyConfig(tasks="0-1").critic_dim()
+    assert main(["up", "--tasks", "0-1", "--write-compose", "/dev/null"]) == 2
+    assert "deploy one topology per task" in capsys.readouterr().err
+    monkeypatch.setattr(sim_worker.env, "critic_dim", lambda suite, task: 7)
+    assert TopologyConfig(tasks="0-1").critic_dim() == 7
