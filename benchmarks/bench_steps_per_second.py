@@ -2,6 +2,10 @@
 the gRPC action server running in its own process (target: >= 0.90 of in process), and the full
 loop with a gRPC supervisor (always-execute, so the episodes stay identical; target >= 0.85).
 
+The gRPC arms: "gRPC" is RemoteBackend as workers use it (one reused InferStream), "gRPC unary"
+one unary Infer per step (how it called before). `infer p50` is the median per-episode p50 of
+the policy call as the episode loop times it (ActionQueue).
+
 Both arms run the same episodes (same task, initial states and seeds) on one env, alternating
 arm by arm so machine noise hits both alike. Prints figures and the ratio; asserts nothing.
 
@@ -12,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import statistics
 import sys
 import time
 
@@ -24,14 +29,15 @@ from sim_worker.episode import EpisodeSpec, run_episode
 from sim_worker.supervision import SupervisorLink
 
 
-def run_arm(env, source, specs, supervisor=None) -> tuple[int, float]:
-    steps, busy = 0, 0.0
+def run_arm(env, source, specs, supervisor=None) -> tuple[int, float, list[float]]:
+    steps, busy, infer = 0, 0.0, []
     for spec in specs:
         t0 = time.perf_counter()
         record = run_episode(env, source, spec, DisturbanceConfig(), supervisor=supervisor)
         busy += time.perf_counter() - t0
         steps += record.steps
-    return steps, busy
+        infer.append(record.timings["infer_ms_p50"])
+    return steps, busy, infer
 
 
 def main() -> int:
@@ -53,19 +59,27 @@ def main() -> int:
         server_process("serve", "--backend", args.backend, "--port", "0") as target,
         server_process("supervise", "--policy", "always-execute", "--port", "0", "--no-rest") as supervised,
     ):
-        local, remote = backend, RemoteBackend(target)
+        local, remote, unary = backend, RemoteBackend(target), RemoteBackend(target, stream=False)
         link = SupervisorLink(supervised)
-        arms = {"in-process": (local, None), "gRPC": (remote, None), "gRPC+supervisor": (remote, link)}
+        arms = {
+            "in-process": (local, None),
+            "gRPC": (remote, None),
+            "gRPC unary": (unary, None),
+            "gRPC+supervisor": (remote, link),
+        }
         specs = [EpisodeSpec(args.suite, args.task, i, 1000 + i) for i in range(args.episodes)]
         for source, supervisor in arms.values():  # warm-up: numba JIT and first-call costs
             run_arm(env, source, specs[:1], supervisor)
         totals = {name: [0, 0.0] for name in arms}
+        infer: dict[str, list[float]] = {name: [] for name in arms}
         for _ in range(args.rounds):
             for name, (source, supervisor) in arms.items():
-                steps, busy = run_arm(env, source, specs, supervisor)
+                steps, busy, calls = run_arm(env, source, specs, supervisor)
                 totals[name][0] += steps
                 totals[name][1] += busy
+                infer[name] += calls
         remote.close()
+        unary.close()
         link.close()
     env.close()
     rate = {name: steps / busy for name, (steps, busy) in totals.items()}
@@ -73,9 +87,12 @@ def main() -> int:
         f"\nsteps/s, {args.suite} task {args.task}, backend {args.backend}, "
         f"{args.rounds}x{args.episodes} episodes per arm"
     )
-    print(f"{'arm':<18}{'steps':>8}{'seconds':>10}{'steps/s':>10}{'ratio':>8}")
+    print(f"{'arm':<18}{'steps':>8}{'seconds':>10}{'steps/s':>10}{'ratio':>8}{'infer p50 ms':>14}")
     for name, (steps, busy) in totals.items():
-        print(f"{name:<18}{steps:>8}{busy:>10.2f}{rate[name]:>10.1f}{rate[name] / rate['in-process']:>8.3f}")
+        ratio = rate[name] / rate["in-process"]
+        print(
+            f"{name:<18}{steps:>8}{busy:>10.2f}{rate[name]:>10.1f}{ratio:>8.3f}{statistics.median(infer[name]):>14.3f}"
+        )
     print("targets: gRPC / in-process >= 0.90; gRPC+supervisor / in-process >= 0.85")
     return 0
 

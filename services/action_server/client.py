@@ -8,6 +8,13 @@ the same episode with the same seed restarts it to the same state). Infer is not
 backend may have consumed per-episode state (a queued action, a noise draw) for a call whose
 reply was lost, so a timed-out Infer raises. Every other status raises at once. Streams
 (InferStreamClient) are never retried: a failed stream raises and a new one must be opened.
+
+RemoteBackend sends its Infer calls over one InferStream it keeps open across calls and
+episodes (`ReusedInferStream`), read in the caller's own thread: a closed-loop policy makes one
+call per control step, and a message on an open stream costs the server fewer thread hand-offs
+than a unary call (docs/protocol.md). Its failures keep the unary rules: a timeout raises
+DEADLINE_EXCEEDED, UNAVAILABLE is retried as a unary Infer with backoff, anything else raises;
+the broken stream is dropped and the next call opens a new one.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ from __future__ import annotations
 import itertools
 import logging
 import queue
+import threading
 import time
 
 import grpc
@@ -248,12 +256,110 @@ class InferStreamClient:
         self.close()
 
 
-class RemoteBackend(PolicyBackend):
-    """An action server at `target` as a PolicyBackend: unary Infer with a deadline per call,
-    retried on UNAVAILABLE (see ActionClient). Waits until the server is SERVING (at most
-    `ready_timeout_s`, default 3 x timeout_s) and reads its metadata once."""
+_END = object()
 
-    def __init__(self, target: str, *, timeout_s: float = 10.0, ready_timeout_s: float | None = None, **options):
+
+class ReusedInferStream:
+    """One InferStream used as a sequence of calls: `call(request)` sends a request and returns
+    its reply, read in the caller's thread (no reader thread to hand the reply over).
+
+    The stream opens on the first call and stays open across calls and episodes; a failed call
+    drops it (raising the grpc.RpcError) and the next call opens a new one, so a late reply can
+    never answer a later request. The deadline: a watchdog thread, asleep but for a check every
+    `timeout_s / 10` (at most 0.5 s), cancels a call pending longer than `timeout_s`; the call then
+    raises with `timed_out` set. One call at a time (a lock serialises callers)."""
+
+    def __init__(self, stub: action_server_pb2_grpc.ActionServerStub, timeout_s: float) -> None:
+        self._stub, self.timeout_s = stub, timeout_s
+        self._requests: queue.SimpleQueue | None = None
+        self._replies = None
+        self._since: float | None = None  # monotonic start of the pending call
+        self.timed_out = False
+        #: Streams opened so far (a new one after each failure).
+        self.opened = 0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._watchdog: threading.Thread | None = None
+
+    def call(self, request: action_server_pb2.InferRequest) -> action_server_pb2.InferResponse:
+        """The reply to `request`; grpc.RpcError when the stream fails (`timed_out` says whether
+        the deadline cancelled it), also when the server ends the stream without a reply."""
+        with self._lock:
+            if self._stop.is_set():
+                raise _StreamClosed()
+            if self._replies is None:
+                self._open()
+            self.timed_out = False
+            self._since = time.monotonic()
+            try:
+                self._requests.put(request)
+                return next(self._replies)
+            except StopIteration:
+                self._drop()
+                raise _StreamClosed() from None
+            except grpc.RpcError:
+                self._drop()
+                raise
+            finally:
+                self._since = None
+
+    def close(self) -> None:
+        """Half-close the stream and cancel it; stop the watchdog. Later calls raise."""
+        self._stop.set()
+        with self._lock:
+            self._drop()
+
+    def _open(self) -> None:
+        self._requests = queue.SimpleQueue()
+        self._replies = self._stub.InferStream(iter(self._requests.get, _END))
+        self.opened += 1
+        if self._watchdog is None:
+            self._watchdog = threading.Thread(target=self._watch, name="infer-stream-deadline", daemon=True)
+            self._watchdog.start()
+
+    def _drop(self) -> None:
+        if self._replies is not None:
+            self._requests.put(_END)
+            self._replies.cancel()
+        self._requests = self._replies = None
+
+    def _watch(self) -> None:
+        period = min(self.timeout_s / 10, 0.5)
+        while not self._stop.wait(period):
+            since, replies = self._since, self._replies
+            overdue = since is not None and time.monotonic() - since > self.timeout_s
+            if overdue and replies is not None and self._since is since:  # still the same call
+                self.timed_out = True
+                replies.cancel()  # the waiting next() raises CANCELLED
+
+
+class _StreamClosed(grpc.RpcError):
+    """The stream ended without a reply (server closed it, or close() was called)."""
+
+    def code(self) -> grpc.StatusCode:
+        return grpc.StatusCode.UNAVAILABLE
+
+    def details(self) -> str:
+        return "InferStream ended without a reply"
+
+
+class RemoteBackend(PolicyBackend):
+    """An action server at `target` as a PolicyBackend. Waits until the server is SERVING (at
+    most `ready_timeout_s`, default 3 x timeout_s) and reads its metadata once.
+
+    `stream=True` (the default): Infer calls go over one reused InferStream (ReusedInferStream,
+    module docstring); False: unary Infer. Either way each call has a deadline of `timeout_s`
+    and UNAVAILABLE is retried (see ActionClient); the replies are the same."""
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout_s: float = 10.0,
+        ready_timeout_s: float | None = None,
+        stream: bool = True,
+        **options,
+    ):
         self.target = target
         self.client = ActionClient(target, timeout_s=timeout_s, **options)
         try:
@@ -262,6 +368,7 @@ class RemoteBackend(PolicyBackend):
         except BaseException:
             self.client.close()
             raise
+        self.stream = ReusedInferStream(self.client._stub, timeout_s) if stream else None
 
     def metadata(self) -> BackendMetadata:
         return self._meta
@@ -270,7 +377,25 @@ class RemoteBackend(PolicyBackend):
         self.client.reset(episode_id, task_id, seed)
 
     def infer(self, obs: Observation) -> np.ndarray:
-        return self.client.infer(obs)
+        if self.stream is None:
+            return self.client.infer(obs)
+        request_id = next(self.client._ids)
+        request = action_server_pb2.InferRequest(request_id=request_id)
+        request.observation.CopyFrom(_as_proto(obs))
+        try:
+            response = self.stream.call(request)
+        except grpc.RpcError as exc:
+            if self.stream.timed_out:
+                raise ActionServerError(
+                    "InferStream", grpc.StatusCode.DEADLINE_EXCEEDED, f"no reply within {self.stream.timeout_s} s"
+                ) from None
+            if exc.code() != grpc.StatusCode.UNAVAILABLE:
+                raise ActionServerError("InferStream", exc.code(), exc.details()) from None
+            # Server not up or gone: the unary path's retries with backoff (module docstring).
+            response = self.client._call("Infer", self.client._stub.Infer, request, idempotent=False)
+        return _actions_of("InferStream", response, request_id, request.observation)
 
     def close(self) -> None:
+        if self.stream is not None:
+            self.stream.close()
         self.client.close()

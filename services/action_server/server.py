@@ -45,8 +45,9 @@ class ServerConfig(TlsServerSettings):
     never falls back to the test backend by accident."""
     backend_options: dict[str, Any] = Field(default_factory=dict)
     """Keyword options passed to the backend's constructor."""
-    max_workers: int = Field(default=8, ge=1, le=1024)
-    """Threads serving calls; each open InferStream holds one for its lifetime."""
+    max_workers: int = Field(default=64, ge=1, le=1024)
+    """Threads serving calls; each open InferStream holds one for its lifetime, and every worker (RemoteBackend)
+    keeps one open: at least the number of workers plus a few for Reset and health checks."""
     max_message_bytes: int = Field(default=DEFAULT_MAX_MESSAGE_BYTES, ge=1024 * 1024)
     """Largest message accepted or sent, bytes."""
     grace_s: float = Field(default=5.0, ge=0.0)
