@@ -26,7 +26,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from agentic_exec.observation import STATE_DIM, Observation, observation_to_proto
 from agentic_exec.v1 import action_server_pb2, action_server_pb2_grpc, tensor_pb2
 from services.action_server.backend import BackendError
-from services.action_server.client import ActionClient, ActionServerError
+from services.action_server.client import ActionClient, ActionServerError, RemoteBackend
 from services.action_server.server import RunningServer, ServerConfig, start_server
 from services.action_server.servicer import SERVICE_NAME, ActionServerServicer
 from services.backends.constant import ConstantBackend
@@ -485,3 +485,94 @@ def test_cli_unknown_backend_exits_2_without_traceback() -> None:
     assert result.returncode == 2
     assert "Traceback" not in result.stderr
     assert "unknown backend 'no-such-backend'" in result.stderr and "constant" in result.stderr
+
+
+# --- RemoteBackend: Infer over one reused InferStream -------------------------------------------
+
+
+class _CountingServicer(ActionServerServicer):
+    """Counts the rpcs it serves, to tell a reused stream from unary calls."""
+
+    def __init__(self, backend) -> None:
+        super().__init__(backend)
+        self.calls = {"Infer": 0, "InferStream": 0}
+
+    def Infer(self, request, context):
+        self.calls["Infer"] += 1
+        return super().Infer(request, context)
+
+    def InferStream(self, request_iterator, context):
+        self.calls["InferStream"] += 1
+        yield from super().InferStream(request_iterator, context)
+
+
+@pytest.fixture
+def counted() -> Iterator[tuple[str, _CountingServicer]]:
+    servicer = _CountingServicer(ProbeBackend())
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=8))
+    action_server_pb2_grpc.add_ActionServerServicer_to_server(servicer, server)
+    from services.grpc_serving import add_standard_services
+
+    add_standard_services(server, SERVICE_NAME)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    yield f"127.0.0.1:{port}", servicer
+    server.stop(0)
+
+
+def test_remote_backend_reuses_one_stream_across_calls_and_episodes(counted) -> None:
+    address, servicer = counted
+    streamed, unary = RemoteBackend(address, timeout_s=5.0), RemoteBackend(address, timeout_s=5.0, stream=False)
+    try:
+        for episode in ("ep-a", "ep-b"):
+            for backend in (streamed, unary):
+                backend.reset(episode, "libero_spatial/0")
+            for step in range(5):
+                obs = _obs(episode, step=step, cameras={})
+                got = streamed.infer(obs)
+                np.testing.assert_array_equal(got, unary.infer(obs))
+                np.testing.assert_array_equal(got, np.full((1, 7), step, np.float32))
+        assert servicer.calls == {"Infer": 10, "InferStream": 1} and streamed.stream.opened == 1
+    finally:
+        streamed.close()
+        unary.close()
+
+
+def test_remote_backend_stream_failures_keep_the_unary_rules(counted) -> None:
+    address, servicer = counted
+    backend = RemoteBackend(address, timeout_s=0.3, retries=0)
+    try:
+        backend.reset("ep", "libero_spatial/0")
+        # A refused request ends that stream (INVALID_ARGUMENT); the next call opens a new one.
+        with pytest.raises(ActionServerError) as info:
+            backend.infer(_obs("never-reset", cameras={}))
+        assert info.value.code == INVALID and "unknown episode" in info.value.details
+        np.testing.assert_array_equal(backend.infer(_obs("ep", step=1, cameras={})), np.full((1, 7), 1.0))
+        assert backend.stream.opened == 2
+        # A call past its deadline raises DEADLINE_EXCEEDED (not retried); its late reply never
+        # answers a later call, which goes over a new stream.
+        start = time.monotonic()
+        with pytest.raises(ActionServerError) as info:
+            backend.infer(_obs("ep", step=2, cameras={}, instruction="slow"))
+        assert info.value.code == grpc.StatusCode.DEADLINE_EXCEEDED and time.monotonic() - start < 0.6
+        time.sleep(0.4)  # the slow reply would have come by now
+        np.testing.assert_array_equal(backend.infer(_obs("ep", step=3, cameras={})), np.full((1, 7), 3.0))
+        assert backend.stream.opened == 3 and servicer.calls["Infer"] == 0
+    finally:
+        backend.close()
+
+
+def test_remote_backend_retries_a_lost_server_as_unary_then_raises_unavailable() -> None:
+    port = _free_port()
+    running = start_server(ServerConfig(port=port, backend="probe"), backend=ProbeBackend())
+    backend = RemoteBackend(f"127.0.0.1:{port}", timeout_s=2.0, retries=2, backoff_s=0.01)
+    try:
+        backend.reset("ep", "libero_spatial/0")
+        np.testing.assert_array_equal(backend.infer(_obs("ep", cameras={})), np.zeros((1, 7)))
+        running.stop(0)
+        with pytest.raises(ActionServerError) as info:
+            backend.infer(_obs("ep", step=1, cameras={}))
+        # The stream failed, then the unary path's 1 + 2 attempts: the code the reconnect logic reads.
+        assert info.value.code == grpc.StatusCode.UNAVAILABLE and info.value.attempts == 3
+    finally:
+        backend.close()
