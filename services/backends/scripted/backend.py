@@ -22,7 +22,8 @@ from .goals import SUPPORTED, GoalError, JointGoal, TaskGoal, load_goal
 from .grasps import choose_grasp_angle, grasp_kind
 from .joints import JointStateError
 from .noise import PerceptionNoise
-from .phases import Percept, Phase, Plan, active_subgoal, decide, finished
+from .phases import Decision, Percept, Phase, Plan, active_subgoal, decide, finished
+from .recovery_off import Commitment, committed_decision, next_believed_subgoal
 from .scene import Scene, SceneError, quat_to_mat
 
 VERSION = "0.1.0"
@@ -49,24 +50,32 @@ class _Episode:
     last_height: float = 0.0
     last_step: int | None = None
     replans: int = 0
+    #: recover=false only: what the expert believes about its one attempt per subgoal.
+    commitment: Commitment = field(default_factory=Commitment)
 
 
 class ScriptedBackend(PolicyBackend):
     """The `scripted` backend.
 
     Options: `noise` (m, >= 0; the standard deviation of its grasp and place estimates,
-    see `noise.py`) and `chunk_size` (>= 1; the action is repeated over the chunk, so keep 1
-    for closed-loop control). Thread safe: episodes are independent and each has its own lock.
+    see `noise.py`), `chunk_size` (>= 1; the action is repeated over the chunk, so keep 1
+    for closed-loop control) and `recover` (default true; false: one attempt per pick and
+    place subgoal, a missed or dropped grasp goes unnoticed until the next `Reset`, see
+    `recovery_off.py`: a model of a frozen imitation policy, not of a good one). Thread safe:
+    episodes are independent and each has its own lock.
     """
 
-    def __init__(self, noise: float = DEFAULT_NOISE, chunk_size: int = 1):
+    def __init__(self, noise: float = DEFAULT_NOISE, chunk_size: int = 1, recover: bool = True):
         noise = float(noise)
         if not np.isfinite(noise) or noise < 0:
             raise BackendError(f"scripted backend: noise must be a finite number >= 0, got {noise!r}")
         if int(chunk_size) < 1:
             raise BackendError(f"scripted backend: chunk_size must be >= 1, got {chunk_size!r}")
+        if not isinstance(recover, bool):
+            raise BackendError(f"scripted backend: recover must be true or false, got {recover!r}")
         self.noise = noise
         self.chunk_size = int(chunk_size)
+        self.recover = recover
         self._episodes: EpisodeTable[_Episode] = EpisodeTable(MAX_EPISODES)
 
     def metadata(self) -> BackendMetadata:
@@ -79,8 +88,13 @@ class ScriptedBackend(PolicyBackend):
                 "Scripted closed-loop LIBERO expert that uses privileged object state (poses from the simulator) "
                 "and stands in for a visuomotor policy; fallible by design through Gaussian perception noise on "
                 f"its grasp and place estimates. Supports {SUPPORTED}."
+                + ("" if self.recover else " recover=false: one attempt per subgoal, blind to missed or dropped grasps.")
             ),
-            settings={"noise": f"{self.noise:g}", "chunk_size": str(self.chunk_size)},
+            settings={
+                "noise": f"{self.noise:g}",
+                "chunk_size": str(self.chunk_size),
+                "recover": str(self.recover).lower(),
+            },
         )
 
     def reset(self, episode_id: str, task_id: str, seed: int = 0) -> None:
@@ -116,6 +130,7 @@ class ScriptedBackend(PolicyBackend):
             "phase": episode.last_phase,
             "plan": episode.plan,
             "replans": episode.replans,
+            "commitment": episode.commitment,
         }
 
     def _step(self, episode: _Episode, obs: Observation) -> np.ndarray:
@@ -134,16 +149,23 @@ class ScriptedBackend(PolicyBackend):
         episode.last_width, episode.last_height, episode.last_step = width, float(obs.part("eef_pos")[2]), obs.step
         scene = Scene(obs.privileged)
 
-        subgoal = active_subgoal(scene, episode.goal, percept, episode.plan.subgoal if episode.plan else None)
-        if subgoal is None:  # everything achieved
-            decision = finished(percept)
+        current = episode.plan.subgoal if episode.plan else None
+        subgoal = active_subgoal(scene, episode.goal, percept, current)
+        if not self.recover:
+            subgoal = next_believed_subgoal(scene, episode.goal, percept, subgoal, episode.commitment.believed_done)
+        if subgoal is None:  # everything achieved (or, without recovery, believed achieved)
+            decision = finished(percept) if self.recover else _hold(percept)
             episode.last_phase = decision.phase
             return action_for(decision, percept)
         if episode.plan is None or episode.plan.subgoal != subgoal:
             episode.plan = self._new_plan(episode, scene, subgoal)
+            episode.commitment.start(subgoal)
             episode.last_phase = None
         decision = decide(percept, scene, episode.goal, episode.plan)
-        if episode.last_phase is not None and decision.phase < min(episode.last_phase, Phase.CLOSE):
+        if not self.recover:
+            # One attempt: no re-plan, and after the grasp it carries on as if it held the object.
+            decision = committed_decision(decision, percept, scene, episode.goal, episode.plan, episode.commitment)
+        elif episode.last_phase is not None and decision.phase < min(episode.last_phase, Phase.CLOSE):
             # The phase regressed to reaching (a slip, a miss, a rollback): re-plan with a
             # fresh noise draw. Moves within carrying (LIFT <-> TRANSPORT) are not re-plans.
             episode.plan = self._new_plan(episode, scene, subgoal)
@@ -163,3 +185,8 @@ class ScriptedBackend(PolicyBackend):
         kind = grasp_kind(goal.categories.get(obj_name, obj_name))
         angle = choose_grasp_angle(kind, obj, others, scene.robot_base)
         return Plan(subgoal=subgoal, noise=episode.noise.draw(), grasp_angle=angle)
+
+
+def _hold(percept: Percept) -> Decision:
+    """Stay where the hand is, fingers open: an attempt believed finished."""
+    return Decision(Phase.RETREAT, -1, percept.eef_pos.copy(), None, -1.0, speed=0.0)
