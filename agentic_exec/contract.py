@@ -6,6 +6,7 @@
   enum `agentic_exec.v1.ExecutionMode`, and `RECOVERY_MODE_NAMES`.
 - `Pose`, an end-effector pose as rollback targets and the rollback servo use it.
 - `BackendMetadata`, what a frozen low-level policy needs and produces.
+- `OracleFacts`, the privileged facts the oracle supervisor reads (a diagnostic, docs/oracle.md).
 
 Nothing here imports torch, gRPC or the simulator, so every process can import it cheaply.
 See docs/method.md for how these are used.
@@ -102,3 +103,32 @@ class BackendMetadata:
     @property
     def state_dim(self) -> int:
         return sum(size for _, size in self.state_layout)
+
+
+@dataclass(frozen=True)
+class OracleFacts:
+    """What the simulator knows about an episode at one step; mirrors `agentic_exec.v1.OracleFacts`.
+
+    Only the oracle supervisor reads them (docs/oracle.md): a measurement of what an ideal
+    supervisor could add, which no deployment can use. The worker computes them from the
+    simulator's state (`sim_worker/oracle.py`). Counters are cumulative over the episode, streaks
+    count consecutive steps up to this one."""
+
+    holding: bool = False
+    """A goal object is held: both finger pads touch it."""
+    closed_empty: bool = False
+    """The fingers stand closed with nothing between them."""
+    misses: int = 0
+    """Grasps that closed on nothing so far."""
+    drops: int = 0
+    """Times a held goal object left the closed hand before it was placed."""
+    fallen: bool = False
+    """A goal object fell off the table."""
+    contact_steps: int = 0
+    """Consecutive steps with the contact flag set."""
+    still_steps: int = 0
+    """Consecutive steps in which the grip site moved less than 1 mm."""
+    progress: int = 0
+    """Pick-and-place subgoals achieved by the task's geometric tests."""
+    subgoals: int = 0
+    """Pick-and-place subgoals of the task."""

@@ -26,7 +26,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--supervisor",
         metavar="POLICY",
-        help="supervise execution with an agentic policy: always-execute, threshold or a checkpoint path",
+        help="supervise execution with an agentic policy: always-execute, threshold, a checkpoint path, or oracle "
+        "(a diagnostic on privileged simulator facts, docs/oracle.md)",
     )
     p.add_argument("--supervisor-server", metavar="HOST:PORT", help="use a running supervisor (with --supervisor)")
     p.add_argument(

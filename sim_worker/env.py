@@ -104,6 +104,10 @@ class LiberoEnv(gym.Env):
         elif cfg.speedups:
             self.speedups_active = speedups.apply(self.raw)
         self.contact = ContactSensor(self.raw, cfg.contact_threshold_n)
+        from sim_worker.oracle import FactTracker
+
+        #: Privileged facts of the current episode (oracle supervisor, failure classification).
+        self.facts = FactTracker(self.task.task_id)
         self._privileged_fn = None
         if cfg.privileged:
             from sim_worker.privileged import privileged_state
@@ -133,6 +137,7 @@ class LiberoEnv(gym.Env):
             raw_obs, _, _, _ = self._env.step(NOOP_ACTION)
             self.contact.sample_bias()
         self.contact.end_calibration()
+        self.facts.reset(self.raw)
         self.step_count = 0
         self.timings.update(reset_s=reset_s, settle_s=time.perf_counter() - t0 - reset_s)
         self._raw_obs = raw_obs
@@ -147,6 +152,8 @@ class LiberoEnv(gym.Env):
         self.step_count += 1
         success = bool(self._env.check_success())
         contact, force = self.contact.in_contact()
+        qpos = raw_obs["robot0_gripper_qpos"]
+        self.facts.update(raw_obs["robot0_eef_pos"], float(qpos[0] - qpos[1]), contact)
         truncated = not success and self.step_count >= self.cfg.max_steps
         info = {"success": success, "contact": contact, "contact_force": force}
         return self._observation(raw_obs), float(success), success, truncated, info

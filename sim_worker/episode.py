@@ -34,7 +34,9 @@ class EpisodeEnv(Protocol):
     "success" (bool), "contact" (bool, force over threshold) and "contact_force" (N).
     `step_count` counts control steps since reset; `max_steps` is the step budget; `timings`
     holds at least "reset_s" and "settle_s" of the last reset; `critic_state()` is the flat
-    privileged vector the critic sees in training (object poses, contact)."""
+    privileged vector the critic sees in training (object poses, contact). An env may also have
+    `facts`, a `sim_worker.oracle.FactTracker` following the episode: its facts go to an oracle
+    supervisor, and it classifies how a failed episode ended (`EpisodeRecord.failure`)."""
 
     step_count: int
     timings: dict
@@ -98,6 +100,9 @@ class EpisodeRecord:
     recovery: np.ndarray | None = None  # [T] bool, step taken by a rollback
     #: "success", "budget" (step budget ran out) or "reset" (a RESET directive).
     end_reason: str = ""
+    #: How a failure ended (`sim_worker.oracle.FAILURES`: "budget", "stalled", "dropped",
+    #: "missed_grasp", "fell", "reset"); "" for a success or an env without a FactTracker.
+    failure: str = ""
     #: Non-EXECUTE directives carried out, in order (mode, q scores, rollback outcome).
     decisions: list[dict] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
@@ -112,6 +117,7 @@ class EpisodeRecord:
             "steps": self.steps,
             "disturbed_at": self.disturbed_at,
             "end_reason": self.end_reason,
+            "failure": self.failure,
             "recoveries": {m: sum(d["mode"] == m for d in self.decisions) for m in RECOVERY_MODE_NAMES},
             "recovery_steps": int(self.recovery.sum()) if self.recovery is not None else 0,
             "decisions": self.decisions,
@@ -157,7 +163,8 @@ def run_episode(
     low-level actions are dropped and the frozen policy's episode is Reset with a fresh attempt
     seed (`attempt_seed`); RESET ends the episode as a failure. The disturbance applies at its
     control steps, whatever runs then. `explore` asks the supervisor to sample modes (training);
-    then the critic's privileged state goes with every step record.
+    then the critic's privileged state goes with every step record. A supervisor that asks for
+    oracle facts (the oracle, a diagnostic) gets the env's `facts` with every step record.
     """
     t_start = time.perf_counter()
     obs, info = env.reset(seed=spec.seed, options={"init_state": spec.init_state, "episode_id": spec.episode_id})
@@ -167,6 +174,10 @@ def run_episode(
     stream = None
     if supervisor is not None:
         stream = supervisor.open(spec.episode_id, spec.task_id, policy.metadata().backend, spec.seed, explore)
+    tracker = getattr(env, "facts", None)
+    send_facts = stream is not None and stream.oracle_facts
+    if send_facts and tracker is None:
+        raise ValueError("the supervisor's policy reads oracle facts, and this environment has no FactTracker")
     attempt = 0
     rollback_cfg = rollback or RollbackConfig()
     servo: Rollback | None = None
@@ -204,7 +215,10 @@ def run_episode(
             if stream is None:
                 continue
             critic = env.critic_state() if explore else None
-            directive = stream.step(env.step_count - 1, obs.state, action, info["contact"], in_recovery, critic)
+            facts = tracker.facts() if send_facts and not in_recovery else None
+            directive = stream.step(
+                env.step_count - 1, obs.state, action, info["contact"], in_recovery, critic, oracle=facts
+            )
             if directive is None or directive.mode is ExecutionMode.EXECUTE:
                 continue
             decisions.append(_decision_row(directive))
@@ -248,6 +262,7 @@ def run_episode(
         contact_force=np.asarray(force, dtype=np.float32),
         recovery=np.asarray(recovery, dtype=bool),
         end_reason=reason,
+        failure=tracker.classify(reason) if tracker is not None else "",
         decisions=decisions,
         timings=timings,
     )

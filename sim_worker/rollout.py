@@ -66,7 +66,8 @@ class RolloutConfig(Config):
     first_episode: int = 0
     """Index of the first episode of each task (later rounds go on from here)."""
     supervisor: str | None = None
-    """Agentic policy supervising execution: "always-execute", "threshold" or a checkpoint path;
+    """Agentic policy supervising execution: "always-execute", "threshold", a checkpoint path or "oracle" (a
+    diagnostic on privileged simulator facts, docs/oracle.md);
     None runs the frozen policy alone. A supervisor is started here unless supervisor_server."""
     supervisor_server: str | None = None
     """HOST:PORT of a running supervisor."""

@@ -14,12 +14,12 @@ import queue
 import secrets
 import socket
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import grpc
 import numpy as np
 
-from agentic_exec.contract import ExecutionMode, Pose
+from agentic_exec.contract import ExecutionMode, OracleFacts, Pose
 from agentic_exec.tensor import decode_tensor, encode_tensor
 from agentic_exec.v1 import supervisor_pb2, supervisor_pb2_grpc
 from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, channel_options, open_channel
@@ -133,6 +133,8 @@ class EpisodeStream:
     def __init__(self, link: SupervisorLink, episode_id, task_id, low_level_policy, seed, explore, sequence=0):
         self.link = link
         self.interval = link.decision_interval
+        #: The supervisor's policy reads OracleFacts (the oracle): send them with nominal steps.
+        self.oracle_facts = bool(link.config.oracle_facts)
         self.nominal = 0
         self._stream = BidiStream(link._stub.Supervise, name="supervise-reader")
         start = supervisor_pb2.EpisodeStart(
@@ -147,10 +149,13 @@ class EpisodeStream:
         self._stream.send(supervisor_pb2.WorkerMessage(start=start))
         self._closed = False
 
-    def step(self, step: int, proprio, action, contact: bool, recovery: bool, privileged=None) -> Directive | None:
+    def step(
+        self, step: int, proprio, action, contact: bool, recovery: bool, privileged=None, oracle: OracleFacts | None = None
+    ) -> Directive | None:
         """Send one step; after every K-th nominal step, wait for and return its Directive.
         `privileged` (the critic's vector, training only) is sent with nominal steps that end a
-        decision interval and, as the final state, with every step (the supervisor keeps the last)."""
+        decision interval and, as the final state, with every step (the supervisor keeps the last).
+        `oracle` (the oracle supervisor's facts, a diagnostic) goes with the record when given."""
         record = supervisor_pb2.StepRecord(
             step=step,
             proprio=encode_tensor(np.asarray(proprio, dtype=np.float32)),
@@ -160,6 +165,8 @@ class EpisodeStream:
         )
         if privileged is not None:
             record.privileged.CopyFrom(encode_tensor(np.asarray(privileged, dtype=np.float32)))
+        if oracle is not None:
+            record.oracle.CopyFrom(supervisor_pb2.OracleFacts(**asdict(oracle)))
         self._stream.send(supervisor_pb2.WorkerMessage(step=record))
         if recovery:
             return None

@@ -3,6 +3,8 @@ the actor observation, behind one interface, plus the thread-safe holder that ho
 
 - `AlwaysExecutePolicy`: never intervenes (the paper's "w/o agentic" baseline).
 - `ThresholdPolicy`: a hand-tuned rule on q_agg read from the observation's newest row.
+- `OraclePolicy` (`oracle.py`): decides on privileged simulator facts; a diagnostic that bounds
+  what any agentic policy can add, never a deployment.
 - `LearnedPolicy`: the PPO actor-critic `ActorCritic` (torch MLPs), loaded from a safetensors
   checkpoint with a JSON header (`save_checkpoint` / `load_checkpoint`).
 
@@ -44,11 +46,12 @@ log = logging.getLogger(__name__)
 class AgenticPolicy:
     """The contract every agentic policy keeps.
 
-    `act(obs, explore, rng, state=None, privileged=None) -> (mode, log_prob, value)`: obs is the
-    flattened actor observation float32 [L * ROW_DIM]; `explore` samples the mode (training),
-    otherwise the most likely one is taken; `rng` is the session's np.random.Generator; `state`
-    what `new_state()` returned for this session; `privileged` the critic's extra input (training
-    only). log_prob is that of the returned mode under the policy's distribution (0.0 for a
+    `act(obs, explore, rng, state=None, privileged=None, oracle=None) -> (mode, log_prob, value)`:
+    obs is the flattened actor observation float32 [L * ROW_DIM]; `explore` samples the mode
+    (training), otherwise the most likely one is taken; `rng` is the session's np.random.Generator;
+    `state` what `new_state()` returned for this session; `privileged` the critic's extra input
+    (training only); `oracle` the step's `OracleFacts`, sent only to a policy that
+    `reads_oracle_facts` (the oracle). log_prob is that of the returned mode under the policy's distribution (0.0 for a
     deterministic rule); value the critic's estimate (0.0 without a critic).
     """
 
@@ -58,13 +61,15 @@ class AgenticPolicy:
     version: int = 0
     #: Generation of the trainer that published it; 0 for a policy no trainer published.
     generation: int = 0
+    #: Whether `act` needs the simulator's OracleFacts (only the oracle, a diagnostic).
+    reads_oracle_facts: bool = False
 
     def new_state(self) -> Any:
         """Per-session memory; None for a memoryless policy."""
         return None
 
     def act(
-        self, obs: np.ndarray, explore: bool, rng: np.random.Generator, state: Any = None, privileged=None
+        self, obs: np.ndarray, explore: bool, rng: np.random.Generator, state: Any = None, privileged=None, oracle=None
     ) -> tuple[ExecutionMode, float, float]:
         raise NotImplementedError
 
@@ -78,7 +83,7 @@ class AlwaysExecutePolicy(AgenticPolicy):
 
     kind = "always-execute"
 
-    def act(self, obs, explore, rng, state=None, privileged=None):
+    def act(self, obs, explore, rng, state=None, privileged=None, oracle=None):
         return ExecutionMode.EXECUTE, 0.0, 0.0
 
 
@@ -161,7 +166,7 @@ class ThresholdPolicy(AgenticPolicy):
     def new_state(self) -> ThresholdState:
         return ThresholdState(recent=deque(maxlen=self.config.memory))
 
-    def act(self, obs, explore, rng, state=None, privileged=None):
+    def act(self, obs, explore, rng, state=None, privileged=None, oracle=None):
         cfg = self.config
         state = state if state is not None else self.new_state()
         rows = np.asarray(obs, dtype=np.float32).reshape(-1, ROW_DIM)
@@ -227,7 +232,7 @@ class LearnedPolicy(AgenticPolicy):
     def save_checkpoint(self, path: str | Path) -> Path:
         return save_checkpoint(self.network, self.meta, path)
 
-    def act(self, obs, explore, rng, state=None, privileged=None):
+    def act(self, obs, explore, rng, state=None, privileged=None, oracle=None):
         cfg = self.meta.network
         obs = np.asarray(obs, dtype=np.float32).reshape(-1)
         if obs.shape[0] != cfg.obs_dim:
@@ -264,19 +269,26 @@ class LearnedPolicy(AgenticPolicy):
 
 #: The fixed policies by name; anything else given to make_policy must be a checkpoint path.
 POLICIES: dict[str, type[AgenticPolicy]] = {"always-execute": AlwaysExecutePolicy, "threshold": ThresholdPolicy}
+#: Every policy name make_policy knows ("oracle" is imported lazily: it builds on this module).
+POLICY_NAMES = ("always-execute", "oracle", "threshold")
 
 
 def make_policy(spec: str, *, threshold: ThresholdConfig | None = None, **expect) -> AgenticPolicy:
-    """ "always-execute", "threshold" (with `threshold`'s constants) or the path of a learned
-    checkpoint (checked against `expect`: obs_dim, decision_interval, history_length). Raises
-    ValueError naming the known policies for anything else, CheckpointError for a bad file."""
+    """ "always-execute", "threshold" (with `threshold`'s constants), "oracle" (a diagnostic on
+    privileged facts) or the path of a learned checkpoint (checked against `expect`: obs_dim,
+    decision_interval, history_length). Raises ValueError naming the known policies for anything
+    else, CheckpointError for a bad file."""
     if spec == "threshold":
         return ThresholdPolicy(threshold)
+    if spec == "oracle":
+        from agentic_exec.method.oracle import OraclePolicy
+
+        return OraclePolicy()
     if spec in POLICIES:
         return POLICIES[spec]()
     if Path(spec).is_file():
         return LearnedPolicy.load_checkpoint(spec, **expect)
-    raise ValueError(f"unknown policy {spec!r}: use one of {', '.join(sorted(POLICIES))} or a checkpoint file path")
+    raise ValueError(f"unknown policy {spec!r}: use one of {', '.join(POLICY_NAMES)} or a checkpoint file path")
 
 
 def _rank(policy: AgenticPolicy) -> tuple[int, int]:

@@ -47,20 +47,44 @@ class EpisodeStart(_message.Message):
     def __init__(self, episode_id: _Optional[str] = ..., task_id: _Optional[str] = ..., low_level_policy: _Optional[str] = ..., explore: _Optional[bool] = ..., seed: _Optional[int] = ..., worker_id: _Optional[str] = ..., sequence: _Optional[int] = ...) -> None: ...
 
 class StepRecord(_message.Message):
-    __slots__ = ("step", "proprio", "action", "contact", "recovery", "privileged")
+    __slots__ = ("step", "proprio", "action", "contact", "recovery", "privileged", "oracle")
     STEP_FIELD_NUMBER: _ClassVar[int]
     PROPRIO_FIELD_NUMBER: _ClassVar[int]
     ACTION_FIELD_NUMBER: _ClassVar[int]
     CONTACT_FIELD_NUMBER: _ClassVar[int]
     RECOVERY_FIELD_NUMBER: _ClassVar[int]
     PRIVILEGED_FIELD_NUMBER: _ClassVar[int]
+    ORACLE_FIELD_NUMBER: _ClassVar[int]
     step: int
     proprio: _tensor_pb2.Tensor
     action: _tensor_pb2.Tensor
     contact: bool
     recovery: bool
     privileged: _tensor_pb2.Tensor
-    def __init__(self, step: _Optional[int] = ..., proprio: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., contact: _Optional[bool] = ..., recovery: _Optional[bool] = ..., privileged: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
+    oracle: OracleFacts
+    def __init__(self, step: _Optional[int] = ..., proprio: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., contact: _Optional[bool] = ..., recovery: _Optional[bool] = ..., privileged: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., oracle: _Optional[_Union[OracleFacts, _Mapping]] = ...) -> None: ...
+
+class OracleFacts(_message.Message):
+    __slots__ = ("holding", "closed_empty", "misses", "drops", "fallen", "contact_steps", "still_steps", "progress", "subgoals")
+    HOLDING_FIELD_NUMBER: _ClassVar[int]
+    CLOSED_EMPTY_FIELD_NUMBER: _ClassVar[int]
+    MISSES_FIELD_NUMBER: _ClassVar[int]
+    DROPS_FIELD_NUMBER: _ClassVar[int]
+    FALLEN_FIELD_NUMBER: _ClassVar[int]
+    CONTACT_STEPS_FIELD_NUMBER: _ClassVar[int]
+    STILL_STEPS_FIELD_NUMBER: _ClassVar[int]
+    PROGRESS_FIELD_NUMBER: _ClassVar[int]
+    SUBGOALS_FIELD_NUMBER: _ClassVar[int]
+    holding: bool
+    closed_empty: bool
+    misses: int
+    drops: int
+    fallen: bool
+    contact_steps: int
+    still_steps: int
+    progress: int
+    subgoals: int
+    def __init__(self, holding: _Optional[bool] = ..., closed_empty: _Optional[bool] = ..., misses: _Optional[int] = ..., drops: _Optional[int] = ..., fallen: _Optional[bool] = ..., contact_steps: _Optional[int] = ..., still_steps: _Optional[int] = ..., progress: _Optional[int] = ..., subgoals: _Optional[int] = ...) -> None: ...
 
 class EpisodeEnd(_message.Message):
     __slots__ = ("success", "reason")
@@ -105,15 +129,17 @@ class GetConfigRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class SupervisorConfig(_message.Message):
-    __slots__ = ("decision_interval", "history_length", "policy", "policy_version", "generation")
+    __slots__ = ("decision_interval", "history_length", "policy", "policy_version", "generation", "oracle_facts")
     DECISION_INTERVAL_FIELD_NUMBER: _ClassVar[int]
     HISTORY_LENGTH_FIELD_NUMBER: _ClassVar[int]
     POLICY_FIELD_NUMBER: _ClassVar[int]
     POLICY_VERSION_FIELD_NUMBER: _ClassVar[int]
     GENERATION_FIELD_NUMBER: _ClassVar[int]
+    ORACLE_FACTS_FIELD_NUMBER: _ClassVar[int]
     decision_interval: int
     history_length: int
     policy: str
     policy_version: int
     generation: int
-    def __init__(self, decision_interval: _Optional[int] = ..., history_length: _Optional[int] = ..., policy: _Optional[str] = ..., policy_version: _Optional[int] = ..., generation: _Optional[int] = ...) -> None: ...
+    oracle_facts: bool
+    def __init__(self, decision_interval: _Optional[int] = ..., history_length: _Optional[int] = ..., policy: _Optional[str] = ..., policy_version: _Optional[int] = ..., generation: _Optional[int] = ..., oracle_facts: _Optional[bool] = ...) -> None: ...

@@ -21,7 +21,7 @@ from collections.abc import Iterator
 import grpc
 import numpy as np
 
-from agentic_exec.contract import ACTION_DIM, PROPRIO_DIM
+from agentic_exec.contract import ACTION_DIM, PROPRIO_DIM, OracleFacts
 from agentic_exec.tensor import TensorError, decode_tensor, encode_tensor
 from agentic_exec.v1 import supervisor_pb2, supervisor_pb2_grpc
 from services.supervisor.session import Decision, EpisodeInfo, SessionError, StepRecord, SupervisionSession
@@ -37,6 +37,10 @@ def step_from_proto(message: supervisor_pb2.StepRecord) -> StepRecord:
     privileged = None
     if message.HasField("privileged"):
         privileged = decode_tensor(message.privileged, name="step.privileged", dtype=np.float32, shape=(None,))
+    oracle = None
+    if message.HasField("oracle"):
+        facts = message.oracle
+        oracle = OracleFacts(**{name: getattr(facts, name) for name in OracleFacts.__dataclass_fields__})
     return StepRecord(
         step=message.step,
         proprio=decode_tensor(message.proprio, name="step.proprio", dtype=np.float32, shape=(PROPRIO_DIM,)),
@@ -44,6 +48,7 @@ def step_from_proto(message: supervisor_pb2.StepRecord) -> StepRecord:
         contact=message.contact,
         recovery=message.recovery,
         privileged=privileged,
+        oracle=oracle,
     )
 
 
@@ -83,6 +88,7 @@ class SupervisorServicer(supervisor_pb2_grpc.SupervisorServicer):
             policy=policy.kind,
             policy_version=version,
             generation=policy.generation,
+            oracle_facts=policy.reads_oracle_facts,
         )
 
     def Supervise(

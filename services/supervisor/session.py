@@ -37,6 +37,7 @@ from agentic_exec.contract import (
     ROW_Q_LOCAL,
     STATE,
     ExecutionMode,
+    OracleFacts,
 )
 from agentic_exec.method.policies import PolicyHolder
 from agentic_exec.method.quality import QualityConfig, QualityMonitor
@@ -103,6 +104,8 @@ class StepRecord:
     contact: bool = False
     recovery: bool = False
     privileged: np.ndarray | None = None
+    #: The simulator's facts, for the oracle supervisor only (a diagnostic).
+    oracle: OracleFacts | None = None
 
 
 @dataclass(frozen=True)
@@ -267,8 +270,10 @@ class SupervisionSession:
             self._policy_state = (policy, policy.new_state())
         obs = self.observation()
         try:
+            if policy.reads_oracle_facts and record.oracle is None:
+                raise ValueError(f"policy {policy.kind!r} reads oracle facts and the worker sent none")
             mode, log_prob, value = policy.act(
-                obs, self.info.explore, self.rng, self._policy_state[1], record.privileged
+                obs, self.info.explore, self.rng, self._policy_state[1], record.privileged, oracle=record.oracle
             )
         except ValueError as exc:  # e.g. a privileged vector the critic does not take
             raise SessionError(f"episode {self.episode_id!r} step {record.step}: {exc}") from exc

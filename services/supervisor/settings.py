@@ -31,7 +31,8 @@ class SupervisorSettings(TlsServerSettings):
     """gRPC port; 0 binds a free one (RunningSupervisor.port says which)."""
     policy: str = Field(default="always-execute", min_length=1)
     """Agentic policy: "always-execute" (supervision that never intervenes), "threshold" (a hand-tuned rule on
-    q_agg) or the path of a learned policy checkpoint (.safetensors)."""
+    q_agg), the path of a learned policy checkpoint (.safetensors), or "oracle" (a diagnostic on privileged
+    simulator facts that no deployment has, docs/oracle.md)."""
     references_dir: Path | None = None
     """Directory of reference libraries; None: q_global stays 1 for every task."""
     decision_interval: int = Field(default=5, ge=1, le=1000)

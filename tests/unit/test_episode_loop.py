@@ -26,12 +26,17 @@ class ScriptedLink:
 
 
 class _Stream:
+    oracle_facts = False
+
     def __init__(self, link, explore):
         self.link, self.explore = link, explore
         self.records, self.nominal, self.ended = [], 0, None
+        self.oracle_facts = getattr(link, "oracle_facts", False)
+        self.facts = []
 
-    def step(self, step, proprio, action, contact, recovery, privileged=None):
+    def step(self, step, proprio, action, contact, recovery, privileged=None, oracle=None):
         self.records.append((step, recovery, privileged))
+        self.facts.append(oracle)
         if recovery:
             return None
         self.nominal += 1

@@ -59,7 +59,7 @@ class Scripted(AgenticPolicy):
     def __init__(self, *modes: ExecutionMode, version: int = 0):
         self.modes, self.version, self.calls = list(modes) or [ExecutionMode.EXECUTE], version, 0
 
-    def act(self, obs, explore, rng, state=None, privileged=None):
+    def act(self, obs, explore, rng, state=None, privileged=None, oracle=None):
         self.calls += 1
         mode = self.modes[min(self.calls - 1, len(self.modes) - 1)]
         return mode, -0.5, 0.25

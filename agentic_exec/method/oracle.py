@@ -1,0 +1,102 @@
+"""The oracle supervisor (`--supervisor oracle`): an agentic policy that decides on privileged
+simulator facts instead of the actor observation. **A diagnostic for measurement only**: no
+deployment has these facts. It bounds what an agentic policy can add on top of a frozen policy
+with the project's recovery mechanisms (docs/oracle.md).
+
+It chooses among the same modes, and its RETRY / REPAIR go through the same machinery as every
+other policy's: the session picks the rollback target from the nominal history
+(`recovery.select_target`), the worker servos there with the gripper open and restarts the
+frozen policy with a fresh attempt seed. Only *when* and *which* mode differ.
+
+At each decision, with f the newest step's `OracleFacts` and the session's memory of the
+previous decision's counters:
+
+1. a goal object fell off the table: RESET (nothing can bring it back; end the episode now);
+2. `max_recoveries` rollbacks spent this episode: EXECUTE (do not burn the budget on loops);
+3. a grasp closed on nothing since the last decision: RETRY (back to just before the close);
+4. a held object was dropped since the last decision: REPAIR (further back, out of contact);
+5. in contact for `collision_steps` steps holding nothing: REPAIR (out of the collision);
+6. the arm stood still for `stall_steps` steps: RETRY, or REPAIR when the previous recovery was
+   already a stall RETRY and no subgoal has been achieved since;
+7. otherwise EXECUTE.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from agentic_exec.config import Config
+from agentic_exec.contract import ExecutionMode, OracleFacts
+from agentic_exec.method.policies import AgenticPolicy
+
+
+class OracleConfig(Config):
+    """Constants of `OraclePolicy`."""
+
+    stall_steps: int = 30
+    """Consecutive still steps (grip site moving < 1 mm) that count as stuck (1.5 s at 20 Hz;
+    a close or a release lasts well under that)."""
+    collision_steps: int = 10
+    """Consecutive contact steps, holding nothing, that count as a collision."""
+    max_recoveries: int = 6
+    """RETRY / REPAIR per episode, after which the oracle only EXECUTEs."""
+
+    def check(self) -> list[str]:
+        names = ("stall_steps", "collision_steps", "max_recoveries")
+        return [f"{n}={getattr(self, n)} must be >= 1" for n in names if getattr(self, n) < 1]
+
+
+@dataclass
+class OracleState:
+    """One session's memory: the counters at the previous decision and the recoveries so far."""
+
+    misses: int = 0
+    drops: int = 0
+    recoveries: int = 0
+    last_recovery: str = ""
+    progress_at_recovery: int = -1
+
+
+class OraclePolicy(AgenticPolicy):
+    """Decides from `OracleFacts` (see the module docstring); deterministic, log_prob 0.
+    `act` without facts raises ValueError (the supervisor reports it as a broken episode)."""
+
+    kind = "oracle"
+    reads_oracle_facts = True
+
+    def __init__(self, config: OracleConfig | None = None):
+        self.config = config or OracleConfig()
+
+    def new_state(self) -> OracleState:
+        return OracleState()
+
+    def act(self, obs, explore, rng, state=None, privileged=None, oracle=None):
+        if not isinstance(oracle, OracleFacts):
+            raise ValueError("the oracle policy needs the simulator's OracleFacts with every decision step")
+        state = state if state is not None else self.new_state()
+        mode, why = self._choose(oracle, state)
+        state.misses, state.drops = oracle.misses, oracle.drops
+        if mode in (ExecutionMode.RETRY, ExecutionMode.REPAIR):
+            state.recoveries += 1
+            state.last_recovery, state.progress_at_recovery = why, oracle.progress
+        return mode, 0.0, 0.0
+
+    def _choose(self, f: OracleFacts, state: OracleState) -> tuple[ExecutionMode, str]:
+        cfg = self.config
+        if f.fallen:
+            return ExecutionMode.RESET, "fallen"
+        if state.recoveries >= cfg.max_recoveries:
+            return ExecutionMode.EXECUTE, ""
+        if f.misses > state.misses:
+            return ExecutionMode.RETRY, "miss"
+        if f.drops > state.drops:
+            return ExecutionMode.REPAIR, "drop"
+        if f.contact_steps >= cfg.collision_steps and not f.holding:
+            return ExecutionMode.REPAIR, "collision"
+        if f.still_steps >= cfg.stall_steps:
+            again = state.last_recovery == "stall" and f.progress <= state.progress_at_recovery
+            return (ExecutionMode.REPAIR if again else ExecutionMode.RETRY), "stall"
+        return ExecutionMode.EXECUTE, ""
+
+    def describe(self) -> dict:
+        return {**super().describe(), "diagnostic": True, "config": self.config.to_dict()}

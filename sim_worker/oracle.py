@@ -1,0 +1,208 @@
+"""Privileged facts about an episode, read from the simulator: what the oracle supervisor decides
+on (docs/oracle.md) and how a failed episode ended (`EpisodeRecord.failure`).
+
+`FactTracker` follows one LIBERO env step by step. It reads MuJoCo's contact list for whether the
+finger pads hold a goal object (robosuite's own grasp test: both pads touch it), the goal
+objects' heights for a fall, and the grip site and finger width from the proprioceptive state
+for misses, drops and stalls. Goal objects are the objects of the task's pick-and-place
+subgoals, parsed from its BDDL file the way the scripted expert parses it; a task without any
+(only articulated subgoals) gets facts without grasps.
+
+Nothing here changes the simulation; a step costs a few tens of microseconds, plus the
+privileged-state read (~0.3 ms) when `facts()` is asked for the progress.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import mujoco
+import numpy as np
+
+from agentic_exec.contract import OracleFacts
+
+log = logging.getLogger(__name__)
+
+#: Finger width (m) below which the gripper counts as closed (fully open is about 0.078).
+CLOSED_WIDTH = 0.07
+#: Width change per step (m) below which the fingers count as still; above it, as opening.
+STILL_WIDTH = 0.0015
+#: Grip-site motion per step (m) below which the arm counts as still.
+STILL_M = 0.001
+#: Drop (m) below its starting height after which a goal object counts as fallen off the table.
+FALL_M = 0.15
+#: Steps a grasp or its loss must last to count (the pads' contacts flicker for a step or two).
+DEBOUNCE = 3
+#: A budget failure whose last this many steps stood still is "stalled" (2 s at 20 Hz).
+STALL_STEPS = 40
+
+#: How a failed episode ended (EpisodeRecord.failure), in the order `classify` tests them.
+FAILURES = ("reset", "fell", "dropped", "missed_grasp", "stalled", "budget")
+
+
+class FactTracker:
+    """Oracle facts of one env's current episode. `reset(raw)` after every env reset, `update(...)`
+    after every step; `facts()` and `classify(reason)` at any time."""
+
+    def __init__(self, task_id: str):
+        self.task_id = task_id
+        self._goals = _place_goals(task_id)
+        self._sim = None
+        self.reset(None)
+
+    def reset(self, raw) -> None:
+        """Start a new episode on the raw LIBERO env `raw` (None: no env, no grasp facts)."""
+        self._raw = raw
+        if raw is not None and raw.sim is not self._sim:
+            self._index(raw)
+        self._start_z = self._heights() if raw is not None else np.zeros(0)
+        self._prev_pos: np.ndarray | None = None
+        self._prev_width: float | None = None
+        self.misses = self.drops = 0
+        self.contact_steps = self.still_steps = 0
+        self._held_streak = self._lost_streak = self._empty_streak = 0
+        self._holding = False
+        self._closure_held = False  # the current closure of the fingers held an object
+        self._closure_counted = False  # ... or already counted as a miss
+        self._lost_opening = False
+        #: "dropped" or "missed_grasp": the last grasp event, cleared by a new grasp.
+        self.last_loss = ""
+
+    def update(self, eef_pos: np.ndarray, width: float, contact: bool) -> None:
+        """Account for one control step: grip-site position and finger width after it, the contact flag."""
+        eef_pos = np.asarray(eef_pos, dtype=float)
+        change = 0.0 if self._prev_width is None else width - self._prev_width
+        moved = np.inf if self._prev_pos is None else float(np.linalg.norm(eef_pos - self._prev_pos))
+        self._prev_pos, self._prev_width = eef_pos, width
+        self.still_steps = self.still_steps + 1 if moved < STILL_M else 0
+        self.contact_steps = self.contact_steps + 1 if contact else 0
+        closed = width < CLOSED_WIDTH
+        if not closed:
+            self._closure_held = self._closure_counted = False
+
+        if self._grasped():
+            self._held_streak, self._lost_streak = self._held_streak + 1, 0
+            if self._held_streak >= DEBOUNCE - 1:
+                self._holding, self._closure_held, self.last_loss = True, True, ""
+        else:
+            self._held_streak = 0
+            if self._holding:
+                self._lost_streak += 1
+                if self._lost_streak == 1:
+                    self._lost_opening = change > STILL_WIDTH / 3  # let go on purpose (or by a rollback)
+                if self._lost_streak >= DEBOUNCE:
+                    self._holding = False
+                    if not self._lost_opening and not self._placed():
+                        self.drops += 1
+                        self.last_loss = "dropped"
+
+        empty = closed and not self._holding and self._held_streak == 0 and abs(change) < STILL_WIDTH
+        self._empty_streak = self._empty_streak + 1 if empty else 0
+        if self._empty_streak >= DEBOUNCE and not self._closure_held and not self._closure_counted:
+            self.misses += 1
+            self._closure_counted = True
+            self.last_loss = "missed_grasp"
+
+    def facts(self) -> OracleFacts:
+        progress = self._progress()
+        return OracleFacts(
+            holding=self._holding,
+            closed_empty=self._empty_streak >= DEBOUNCE,
+            misses=self.misses,
+            drops=self.drops,
+            fallen=self._fallen(),
+            contact_steps=self.contact_steps,
+            still_steps=self.still_steps,
+            progress=progress,
+            subgoals=len(self._goals),
+        )
+
+    def classify(self, reason: str) -> str:
+        """How an episode that ended for `reason` ("success", "budget", "reset") failed: "" for a
+        success, else one of FAILURES: "reset" (a RESET directive), "fell" (a goal object fell off
+        the table), "dropped" / "missed_grasp" (the last grasp was lost or closed on nothing, and
+        nothing was held at the end), "stalled" (the arm stood still for the last STALL_STEPS
+        steps), "budget" (the budget ran out while the policy was still at work)."""
+        if reason == "success":
+            return ""
+        if reason == "reset":
+            return "reset"
+        if self._fallen():
+            return "fell"
+        if not self._holding and self.last_loss:
+            return self.last_loss
+        if self.still_steps >= STALL_STEPS:
+            return "stalled"
+        return "budget"
+
+    # --- the simulator -------------------------------------------------------------------------
+
+    def _index(self, raw) -> None:
+        model = raw.sim.model._model
+        self._sim = raw.sim
+
+        def ids(names) -> np.ndarray:
+            found = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in names]
+            return np.array([i for i in found if i >= 0], dtype=np.int64)
+
+        gripper = raw.robots[0].gripper
+        self._pads = [ids(gripper.important_geoms[g]) for g in ("left_fingerpad", "right_fingerpad")]
+        self._objects, self._bodies = [], []
+        for goal in self._goals:
+            try:
+                obj = raw.get_object(goal.obj)
+            except (KeyError, AttributeError):
+                continue
+            self._objects.append(ids(obj.contact_geoms))
+            self._bodies.append(raw.obj_body_id[goal.obj])
+
+    def _heights(self) -> np.ndarray:
+        return np.array([self._raw.sim.data._data.xpos[b][2] for b in self._bodies], dtype=float)
+
+    def _grasped(self) -> bool:
+        if self._raw is None or not self._objects:
+            return False
+        data = self._raw.sim.data._data
+        if data.ncon == 0:
+            return False
+        g1, g2 = data.contact.geom1[: data.ncon], data.contact.geom2[: data.ncon]
+        for obj in self._objects:
+            touching = np.isin(g1, obj) | np.isin(g2, obj)
+            other = np.where(np.isin(g1, obj), g2, g1)[touching]
+            if all(np.isin(other, pad).any() for pad in self._pads):
+                return True
+        return False
+
+    def _fallen(self) -> bool:
+        if self._raw is None or not self._bodies:
+            return False
+        return bool(np.any(self._heights() < self._start_z - FALL_M))
+
+    def _placed(self) -> bool:
+        """Whether every goal object whose subgoal it is stands where it must (then a loss is a release)."""
+        return self._progress() == len(self._goals) and bool(self._goals)
+
+    def _progress(self) -> int:
+        if self._raw is None or not self._goals:
+            return 0
+        from services.backends.scripted.scene import Scene, SceneError, subgoal_satisfied
+        from sim_worker.privileged import privileged_state
+
+        scene = Scene(privileged_state(self._raw))
+        try:
+            return sum(subgoal_satisfied(scene, goal) for goal in self._goals)
+        except SceneError:
+            return 0
+
+
+def _place_goals(task_id: str) -> list:
+    """The task's pick-and-place subgoals (the scripted expert's goal parser); [] when it has none
+    or cannot be parsed."""
+    from services.backends.scripted.goals import GoalError, PlaceGoal, load_goal
+
+    try:
+        goal = load_goal(task_id)
+    except GoalError as exc:
+        log.info("no goal objects for oracle facts of %s: %s", task_id, exc)
+        return []
+    return [sub for sub in goal.subgoals if isinstance(sub, PlaceGoal)]

@@ -1,0 +1,127 @@
+"""The oracle supervisor on synthetic facts: its decisions, the facts' way through a session and
+the gRPC messages, and the failure classification of the worker's FactTracker (no LIBERO)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agentic_exec.contract import ExecutionMode, OracleFacts
+from agentic_exec.method.oracle import OracleConfig, OraclePolicy
+from agentic_exec.method.policies import PolicyHolder, make_policy
+from agentic_exec.v1 import supervisor_pb2
+from services.supervisor.servicer import step_from_proto
+from services.supervisor.session import EpisodeInfo, SessionConfig, SessionError, StepRecord, SupervisionSession
+from sim_worker.oracle import STALL_STEPS, FactTracker
+from tests.unit.test_session import trajectory
+
+E, RETRY, REPAIR, RESET = ExecutionMode.EXECUTE, ExecutionMode.RETRY, ExecutionMode.REPAIR, ExecutionMode.RESET
+OBS = np.zeros(20 * 25, np.float32)
+
+
+def decide(policy: OraclePolicy, state, **facts) -> ExecutionMode:
+    mode, log_prob, value = policy.act(OBS, False, np.random.default_rng(0), state, oracle=OracleFacts(**facts))
+    assert (log_prob, value) == (0.0, 0.0)
+    return mode
+
+
+def test_nominal_execution_is_left_alone():
+    policy = OraclePolicy()
+    state = policy.new_state()
+    assert decide(policy, state, holding=True, contact_steps=40, still_steps=3, progress=0, subgoals=1) is E
+    assert decide(policy, state) is E
+
+
+def test_a_missed_grasp_retries_once_per_miss():
+    policy = OraclePolicy()
+    state = policy.new_state()
+    assert decide(policy, state, misses=1, closed_empty=True) is RETRY
+    assert decide(policy, state, misses=1) is E  # the same miss does not trigger twice
+    assert decide(policy, state, misses=2) is RETRY
+
+
+def test_a_drop_or_a_collision_repairs():
+    policy = OraclePolicy()
+    state = policy.new_state()
+    assert decide(policy, state, drops=1) is REPAIR
+    assert decide(policy, state, drops=1, contact_steps=9) is E
+    assert decide(policy, state, drops=1, contact_steps=10) is REPAIR
+    assert decide(policy, state, drops=1, contact_steps=10, holding=True) is E  # carrying presses on the wrist
+
+
+def test_a_stall_retries_then_repairs_unless_progress_was_made():
+    policy = OraclePolicy()
+    state = policy.new_state()
+    assert decide(policy, state, still_steps=29) is E
+    assert decide(policy, state, still_steps=30) is RETRY
+    assert decide(policy, state, still_steps=30) is REPAIR  # the retry did not help
+    state = policy.new_state()
+    decide(policy, state, still_steps=30, progress=0)
+    assert decide(policy, state, still_steps=30, progress=1) is RETRY  # a subgoal got done in between
+
+
+def test_a_fallen_object_resets_and_the_recovery_budget_is_bounded():
+    policy = OraclePolicy(OracleConfig(max_recoveries=2))
+    state = policy.new_state()
+    assert decide(policy, state, misses=1) is RETRY
+    assert decide(policy, state, misses=2) is RETRY
+    assert decide(policy, state, misses=3) is E  # budget spent
+    assert decide(policy, state, misses=3, fallen=True) is RESET
+
+
+def test_without_facts_it_refuses_and_make_policy_knows_it():
+    policy = make_policy("oracle")
+    assert isinstance(policy, OraclePolicy) and policy.reads_oracle_facts and policy.describe()["diagnostic"]
+    with pytest.raises(ValueError, match="OracleFacts"):
+        policy.act(OBS, False, np.random.default_rng(0), policy.new_state())
+    with pytest.raises(ValueError, match="oracle"):
+        make_policy("orakel")
+
+
+def test_facts_reach_the_oracle_through_a_session_and_its_targets_are_the_usual_ones():
+    sess = SupervisionSession(
+        EpisodeInfo("ep", "libero_spatial/0"), SessionConfig(), PolicyHolder(OraclePolicy())
+    )
+    proprio, actions = trajectory(20)
+    decisions = []
+    for t in range(20):
+        facts = OracleFacts(misses=1 if t >= 12 else 0)
+        decision = sess.step(StepRecord(t, proprio[t], actions[t], oracle=facts))
+        if decision is not None:
+            decisions.append(decision)
+    assert [d.mode for d in decisions] == [E, E, RETRY, E]
+    target = decisions[2].target
+    assert target is not None and not target.fallback  # chosen by recovery.select_target, as for any policy
+    step = len(proprio)
+    with pytest.raises(SessionError, match="oracle facts"):
+        for t in range(step, step + 5):
+            sess.step(StepRecord(t, proprio[-1], actions[-1]))
+
+
+def test_facts_survive_the_wire():
+    facts = OracleFacts(holding=True, misses=2, drops=1, fallen=False, contact_steps=3, still_steps=4, progress=1, subgoals=2)
+    message = supervisor_pb2.StepRecord(step=3, oracle=supervisor_pb2.OracleFacts(**facts.__dict__))
+    from agentic_exec.tensor import encode_tensor
+
+    message.proprio.CopyFrom(encode_tensor(np.zeros(16, np.float32)))
+    message.action.CopyFrom(encode_tensor(np.zeros(7, np.float32)))
+    assert step_from_proto(message).oracle == facts
+    message.ClearField("oracle")
+    assert step_from_proto(message).oracle is None
+
+
+def test_failure_classification_of_the_tracker():
+    tracker = FactTracker("libero_spatial/0")  # no env: no grasps, only motion and fingers
+    assert tracker.classify("success") == "" and tracker.classify("reset") == "reset"
+    for _ in range(5):
+        tracker.update(np.zeros(3), 0.0, False)  # fingers shut, nothing held, the arm still
+    assert tracker.misses == 1 and tracker.facts().closed_empty
+    assert tracker.classify("budget") == "missed_grasp"
+    tracker.reset(None)
+    for t in range(STALL_STEPS + 1):
+        tracker.update(np.zeros(3), 0.078, t > 30)  # open and still: stalled
+    assert tracker.classify("budget") == "stalled" and tracker.facts().contact_steps == STALL_STEPS - 30
+    tracker.reset(None)
+    for t in range(10):
+        tracker.update(np.array([0.01 * t, 0.0, 0.0]), 0.078, False)  # moving: still at work
+    assert tracker.classify("budget") == "budget" and tracker.misses == 0
