@@ -115,7 +115,7 @@ class OracleFacts:
     count consecutive steps up to this one."""
 
     holding: bool = False
-    """A goal object is held: both finger pads touch it."""
+    """A goal object is held: both fingers touch it."""
     closed_empty: bool = False
     """The fingers stand closed with nothing between them."""
     misses: int = 0
@@ -132,3 +132,5 @@ class OracleFacts:
     """Pick-and-place subgoals achieved by the task's geometric tests."""
     subgoals: int = 0
     """Pick-and-place subgoals of the task."""
+    misplaced: int = 0
+    """Times the fingers opened and let a held goal object go where its subgoal does not hold."""

@@ -2,7 +2,8 @@
 on (docs/oracle.md) and how a failed episode ended (`EpisodeRecord.failure`).
 
 `FactTracker` follows one LIBERO env step by step. It reads MuJoCo's contact list for whether the
-finger pads hold a goal object (robosuite's own grasp test: both pads touch it), the goal
+fingers hold a goal object (robosuite's grasp test over each finger's geoms, not only its pad: a
+bowl held by the rim often touches one finger's body, not its pad), the goal
 objects' heights for a fall, and the grip site and finger width from the proprioceptive state
 for misses, drops and stalls. Goal objects are the objects of the task's pick-and-place
 subgoals, parsed from its BDDL file the way the scripted expert parses it; a task without any
@@ -31,13 +32,17 @@ STILL_WIDTH = 0.0015
 STILL_M = 0.001
 #: Drop (m) below its starting height after which a goal object counts as fallen off the table.
 FALL_M = 0.15
+#: Finger opening (m) beyond the width while holding that makes a loss a release, not a drop.
+OPENED_WIDTH = 0.005
+#: Height (m) above its starting height at which a goal object touched by one finger counts as held.
+LIFTED_M = 0.01
 #: Steps a grasp or its loss must last to count (the pads' contacts flicker for a step or two).
 DEBOUNCE = 3
 #: A budget failure whose last this many steps stood still is "stalled" (2 s at 20 Hz).
 STALL_STEPS = 40
 
 #: How a failed episode ended (EpisodeRecord.failure), in the order `classify` tests them.
-FAILURES = ("reset", "fell", "dropped", "missed_grasp", "stalled", "budget")
+FAILURES = ("reset", "fell", "dropped", "missed_grasp", "misplaced", "stalled", "budget")
 
 
 class FactTracker:
@@ -58,13 +63,13 @@ class FactTracker:
         self._start_z = self._heights() if raw is not None else np.zeros(0)
         self._prev_pos: np.ndarray | None = None
         self._prev_width: float | None = None
-        self.misses = self.drops = 0
+        self.misses = self.drops = self.misplaced = 0
         self.contact_steps = self.still_steps = 0
         self._held_streak = self._lost_streak = self._empty_streak = 0
         self._holding = False
         self._closure_held = False  # the current closure of the fingers held an object
         self._closure_counted = False  # ... or already counted as a miss
-        self._lost_opening = False
+        self._held_width = 0.0
         #: "dropped" or "missed_grasp": the last grasp event, cleared by a new grasp.
         self.last_loss = ""
 
@@ -80,23 +85,26 @@ class FactTracker:
         if not closed:
             self._closure_held = self._closure_counted = False
 
-        if self._grasped():
+        grasped, touching = self._grasp()
+        if grasped:
             self._held_streak, self._lost_streak = self._held_streak + 1, 0
+            self._held_width = width
             if self._held_streak >= DEBOUNCE - 1:
                 self._holding, self._closure_held, self.last_loss = True, True, ""
         else:
             self._held_streak = 0
             if self._holding:
                 self._lost_streak += 1
-                if self._lost_streak == 1:
-                    self._lost_opening = change > STILL_WIDTH / 3  # let go on purpose (or by a rollback)
                 if self._lost_streak >= DEBOUNCE:
                     self._holding = False
-                    if not self._lost_opening and not self._placed():
-                        self.drops += 1
-                        self.last_loss = "dropped"
+                    if not self._placed():
+                        # Fingers that opened let go (the policy, or a rollback); still closed, it slipped out.
+                        opened = width > self._held_width + OPENED_WIDTH
+                        self.drops += not opened
+                        self.misplaced += opened
+                        self.last_loss = "misplaced" if opened else "dropped"
 
-        empty = closed and not self._holding and self._held_streak == 0 and abs(change) < STILL_WIDTH
+        empty = closed and not touching and not self._holding and abs(change) < STILL_WIDTH
         self._empty_streak = self._empty_streak + 1 if empty else 0
         if self._empty_streak >= DEBOUNCE and not self._closure_held and not self._closure_counted:
             self.misses += 1
@@ -115,13 +123,15 @@ class FactTracker:
             still_steps=self.still_steps,
             progress=progress,
             subgoals=len(self._goals),
+            misplaced=self.misplaced,
         )
 
     def classify(self, reason: str) -> str:
         """How an episode that ended for `reason` ("success", "budget", "reset") failed: "" for a
         success, else one of FAILURES: "reset" (a RESET directive), "fell" (a goal object fell off
-        the table), "dropped" / "missed_grasp" (the last grasp was lost or closed on nothing, and
-        nothing was held at the end), "stalled" (the arm stood still for the last STALL_STEPS
+        the table), "dropped" / "missed_grasp" / "misplaced" (the last grasp slipped out of the
+        closed fingers, closed on nothing, or was let go off the target, and nothing was held at
+        the end), "stalled" (the arm stood still for the last STALL_STEPS
         steps), "budget" (the budget ran out while the policy was still at work)."""
         if reason == "success":
             return ""
@@ -146,7 +156,7 @@ class FactTracker:
             return np.array([i for i in found if i >= 0], dtype=np.int64)
 
         gripper = raw.robots[0].gripper
-        self._pads = [ids(gripper.important_geoms[g]) for g in ("left_fingerpad", "right_fingerpad")]
+        self._fingers = [ids(gripper.important_geoms[g]) for g in ("left_finger", "right_finger")]
         self._objects, self._bodies = [], []
         for goal in self._goals:
             try:
@@ -159,19 +169,24 @@ class FactTracker:
     def _heights(self) -> np.ndarray:
         return np.array([self._raw.sim.data._data.xpos[b][2] for b in self._bodies], dtype=float)
 
-    def _grasped(self) -> bool:
+    def _grasp(self) -> tuple[bool, bool]:
+        """(a goal object is held, a finger touches one). Held: both fingers touch it, or one
+        does and it is lifted off where it stood (a bowl hooked by its rim on one finger)."""
         if self._raw is None or not self._objects:
-            return False
+            return False, False
         data = self._raw.sim.data._data
         if data.ncon == 0:
-            return False
+            return False, False
         g1, g2 = data.contact.geom1[: data.ncon], data.contact.geom2[: data.ncon]
-        for obj in self._objects:
-            touching = np.isin(g1, obj) | np.isin(g2, obj)
-            other = np.where(np.isin(g1, obj), g2, g1)[touching]
-            if all(np.isin(other, pad).any() for pad in self._pads):
-                return True
-        return False
+        heights = self._heights()
+        held = touched = False
+        for k, obj in enumerate(self._objects):
+            on_obj = np.isin(g1, obj) | np.isin(g2, obj)
+            other = np.where(np.isin(g1, obj), g2, g1)[on_obj]
+            fingers = sum(bool(np.isin(other, finger).any()) for finger in self._fingers)
+            touched |= fingers > 0
+            held |= fingers == 2 or (fingers == 1 and heights[k] > self._start_z[k] + LIFTED_M)
+        return held, touched
 
     def _fallen(self) -> bool:
         if self._raw is None or not self._bodies:

@@ -150,7 +150,14 @@ class EpisodeStream:
         self._closed = False
 
     def step(
-        self, step: int, proprio, action, contact: bool, recovery: bool, privileged=None, oracle: OracleFacts | None = None
+        self,
+        step: int,
+        proprio,
+        action,
+        contact: bool,
+        recovery: bool,
+        privileged=None,
+        oracle: OracleFacts | None = None,
     ) -> Directive | None:
         """Send one step; after every K-th nominal step, wait for and return its Directive.
         `privileged` (the critic's vector, training only) is sent with nominal steps that end a

@@ -13,8 +13,10 @@ previous decision's counters:
 
 1. a goal object fell off the table: RESET (nothing can bring it back; end the episode now);
 2. `max_recoveries` rollbacks spent this episode: EXECUTE (do not burn the budget on loops);
-3. a grasp closed on nothing since the last decision: RETRY (back to just before the close);
-4. a held object was dropped since the last decision: REPAIR (further back, out of contact);
+3. a grasp closed on nothing, or a held object was let go off its target, since the last
+   decision: RETRY (back to just before, and a fresh attempt of the frozen policy);
+4. a held object slipped out of the closed fingers since the last decision: REPAIR (further
+   back, out of contact);
 5. in contact for `collision_steps` steps holding nothing: REPAIR (out of the collision);
 6. the arm stood still for `stall_steps` steps: RETRY, or REPAIR when the previous recovery was
    already a stall RETRY and no subgoal has been achieved since;
@@ -52,6 +54,7 @@ class OracleState:
 
     misses: int = 0
     drops: int = 0
+    misplaced: int = 0
     recoveries: int = 0
     last_recovery: str = ""
     progress_at_recovery: int = -1
@@ -75,7 +78,7 @@ class OraclePolicy(AgenticPolicy):
             raise ValueError("the oracle policy needs the simulator's OracleFacts with every decision step")
         state = state if state is not None else self.new_state()
         mode, why = self._choose(oracle, state)
-        state.misses, state.drops = oracle.misses, oracle.drops
+        state.misses, state.drops, state.misplaced = oracle.misses, oracle.drops, oracle.misplaced
         if mode in (ExecutionMode.RETRY, ExecutionMode.REPAIR):
             state.recoveries += 1
             state.last_recovery, state.progress_at_recovery = why, oracle.progress
@@ -89,6 +92,8 @@ class OraclePolicy(AgenticPolicy):
             return ExecutionMode.EXECUTE, ""
         if f.misses > state.misses:
             return ExecutionMode.RETRY, "miss"
+        if f.misplaced > state.misplaced:
+            return ExecutionMode.RETRY, "misplaced"
         if f.drops > state.drops:
             return ExecutionMode.REPAIR, "drop"
         if f.contact_steps >= cfg.collision_steps and not f.holding:

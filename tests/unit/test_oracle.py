@@ -38,6 +38,7 @@ def test_a_missed_grasp_retries_once_per_miss():
     assert decide(policy, state, misses=1, closed_empty=True) is RETRY
     assert decide(policy, state, misses=1) is E  # the same miss does not trigger twice
     assert decide(policy, state, misses=2) is RETRY
+    assert decide(policy, state, misses=2, misplaced=1) is RETRY  # let go off the target
 
 
 def test_a_drop_or_a_collision_repairs():
@@ -79,9 +80,7 @@ def test_without_facts_it_refuses_and_make_policy_knows_it():
 
 
 def test_facts_reach_the_oracle_through_a_session_and_its_targets_are_the_usual_ones():
-    sess = SupervisionSession(
-        EpisodeInfo("ep", "libero_spatial/0"), SessionConfig(), PolicyHolder(OraclePolicy())
-    )
+    sess = SupervisionSession(EpisodeInfo("ep", "libero_spatial/0"), SessionConfig(), PolicyHolder(OraclePolicy()))
     proprio, actions = trajectory(20)
     decisions = []
     for t in range(20):
@@ -99,7 +98,17 @@ def test_facts_reach_the_oracle_through_a_session_and_its_targets_are_the_usual_
 
 
 def test_facts_survive_the_wire():
-    facts = OracleFacts(holding=True, misses=2, drops=1, fallen=False, contact_steps=3, still_steps=4, progress=1, subgoals=2)
+    facts = OracleFacts(
+        holding=True,
+        misses=2,
+        drops=1,
+        fallen=False,
+        contact_steps=3,
+        still_steps=4,
+        progress=1,
+        subgoals=2,
+        misplaced=1,
+    )
     message = supervisor_pb2.StepRecord(step=3, oracle=supervisor_pb2.OracleFacts(**facts.__dict__))
     from agentic_exec.tensor import encode_tensor
 

@@ -88,7 +88,11 @@ class ScriptedBackend(PolicyBackend):
                 "Scripted closed-loop LIBERO expert that uses privileged object state (poses from the simulator) "
                 "and stands in for a visuomotor policy; fallible by design through Gaussian perception noise on "
                 f"its grasp and place estimates. Supports {SUPPORTED}."
-                + ("" if self.recover else " recover=false: one attempt per subgoal, blind to missed or dropped grasps.")
+                + (
+                    ""
+                    if self.recover
+                    else " recover=false: one attempt per subgoal, blind to missed or dropped grasps."
+                )
             ),
             settings={
                 "noise": f"{self.noise:g}",
