@@ -20,6 +20,7 @@ COMMANDS = {
     "collect-references": "sim_worker.collect",
     "trainer": "trainer.cli",
     "train": "trainer.train_cli",
+    "headroom": "trainer.headroom_cli",
     "worker": "sim_worker.worker_cli",
     "health": "services.health_probe",
     "up": "agentic_exec.up",

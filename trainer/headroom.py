@@ -1,0 +1,307 @@
+"""`agentic-exec headroom`: how much an agentic policy could add on top of each frozen policy.
+
+For each frozen policy (a backend with options) and each setting (standard, disturbance) it runs
+the same paired episodes of the chosen tasks under always-execute, the threshold rule and the
+oracle (a diagnostic on privileged facts, docs/oracle.md), then writes `docs/results/headroom.md`:
+success with 95% Wilson intervals, the paired difference against always-execute
+(`trainer/evaluation.py`), the recoveries and how the failures ended (`EpisodeRecord.failure`),
+plus a per-task table and a bar plot.
+
+Every rollout has its own run directory under the headroom run directory
+(`<frozen>/<setting>/<supervisor>/<suite>`); `run_rollout` resumes a directory that already holds
+episodes, so the same command with the same `--run-dir` picks up an interrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field
+
+from agentic_exec.config import Config
+from agentic_exec.suites import check_suite, parse_task_range
+from sim_worker.oracle import FAILURES
+
+SETTINGS = ("standard", "disturbance")
+SUPERVISORS = ("always-execute", "threshold", "oracle")
+#: The frozen policies measured by default (a diffusion checkpoint adds a third).
+DEFAULT_FROZEN = ("scripted=scripted", "scripted-no-recovery=scripted,recover=false")
+DEFAULT_TASKS = "libero_spatial:0-2,libero_object:0-2"
+
+
+class FrozenPolicy(Config):
+    """One frozen policy: a name for the table, the action-server backend and its options."""
+
+    name: str = Field(min_length=1)
+    backend: str = Field(min_length=1)
+    options: dict[str, Any] = Field(default_factory=dict)
+
+    @classmethod
+    def parse(cls, spec: str) -> FrozenPolicy:
+        """ "NAME=BACKEND[,KEY=VALUE...]", e.g. "diffusion=diffusion,checkpoint=ckpt/policy.safetensors"."""
+        from services.action_server.cli import parse_options
+
+        name, sep, rest = spec.partition("=")
+        backend, *pairs = rest.split(",")
+        if not sep or not name.strip() or not backend.strip():
+            raise ValueError(f"frozen policy {spec!r} is not NAME=BACKEND[,KEY=VALUE...]")
+        return cls(name=name.strip(), backend=backend.strip(), options=parse_options(pairs))
+
+    def spec(self) -> str:
+        """The NAME=BACKEND[,KEY=VALUE...] form `parse` reads."""
+        options = "".join(f",{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in self.options.items())
+        return f"{self.name}={self.backend}{options}"
+
+    def describe(self) -> str:
+        options = ", ".join(f"{k}={v}" for k, v in self.options.items())
+        return f"`{self.backend}`" + (f" ({options})" if options else "")
+
+
+class HeadroomConfig(Config):
+    """A headroom measurement."""
+
+    frozen: list[FrozenPolicy] = Field(default_factory=lambda: [FrozenPolicy.parse(s) for s in DEFAULT_FROZEN])
+    """Frozen policies, measured one after the other."""
+    tasks: dict[str, list[int]] = Field(default_factory=lambda: parse_tasks(DEFAULT_TASKS))
+    """Suite -> task indices."""
+    episodes: int = Field(default=20, ge=1)
+    """Episodes per task (initial states 0 .. episodes-1), the same for every supervisor."""
+    settings: list[str] = Field(default_factory=lambda: list(SETTINGS))
+    """"standard" and/or "disturbance" (one 5-step action disturbance per episode)."""
+    supervisors: list[str] = Field(default_factory=lambda: list(SUPERVISORS))
+    """Agentic policies compared; the first is the baseline of the paired differences."""
+    seed: int = 0
+    """Base seed: initial states, disturbances and the frozen policies' noise follow from it."""
+    workers: int = Field(default=1, ge=0)
+    """Simulation worker processes per rollout; 0 runs in this process."""
+    max_steps: int | None = Field(default=None, gt=0)
+    """Step budget override (smoke tests); None: the suites' budgets."""
+    references_dir: Path | None = None
+    """Reference libraries for the threshold rule's q_global; None: q_global stays 1."""
+    run_dir: Path = Field(default_factory=lambda: Path("runs") / time.strftime("%Y%m%d-%H%M%S-headroom"))
+    """Where every rollout's run directory goes; give the same one again to resume."""
+    output: Path = Path("docs/results/headroom.md")
+    """The Markdown table written at the end (a .png and a .json next to it)."""
+
+    def check(self) -> list[str]:
+        problems = [f"unknown setting {s!r}: use {' or '.join(SETTINGS)}" for s in self.settings if s not in SETTINGS]
+        names = [f.name for f in self.frozen]
+        if len(set(names)) != len(names) or not names:
+            problems.append(f"frozen policy names must be unique and at least one: {names}")
+        if not self.supervisors or not self.tasks or not all(self.tasks.values()):
+            problems.append("need at least one supervisor and one task")
+        return problems
+
+
+def parse_tasks(text: str) -> dict[str, list[int]]:
+    """ "libero_spatial:0-2,libero_object:0-2" (or "libero_spatial:0,3") -> {suite: [indices]}."""
+    out: dict[str, list[int]] = {}
+    suite = None
+    for part in text.split(","):
+        part = part.strip()
+        if ":" in part:
+            suite, _, part = part.partition(":")
+            suite = check_suite(suite.strip())
+        if suite is None:
+            raise ValueError(f"task selection {text!r}: start with a suite, e.g. libero_spatial:0-2")
+        out.setdefault(suite, [])
+        out[suite] = sorted(set(out[suite]) | set(parse_task_range(part)))
+    return out
+
+
+def rollout_dir(cfg: HeadroomConfig, frozen: str, setting: str, supervisor: str, suite: str) -> Path:
+    return cfg.run_dir / frozen / setting / supervisor / suite
+
+
+def run_headroom(cfg: HeadroomConfig, progress: bool = True) -> dict:
+    """Run every (frozen policy, setting, supervisor, suite) rollout, resuming finished ones, and
+    write the report; returns the summary (also written as JSON next to the report)."""
+    from tqdm import tqdm
+
+    from sim_worker.disturbance import DisturbanceConfig
+    from sim_worker.rollout import RolloutConfig, run_rollout
+
+    cfg.run_dir.mkdir(parents=True, exist_ok=True)
+    (cfg.run_dir / "headroom_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
+    plan = [
+        (f, s, sup, suite) for f in cfg.frozen for s in cfg.settings for sup in cfg.supervisors for suite in cfg.tasks
+    ]
+    t0 = time.perf_counter()
+    episodes: dict[tuple[str, str, str], list[dict]] = {}
+    bar = tqdm(plan, desc="headroom", unit="rollout", disable=not progress, position=0, dynamic_ncols=True)
+    for frozen, setting, supervisor, suite in bar:
+        bar.set_postfix_str(f"{frozen.name} / {setting} / {supervisor} / {suite}")
+        out = rollout_dir(cfg, frozen.name, setting, supervisor, suite)
+        rollout = RolloutConfig(
+            suite=suite,
+            tasks=cfg.tasks[suite],
+            episodes=cfg.episodes,
+            workers=cfg.workers,
+            backend=frozen.backend,
+            backend_options=frozen.options,
+            seed=cfg.seed,
+            disturbance=DisturbanceConfig(enabled=setting == "disturbance"),
+            supervisor=supervisor,
+            references_dir=cfg.references_dir,
+            max_steps=cfg.max_steps,
+            save_episodes=False,
+            run_dir=out,
+        )
+        run_rollout(rollout, progress=progress)
+        rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines() if line.strip()]
+        planned = {(t, e % 50) for t in cfg.tasks[suite] for e in range(cfg.episodes)}
+        episodes.setdefault((frozen.name, setting, supervisor), []).extend(
+            r for r in rows if (r["task_index"], r["init_state"]) in planned
+        )
+    bar.close()
+    summary = summarize(cfg, episodes, time.perf_counter() - t0)
+    write_report(cfg, summary)
+    return summary
+
+
+def summarize(cfg: HeadroomConfig, episodes: dict[tuple[str, str, str], list[dict]], wall_s: float) -> dict:
+    """Rows per (frozen policy, setting, supervisor): `evaluation.compare`'s figures on the
+    episodes every supervisor finished, plus failure counts and per-task successes."""
+    from trainer.evaluation import compare
+
+    rows = []
+    for frozen in cfg.frozen:
+        for setting in cfg.settings:
+            by_supervisor = {sup: episodes.get((frozen.name, setting, sup), []) for sup in cfg.supervisors}
+            compared = compare({setting: by_supervisor}, baseline=cfg.supervisors[0])
+            common = set.intersection(*({r["episode_id"] for r in eps} for eps in by_supervisor.values()))
+            for row in compared:
+                kept = [r for r in by_supervisor[row["policy"]] if r["episode_id"] in common]
+                failures = Counter(r.get("failure") or "unclassified" for r in kept if not r["success"])
+                per_task = Counter(f"{r['suite']}/{r['task_index']}" for r in kept if r["success"])
+                tasks = sorted({f"{r['suite']}/{r['task_index']}" for r in kept})
+                rows.append(
+                    {
+                        **row,
+                        "frozen": frozen.name,
+                        "supervisor": row["policy"],
+                        "failures": dict(failures),
+                        "per_task": {t: [per_task[t], sum(f"{r['suite']}/{r['task_index']}" == t for r in kept)] for t in tasks},
+                    }
+                )
+    return {
+        "config": cfg.model_dump(mode="json"),
+        "rows": rows,
+        "wall_s": wall_s,
+        "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+
+
+def _pct(x: float) -> str:
+    return f"{x * 100:.0f}%"
+
+
+def _failures(counts: dict[str, int]) -> str:
+    order = [*FAILURES, "unclassified"]
+    return ", ".join(f"{k} {counts[k]}" for k in order if counts.get(k)) or "-"
+
+
+def markdown(cfg: HeadroomConfig, summary: dict, command: str) -> str:
+    """The report: the headroom table, the per-task table, what the columns mean."""
+    rows = summary["rows"]
+    tasks = ", ".join(f"{suite} {','.join(map(str, t))}" for suite, t in cfg.tasks.items())
+    frozen = "; ".join(f"**{f.name}**: {f.describe()}" for f in cfg.frozen)
+    base = cfg.supervisors[0]
+    lines = [
+        "# Headroom: what a supervisor can add on top of each frozen policy",
+        "",
+        f"Tasks {tasks}; {cfg.episodes} episodes per task (initial states 0-{cfg.episodes - 1}), seed {cfg.seed}"
+        + (f", step budget {cfg.max_steps}" if cfg.max_steps else ", the suites' step budgets")
+        + f". Frozen policies: {frozen}. Generated {summary['generated']} in {summary['wall_s'] / 60:.0f} min by",
+        "",
+        "```bash",
+        command,
+        "```",
+        "",
+        "Every supervisor runs the same episodes (initial state, disturbance schedule and the frozen policy's seed "
+        f"follow from the seed), so the difference against {base} is paired. The **oracle** reads privileged "
+        "simulator facts (docs/oracle.md): it is a diagnostic that bounds what an agentic policy can add with "
+        "these recovery mechanisms, not something a deployment can run. Intervals are 95% (Wilson for a rate, "
+        "Agresti-Min for a paired difference). Failures: how the failed episodes ended "
+        "(`EpisodeRecord.failure`): budget = the step budget ran out while the policy was at work, stalled = it "
+        "ran out with the arm standing still, dropped / missed_grasp / misplaced = the last grasp slipped out, "
+        "closed on nothing, or was let go off the target, fell = an object fell off the table, reset = the "
+        "supervisor ended the episode.",
+        "",
+        f"| frozen policy | setting | supervisor | success | rate [95% CI] | vs {base} [95% CI] "
+        "| retry/repair/reset | failures |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        delta = "-"
+        if "delta" in r:
+            delta = f"{r['delta'] * 100:+.0f} pts [{r['delta_ci'][0] * 100:+.0f}, {r['delta_ci'][1] * 100:+.0f}]"
+        rec = r["recoveries"]
+        lines.append(
+            f"| {r['frozen']} | {r['setting']} | {r['supervisor']} | {r['successes']}/{r['episodes']} "
+            f"| {_pct(r['rate'])} [{_pct(r['ci'][0])}, {_pct(r['ci'][1])}] | {delta} "
+            f"| {rec['RETRY']}/{rec['REPAIR']}/{rec['RESET']} | {_failures(r['failures'])} |"
+        )
+    all_tasks = sorted({t for r in rows for t in r["per_task"]})
+    lines += [
+        "",
+        "Successes per task:",
+        "",
+        "| frozen policy | setting | supervisor | " + " | ".join(all_tasks) + " |",
+        "|---|---|---|" + "---|" * len(all_tasks),
+    ]
+    for r in rows:
+        cells = [f"{r['per_task'][t][0]}/{r['per_task'][t][1]}" if t in r["per_task"] else "-" for t in all_tasks]
+        lines.append(f"| {r['frozen']} | {r['setting']} | {r['supervisor']} | " + " | ".join(cells) + " |")
+    lines += ["", f"![success per frozen policy, setting and supervisor]({cfg.output.with_suffix('.png').name})", ""]
+    return "\n".join(lines)
+
+
+def command_line(cfg: HeadroomConfig) -> str:
+    """The command that regenerates `cfg`'s report (defaults left out)."""
+    defaults = HeadroomConfig(run_dir=cfg.run_dir)
+    parts = ["agentic-exec headroom"]
+    extra = cfg.frozen[len(defaults.frozen) :]
+    if cfg.frozen[: len(defaults.frozen)] == defaults.frozen and len(extra) <= 1 and all(map(_is_diffusion, extra)):
+        parts += [f"--diffusion-checkpoint {f.options['checkpoint']}" for f in extra]
+    else:  # --frozen replaces the defaults
+        parts += [f"--frozen {f.spec()}" for f in cfg.frozen]
+    if cfg.tasks != defaults.tasks:
+        parts.append("--tasks " + ",".join(f"{s}:{','.join(map(str, t))}" for s, t in cfg.tasks.items()))
+    for name, flag in (("episodes", "--episodes"), ("seed", "--seed"), ("workers", "--workers")):
+        if getattr(cfg, name) != getattr(defaults, name):
+            parts.append(f"{flag} {getattr(cfg, name)}")
+    if cfg.settings != defaults.settings:
+        parts.append("--settings " + ",".join(cfg.settings))
+    if cfg.supervisors != defaults.supervisors:
+        parts.append("--supervisors " + ",".join(cfg.supervisors))
+    if cfg.max_steps:
+        parts.append(f"--max-steps {cfg.max_steps}")
+    if cfg.references_dir:
+        parts.append(f"--references {cfg.references_dir}")
+    if cfg.output != defaults.output:
+        parts.append(f"--output {cfg.output}")
+    return " ".join(parts)
+
+
+def diffusion_policy(checkpoint: Path | str) -> FrozenPolicy:
+    """The frozen policy `--diffusion-checkpoint` adds: backend `diffusion` serving that checkpoint."""
+    return FrozenPolicy(name="diffusion", backend="diffusion", options={"checkpoint": str(checkpoint)})
+
+
+def _is_diffusion(policy: FrozenPolicy) -> bool:
+    return "checkpoint" in policy.options and policy == diffusion_policy(policy.options["checkpoint"])
+
+
+def write_report(cfg: HeadroomConfig, summary: dict) -> None:
+    from trainer.evaluation import plot_comparison
+
+    cfg.output.parent.mkdir(parents=True, exist_ok=True)
+    cfg.output.write_text(markdown(cfg, summary, command_line(cfg)))
+    cfg.output.with_suffix(".json").write_text(json.dumps(summary, indent=1) + "\n")
+    bars = [{**r, "setting": f"{r['frozen']}\n{r['setting']}", "policy": r["supervisor"]} for r in summary["rows"]]
+    plot_comparison(bars, cfg.output.with_suffix(".png"), "success with 95% CI, paired episodes")
