@@ -1,0 +1,130 @@
+"""The frozen policy without self-recovery, the oracle supervisor and the headroom command on
+real LIBERO episodes.
+
+Slow: each test builds LIBERO envs (~5 s) and runs a few episodes (~5 s each on a CPU).
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from services.backends.scripted.backend import ScriptedBackend
+from services.backends.scripted.phases import Phase
+from sim_worker.env import LiberoEnv, LiberoEnvConfig
+from sim_worker.episode import episode_seed
+from sim_worker.rollout import RolloutConfig, run_rollout
+
+pytestmark = pytest.mark.slow
+
+TASK = ("libero_spatial", 0)
+
+
+def run_expert(env: LiberoEnv, recover: bool, episode: int) -> dict:
+    """One unsupervised episode; what happened after the first grasp that closed on nothing."""
+    suite, task = TASK
+    seed = episode_seed(0, suite, task, episode)
+    obs, _ = env.reset(seed=seed, options={"init_state": episode, "episode_id": "e"})
+    expert = ScriptedBackend(recover=recover)
+    expert.reset("e", f"{suite}/{task}", seed)
+    missed_at, held_after, phases_after, success = None, False, [], False
+    for t in range(env.max_steps):
+        obs, _, terminated, truncated, info = env.step(expert.infer(obs)[0])
+        if missed_at is None and env.facts.misses:
+            missed_at = t
+        elif missed_at is not None:
+            held_after |= env.facts.facts().holding
+            phases_after.append(expert.debug_state("e")["phase"])
+        if terminated or truncated:
+            success = info["success"]
+            break
+    return {
+        "missed_at": missed_at,
+        "held_after": held_after,
+        "phases_after": phases_after,
+        "success": success,
+        "failure": env.facts.classify("success" if success else "budget"),
+        "replans": expert.debug_state("e")["replans"],
+    }
+
+
+def test_without_recovery_a_missed_grasp_is_never_regrasped():
+    """Under recover=false, find an episode whose grasp closes on nothing (the simulator's contacts
+    say so, not the expert); from then on the expert never holds the bowl again, never goes back to
+    reaching for it, and the episode fails as a missed grasp. (The closed-loop expert reopens at
+    once, see test_scripted_expert.py.)"""
+    env = LiberoEnv(LiberoEnvConfig(*TASK, privileged=True))
+    try:
+        for episode in range(8):
+            outcome = run_expert(env, recover=False, episode=episode)
+            if outcome["missed_at"] is not None:
+                break
+        else:
+            pytest.fail("no grasp closed on nothing in 8 episodes at the default noise")
+    finally:
+        env.close()
+    assert not outcome["success"] and outcome["failure"] == "missed_grasp"
+    assert not outcome["held_after"] and outcome["replans"] == 0
+    # It carried the phantom bowl on (and, once it let go of it, held still); it never reopened
+    # to reach for the real one.
+    blind = {Phase.CLOSE, Phase.LIFT, Phase.TRANSPORT, Phase.LOWER, Phase.RELEASE, Phase.RETREAT}
+    assert set(outcome["phases_after"]) <= blind and Phase.LIFT in outcome["phases_after"]
+
+
+def test_the_oracle_rolls_back_where_always_execute_lets_the_miss_stand(tmp_path):
+    """The same episodes under always-execute and the oracle: the oracle triggers recoveries
+    (rollbacks that reach their target, then a fresh attempt), always-execute none."""
+    common = dict(
+        suite=TASK[0],
+        tasks=[TASK[1]],
+        episodes=4,
+        workers=0,
+        backend_options={"recover": False},
+        save_episodes=False,
+    )
+    rows = {}
+    for supervisor in ("always-execute", "oracle"):
+        run_rollout(RolloutConfig(**common, supervisor=supervisor, run_dir=tmp_path / supervisor), progress=False)
+        lines = (tmp_path / supervisor / "episodes.jsonl").read_text().splitlines()
+        rows[supervisor] = {r["episode_id"]: r for r in map(json.loads, lines)}
+    assert rows["oracle"].keys() == rows["always-execute"].keys()
+    assert all(not r["decisions"] for r in rows["always-execute"].values())
+    recoveries = [d for r in rows["oracle"].values() for d in r["decisions"] if d["mode"] in ("RETRY", "REPAIR")]
+    assert recoveries, "the oracle never intervened in 4 episodes of a policy that cannot recover"
+    assert any(d.get("rollback") == "reached" for d in recoveries)
+    failed = [r for r in rows["always-execute"].values() if not r["success"]]
+    assert all(r["failure"] for r in failed) and all(not r["failure"] for r in rows["oracle"].values() if r["success"])
+
+
+def test_headroom_end_to_end_on_a_tiny_configuration(tmp_path):
+    from trainer.headroom import FrozenPolicy, HeadroomConfig, run_headroom
+
+    cfg = HeadroomConfig(
+        frozen=[FrozenPolicy.parse("scripted-no-recovery=scripted,recover=false")],
+        tasks={"libero_spatial": [0]},
+        episodes=2,
+        max_steps=40,
+        workers=0,
+        run_dir=tmp_path / "run",
+        output=tmp_path / "docs" / "headroom.md",
+    )
+    summary = run_headroom(cfg, progress=False)
+    rows = summary["rows"]
+    assert [(r["setting"], r["supervisor"]) for r in rows] == [
+        (s, p) for s in ("standard", "disturbance") for p in ("always-execute", "threshold", "oracle")
+    ]
+    assert all(r["episodes"] == 2 and sum(r["failures"].values()) == 2 - r["successes"] for r in rows)
+    assert all("delta" in r for r in rows if r["supervisor"] != "always-execute")
+    text = cfg.output.read_text()
+    assert "| scripted-no-recovery | disturbance | oracle | " in text and "libero_spatial/0" in text
+    assert "--frozen scripted-no-recovery=scripted,recover=false" in text and "--max-steps 40" in text
+    assert cfg.output.with_suffix(".png").stat().st_size > 0
+    assert len(json.loads(cfg.output.with_suffix(".json").read_text())["rows"]) == 6
+
+    # Resumed: nothing is run again, the report is the same.
+    logs = sorted(cfg.run_dir.rglob("episodes.jsonl"))
+    before = [p.read_text() for p in logs]
+    again = run_headroom(cfg, progress=False)
+    assert [p.read_text() for p in logs] == before
+    assert [r["successes"] for r in again["rows"]] == [r["successes"] for r in rows]
