@@ -185,7 +185,9 @@ def summarize(cfg: HeadroomConfig, episodes: dict[tuple[str, str, str], list[dic
                         "frozen": frozen.name,
                         "supervisor": row["policy"],
                         "failures": dict(failures),
-                        "per_task": {t: [per_task[t], sum(f"{r['suite']}/{r['task_index']}" == t for r in kept)] for t in tasks},
+                        "per_task": {
+                            t: [per_task[t], sum(f"{r['suite']}/{r['task_index']}" == t for r in kept)] for t in tasks
+                        },
                     }
                 )
     return {

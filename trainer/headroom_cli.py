@@ -42,7 +42,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=fields["workers"].default, help=fields["workers"].description)
     parser.add_argument("--max-steps", type=int, help=fields["max_steps"].description)
     parser.add_argument(
-        "--references", type=Path, help="reference libraries for the threshold rule's q_global (default ./references if any)"
+        "--references",
+        type=Path,
+        help="reference libraries for the threshold rule's q_global (default ./references if any)",
     )
     parser.add_argument("--run-dir", type=Path, help="where the rollouts go (default runs/<time>-headroom); resumes")
     parser.add_argument("--output", type=Path, default=fields["output"].default, help=fields["output"].description)

@@ -270,7 +270,7 @@ class LearnedPolicy(AgenticPolicy):
 #: The fixed policies by name; anything else given to make_policy must be a checkpoint path.
 POLICIES: dict[str, type[AgenticPolicy]] = {"always-execute": AlwaysExecutePolicy, "threshold": ThresholdPolicy}
 #: Every policy name make_policy knows ("oracle" is imported lazily: it builds on this module).
-POLICY_NAMES = ("always-execute", "oracle", "threshold")
+POLICY_NAMES = ("always-execute", "threshold", "oracle")
 
 
 def make_policy(spec: str, *, threshold: ThresholdConfig | None = None, **expect) -> AgenticPolicy:

@@ -134,3 +134,31 @@ def test_failure_classification_of_the_tracker():
     for t in range(10):
         tracker.update(np.array([0.01 * t, 0.0, 0.0]), 0.078, False)  # moving: still at work
     assert tracker.classify("budget") == "budget" and tracker.misses == 0
+
+
+def test_the_episode_loop_sends_facts_only_when_asked_and_classifies_failures():
+    from sim_worker.disturbance import DisturbanceConfig
+    from sim_worker.episode import EpisodeSpec, run_episode
+    from tests.fakes import ChunkPolicy, PointEnv
+    from tests.unit.test_episode_loop import ScriptedLink
+
+    class FactEnv(PointEnv):
+        def __init__(self):
+            super().__init__(max_steps=20)
+            self.facts = FactTracker("libero_spatial/0")
+
+        def step(self, action):
+            out = super().step(action)
+            self.facts.update(self.pos, 0.078, False)
+            return out
+
+    spec = EpisodeSpec("fake", 0, 0, seed=1)
+    for asks in (False, True):
+        link = ScriptedLink([])
+        link.oracle_facts = asks
+        record = run_episode(FactEnv(), ChunkPolicy(), spec, DisturbanceConfig(), supervisor=link)
+        sent = link.streams[0].facts
+        assert all(isinstance(f, OracleFacts) for f in sent) if asks else not any(sent)
+        assert record.failure == "budget" and record.summary()["failure"] == "budget"  # moving until the end
+    with pytest.raises(ValueError, match="FactTracker"):
+        run_episode(PointEnv(max_steps=20), ChunkPolicy(), spec, DisturbanceConfig(), supervisor=link)
