@@ -110,8 +110,9 @@ def comparison_table(rows: list[dict], title: str):
     return table
 
 
-def plot_comparison(rows: list[dict], path: Path, title: str) -> None:
-    """Grouped bars: success rate per policy in each setting, with 95% intervals."""
+def plot_comparison(rows: list[dict], path: Path, title: str, figsize: tuple[float, float] = (7, 4)) -> None:
+    """Grouped bars: success rate per policy in each setting, with 95% intervals. A setting's
+    label may span several lines ("policy\nsetting"); the legend goes below them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -120,7 +121,7 @@ def plot_comparison(rows: list[dict], path: Path, title: str) -> None:
     settings = list(dict.fromkeys(r["setting"] for r in rows))
     policies = list(dict.fromkeys(r["policy"] for r in rows))
     width = 0.8 / max(len(policies), 1)
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = plt.subplots(figsize=figsize)
     for i, policy in enumerate(policies):
         xs, ys, err = [], [], [[], []]
         for j, setting in enumerate(settings):
@@ -136,7 +137,9 @@ def plot_comparison(rows: list[dict], path: Path, title: str) -> None:
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95% CI)")
     ax.set_title(title)
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=len(policies), fontsize=8, frameon=False)
+    lines = max((s.count("\n") + 1 for s in settings), default=1)
+    below = -0.04 - 0.06 * lines
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, below), ncol=len(policies), fontsize=8, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -57,7 +57,7 @@ class FrozenPolicy(Config):
         return f"{self.name}={self.backend}{options}"
 
     def describe(self) -> str:
-        options = ", ".join(f"{k}={v}" for k, v in self.options.items())
+        options = ", ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in self.options.items())
         return f"`{self.backend}`" + (f" ({options})" if options else "")
 
 
@@ -306,4 +306,6 @@ def write_report(cfg: HeadroomConfig, summary: dict) -> None:
     cfg.output.write_text(markdown(cfg, summary, command_line(cfg)))
     cfg.output.with_suffix(".json").write_text(json.dumps(summary, indent=1) + "\n")
     bars = [{**r, "setting": f"{r['frozen']}\n{r['setting']}", "policy": r["supervisor"]} for r in summary["rows"]]
-    plot_comparison(bars, cfg.output.with_suffix(".png"), "success with 95% CI, paired episodes")
+    groups = len({r["setting"] for r in bars})
+    title = "success with 95% CI, paired episodes"
+    plot_comparison(bars, cfg.output.with_suffix(".png"), title, figsize=(max(7.0, 2.2 * groups), 4.5))
