@@ -52,7 +52,8 @@ def episode_table(episodes: list[dict]) -> Table:
     for r in sorted(episodes, key=lambda r: (r["task_index"], r["init_state"])):
         decisions = ", ".join(f"{d['mode']}@{d['step']}" for d in r["decisions"]) or "-"
         disturbed = "-" if r["disturbed_at"] is None else str(r["disturbed_at"])
-        table.add_row(str(r["task_index"]), str(r["init_state"]), "yes" if r["success"] else "no", r["end_reason"],
+        end = r["end_reason"] + (f" ({r['failure']})" if r.get("failure") and r["failure"] != r["end_reason"] else "")
+        table.add_row(str(r["task_index"]), str(r["init_state"]), "yes" if r["success"] else "no", end,
                       str(r["steps"]), disturbed, str(r["recovery_steps"]), decisions)  # fmt: skip
     return table
 
@@ -63,6 +64,9 @@ def print_report(summary: dict, console: Console | None = None, episodes: list[d
     if summary.get("supervisor") and episodes and len(episodes) <= 40:
         console.print(episode_table(episodes))
     console.print(success_table(summary))
+    failures = summary.get("failures")
+    if failures:
+        console.print("failures ended as: " + ", ".join(f"{k} {v}" for k, v in failures.items()))
     policy = summary.get("policy")
     if policy:
         console.print(f"policy: {policy['backend']} {policy['version']} ({policy['description']})")

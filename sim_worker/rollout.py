@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -369,6 +370,10 @@ def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wal
         "policy": startups[0].get("policy") if startups else None,
         "supervisor": cfg.supervisor or cfg.supervisor_server,
         "recoveries": {m: sum(r["recoveries"][m] for r in results) for m in RECOVERY_MODE_NAMES},
+        #: How the failures ended (EpisodeRecord.failure), most frequent first.
+        "failures": dict(
+            Counter(r.get("failure") or "unclassified" for r in results if not r["success"]).most_common()
+        ),
         "wall_s": wall_s,
         "steps_per_s_per_worker": steps / busy if busy else 0.0,
         "steps_per_s_total": steps / wall_s if wall_s else 0.0,
