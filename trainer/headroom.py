@@ -94,6 +94,18 @@ class HeadroomConfig(Config):
             problems.append(f"frozen policy names must be unique and at least one: {names}")
         if not self.supervisors or not self.tasks or not all(self.tasks.values()):
             problems.append("need at least one supervisor and one task")
+        # Checked up front, so that a typo does not fail the run hours in.
+        from agentic_exec.method.policies import POLICY_NAMES
+        from services.action_server.backend import check_backend
+
+        for frozen in self.frozen:
+            try:
+                check_backend(frozen.backend)
+            except ValueError as exc:
+                problems.append(f"frozen policy {frozen.name}: {exc}")
+        unknown = [s for s in self.supervisors if s not in POLICY_NAMES and not Path(s).is_file()]
+        if unknown:
+            problems.append(f"unknown supervisors {unknown}: use {', '.join(POLICY_NAMES)} or a checkpoint file")
         return problems
 
 

@@ -162,3 +162,23 @@ def test_the_episode_loop_sends_facts_only_when_asked_and_classifies_failures():
         assert record.failure == "budget" and record.summary()["failure"] == "budget"  # moving until the end
     with pytest.raises(ValueError, match="FactTracker"):
         run_episode(PointEnv(max_steps=20), ChunkPolicy(), spec, DisturbanceConfig(), supervisor=link)
+
+
+def test_headroom_settings_are_checked_up_front():
+    from trainer.headroom import FrozenPolicy, HeadroomConfig, command_line, diffusion_policy, parse_tasks
+
+    assert parse_tasks("libero_spatial:0-2,libero_object:0,2") == {"libero_spatial": [0, 1, 2], "libero_object": [0, 2]}
+    policy = FrozenPolicy.parse("no-recovery=scripted,recover=false,noise=0.01")
+    assert policy.options == {"recover": False, "noise": 0.01} and FrozenPolicy.parse(policy.spec()) == policy
+    with pytest.raises(ValueError, match="frozen policy nope: unknown backend"):
+        HeadroomConfig(frozen=[FrozenPolicy.parse("nope=nosuchbackend")])
+    with pytest.raises(ValueError, match="unknown supervisors"):
+        HeadroomConfig(supervisors=["always-execute", "orakel"])
+    with pytest.raises(ValueError, match="NAME=BACKEND"):
+        FrozenPolicy.parse("scripted")
+    cfg = HeadroomConfig(run_dir="r", episodes=30)
+    assert command_line(cfg) == "agentic-exec headroom --episodes 30"
+    with_diffusion = cfg.frozen + [diffusion_policy("ckpt/policy.safetensors")]
+    assert "--diffusion-checkpoint ckpt/policy.safetensors" in command_line(
+        cfg.model_copy(update={"frozen": with_diffusion})
+    )
