@@ -22,6 +22,7 @@ COMMANDS = {
     "train-policy": "services.backends.diffusion.cli",
     "trainer": "trainer.cli",
     "train": "trainer.train_cli",
+    "headroom": "trainer.headroom_cli",
     "worker": "sim_worker.worker_cli",
     "health": "services.health_probe",
     "up": "agentic_exec.up",

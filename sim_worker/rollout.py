@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -66,7 +67,8 @@ class RolloutConfig(Config):
     first_episode: int = 0
     """Index of the first episode of each task (later rounds go on from here)."""
     supervisor: str | None = None
-    """Agentic policy supervising execution: "always-execute", "threshold" or a checkpoint path;
+    """Agentic policy supervising execution: "always-execute", "threshold", a checkpoint path or "oracle" (a
+    diagnostic on privileged simulator facts, docs/oracle.md);
     None runs the frozen policy alone. A supervisor is started here unless supervisor_server."""
     supervisor_server: str | None = None
     """HOST:PORT of a running supervisor."""
@@ -373,6 +375,10 @@ def summarize(cfg: RolloutConfig, results: list[dict], startups: list[dict], wal
         "policy": startups[0].get("policy") if startups else None,
         "supervisor": cfg.supervisor or cfg.supervisor_server,
         "recoveries": {m: sum(r["recoveries"][m] for r in results) for m in RECOVERY_MODE_NAMES},
+        #: How the failures ended (EpisodeRecord.failure), most frequent first.
+        "failures": dict(
+            Counter(r.get("failure") or "unclassified" for r in results if not r["success"]).most_common()
+        ),
         "wall_s": wall_s,
         "steps_per_s_per_worker": steps / busy if busy else 0.0,
         "steps_per_s_total": steps / wall_s if wall_s else 0.0,
