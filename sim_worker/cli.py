@@ -46,8 +46,11 @@ def _field(name: str) -> tuple[object, str]:
     return info.get_default(call_default_factory=True), (info.description or "").replace("%", "%%")
 
 
-def add_rollout_options(p: argparse.ArgumentParser) -> None:
-    """Options shared by every command that runs episodes; defaults and help from RolloutConfig."""
+def add_rollout_options(p: argparse.ArgumentParser, *, optional_episode_files: bool = True) -> None:
+    """Options shared by every command that runs episodes; defaults and help from RolloutConfig.
+
+    `optional_episode_files=False` leaves out --no-save-episodes, for commands that build their
+    output from the episode files (collect-references, record-demos)."""
     p.add_argument("--suite", default=_field("suite")[0], choices=SUITES, help="LIBERO suite")
     p.add_argument("--tasks", default="0-9", help="task indices: '0-9', '0,3,7' or 'all'")
     p.add_argument("--disturb", action="store_true", help="inject one 5-step U(-3,3) action disturbance per episode")
@@ -72,7 +75,8 @@ def add_rollout_options(p: argparse.ArgumentParser) -> None:
         "--reconnect", type=float, default=_field("reconnect_s")[0], metavar="SECONDS", help=_field("reconnect_s")[1]
     )
     p.add_argument("--max-steps", type=int, help="step budget per episode (default: the suite's, e.g. 220)")
-    p.add_argument("--no-save-episodes", action="store_true", help="skip the per-episode .npz files")
+    if optional_episode_files:
+        p.add_argument("--no-save-episodes", action="store_true", help="skip the per-episode .npz files")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -97,7 +101,7 @@ def rollout_config_from_args(args, default_name: str = "rollout"):
         run_dir=run_dir,
         call_timeout_s=args.call_timeout,
         reconnect_s=args.reconnect,
-        save_episodes=not args.no_save_episodes,
+        save_episodes=not getattr(args, "no_save_episodes", False),
         max_steps=args.max_steps,
         supervisor=getattr(args, "supervisor", None),
         supervisor_server=getattr(args, "supervisor_server", None),

@@ -68,7 +68,7 @@ def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
     from services.action_server.client import ActionClient
     from services.local import local_services
 
-    base = cfg.rollout
+    base = cfg.rollout.replace(save_episodes=True)  # the libraries are built from the episode files
     services = local_services(
         policy_server=base.policy_server, backend=base.backend, backend_options=base.backend_options
     )
@@ -132,7 +132,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "one versioned reference library per policy x suite x task (see docs/quality.md).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    add_rollout_options(p)
+    add_rollout_options(p, optional_episode_files=False)
     p.add_argument("--successes", type=int, default=50, help="successful episodes per task (the paper's N)")
     p.add_argument("--max-episodes", type=int, help="episodes per task before giving up (default 4 x --successes)")
     p.add_argument("--out", type=Path, default=Path("references"), help="directory of the library files")

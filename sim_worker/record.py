@@ -140,7 +140,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "task's object poses) always; camera images with --images.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    add_rollout_options(p)
+    add_rollout_options(p, optional_episode_files=False)
     p.add_argument("--episodes", type=int, default=50, help="episodes per task; the successful ones are kept")
     p.add_argument("--out", type=Path, default=Path("demos"), help="directory of the demonstration files")
     p.add_argument(
