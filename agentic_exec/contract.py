@@ -134,3 +134,5 @@ class OracleFacts:
     """Pick-and-place subgoals of the task."""
     misplaced: int = 0
     """Times the fingers opened and let a held goal object go where its subgoal does not hold."""
+    pushes: int = 0
+    """Disturbances (bursts of noise in place of the policy's actions) that have ended so far."""

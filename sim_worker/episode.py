@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import time
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -190,7 +190,7 @@ def run_episode(
     send_facts = stream is not None and stream.oracle_facts
     if send_facts and tracker is None:
         raise ValueError("the supervisor's policy reads oracle facts, and this environment has no FactTracker")
-    attempt = 0
+    attempt = pushes = 0
     rollback_cfg = rollback or RollbackConfig()
     servo: Rollback | None = None
     decisions: list[dict] = []
@@ -215,12 +215,14 @@ def run_episode(
                 servo = None
             in_recovery = servo_action is not None
             policy_action = servo_action if in_recovery else queue.next(obs)
-            action, _ = schedule.apply(env.step_count, policy_action)
+            action, pushed = schedule.apply(env.step_count, policy_action)
             if record:
                 recorded.append(demo_observation(obs, images=True))
                 sim_states.append(env.sim_state())
             t0 = time.perf_counter()
             obs, _, terminated, truncated, info = env.step(action)
+            if pushed and not schedule.active(env.step_count):
+                pushes += 1
             env_ms += (time.perf_counter() - t0) * 1e3
             actions.append(action)
             policy_actions.append(policy_action)
@@ -234,7 +236,7 @@ def run_episode(
             if stream is None:
                 continue
             critic = env.critic_state() if explore else None
-            facts = tracker.facts() if send_facts and not in_recovery else None
+            facts = replace(tracker.facts(), pushes=pushes) if send_facts and not in_recovery else None
             directive = stream.step(
                 env.step_count - 1, obs.state, action, info["contact"], in_recovery, critic, oracle=facts
             )

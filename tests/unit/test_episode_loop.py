@@ -123,3 +123,25 @@ def test_recorded_episodes_keep_every_steps_demo_observation_and_sim_state(tmp_p
         np.testing.assert_array_equal(z["obs.joint_states"], record.observations["joint_states"])
         assert z["sim_states"].shape == (12, 4)
     assert run_episode(PointEnv(max_steps=3), ChunkPolicy(), SPEC, DisturbanceConfig()).observations is None
+
+
+def test_the_oracle_facts_count_a_push_once_it_has_ended():
+    from agentic_exec.contract import OracleFacts
+
+    class Tracker:
+        def facts(self):
+            return OracleFacts(misses=2)
+
+        def classify(self, reason):
+            return reason
+
+    env = PointEnv(max_steps=40)
+    env.facts = Tracker()
+    link = ScriptedLink([])
+    link.oracle_facts = True
+    push = DisturbanceConfig(enabled=True, window=(0.25, 0.25))  # steps 10-14 of 40
+    run_episode(env, ChunkPolicy(), SPEC, push, supervisor=link)
+    stream = link.streams[0]
+    steps = [r[0] for r in stream.records]
+    assert [f.pushes for f in stream.facts] == [int(s >= 14) for s in steps]
+    assert all(f.misses == 2 for f in stream.facts)  # the tracker's facts pass through unchanged

@@ -41,6 +41,17 @@ def test_a_missed_grasp_retries_once_per_miss():
     assert decide(policy, state, misses=2, misplaced=1) is RETRY  # let go off the target
 
 
+def test_a_push_repairs_at_once_and_once():
+    policy = OraclePolicy()
+    state = policy.new_state()
+    assert decide(policy, state, pushes=1) is REPAIR
+    assert decide(policy, state, pushes=1) is E
+    assert decide(policy, state, pushes=1, fallen=True) is RESET  # nothing brings a fallen object back
+    state = policy.new_state()
+    state.recoveries = OracleConfig().max_recoveries
+    assert decide(policy, state, pushes=1) is REPAIR  # a push is repaired even after many recoveries
+
+
 def test_a_drop_or_a_collision_repairs():
     policy = OraclePolicy()
     state = policy.new_state()
