@@ -170,7 +170,12 @@ def run_headroom(cfg: HeadroomConfig, progress: bool = True) -> dict:
             r for r in rows if (r["task_index"], r["init_state"]) in planned
         )
     bar.close()
-    summary = summarize(cfg, episodes, time.perf_counter() - t0)
+    # Wall time over every invocation on this run directory, so a resumed run reports its whole cost.
+    spent_file = cfg.run_dir / "headroom_wall_s.txt"
+    spent = float(spent_file.read_text()) if spent_file.exists() else 0.0
+    spent += time.perf_counter() - t0
+    spent_file.write_text(f"{spent:.1f}\n")
+    summary = summarize(cfg, episodes, spent)
     write_report(cfg, summary)
     return summary
 
@@ -230,7 +235,7 @@ def markdown(cfg: HeadroomConfig, summary: dict, command: str) -> str:
         "",
         f"Tasks {tasks}; {cfg.episodes} episodes per task (initial states 0-{cfg.episodes - 1}), seed {cfg.seed}"
         + (f", step budget {cfg.max_steps}" if cfg.max_steps else ", the suites' step budgets")
-        + f". Frozen policies: {frozen}. Generated {summary['generated']} in {summary['wall_s'] / 60:.0f} min by",
+        + f". Frozen policies: {frozen}. Generated {summary['generated']} in {summary['wall_s'] / 60:.0f} min (all runs on its run directory) by",
         "",
         "```bash",
         command,

@@ -12,18 +12,19 @@ At each decision, with f the newest step's `OracleFacts` and the session's memor
 previous decision's counters:
 
 1. a goal object fell off the table: RESET (nothing can bring it back; end the episode now);
-2. a push (a disturbance) ended since the last decision: REPAIR, at once, to a contact-free pose
-   of the last N nominal steps, most of which lie before the push: waiting for the grasp it
-   spoils would leave only post-push poses in the rollback horizon;
-3. `max_recoveries` rollbacks spent this episode: EXECUTE (do not burn the budget on loops);
-4. a grasp closed on nothing, or a held object was let go off its target, since the last
+2. `max_recoveries` rollbacks spent this episode: EXECUTE (do not burn the budget on loops);
+3. a grasp closed on nothing, or a held object was let go off its target, since the last
    decision: RETRY (back to just before, and a fresh attempt of the frozen policy);
-5. a held object slipped out of the closed fingers since the last decision: REPAIR (further
+4. a held object slipped out of the closed fingers since the last decision: REPAIR (further
    back, out of contact);
-6. in contact for `collision_steps` steps holding nothing: REPAIR (out of the collision);
-7. the arm stood still for `stall_steps` steps: RETRY, or REPAIR when the previous recovery was
+5. in contact for `collision_steps` steps holding nothing: REPAIR (out of the collision);
+6. the arm stood still for `stall_steps` steps: RETRY, or REPAIR when the previous recovery was
    already a stall RETRY and no subgoal has been achieved since;
-8. otherwise EXECUTE.
+7. otherwise EXECUTE.
+
+The facts also count the pushes of the disturbance setting (`OracleFacts.pushes`). A rule that
+REPAIRs right after every push, while the rollback horizon still holds poses from before it, was
+measured and left out: it won nothing back (docs/oracle.md, "Measured").
 """
 
 from __future__ import annotations
@@ -58,7 +59,6 @@ class OracleState:
     misses: int = 0
     drops: int = 0
     misplaced: int = 0
-    pushes: int = 0
     recoveries: int = 0
     last_recovery: str = ""
     progress_at_recovery: int = -1
@@ -83,7 +83,6 @@ class OraclePolicy(AgenticPolicy):
         state = state if state is not None else self.new_state()
         mode, why = self._choose(oracle, state)
         state.misses, state.drops, state.misplaced = oracle.misses, oracle.drops, oracle.misplaced
-        state.pushes = oracle.pushes
         if mode in (ExecutionMode.RETRY, ExecutionMode.REPAIR):
             state.recoveries += 1
             state.last_recovery, state.progress_at_recovery = why, oracle.progress
@@ -93,8 +92,6 @@ class OraclePolicy(AgenticPolicy):
         cfg = self.config
         if f.fallen:
             return ExecutionMode.RESET, "fallen"
-        if f.pushes > state.pushes:
-            return ExecutionMode.REPAIR, "push"
         if state.recoveries >= cfg.max_recoveries:
             return ExecutionMode.EXECUTE, ""
         if f.misses > state.misses:
