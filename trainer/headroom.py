@@ -235,7 +235,8 @@ def markdown(cfg: HeadroomConfig, summary: dict, command: str) -> str:
         "",
         f"Tasks {tasks}; {cfg.episodes} episodes per task (initial states 0-{cfg.episodes - 1}), seed {cfg.seed}"
         + (f", step budget {cfg.max_steps}" if cfg.max_steps else ", the suites' step budgets")
-        + f". Frozen policies: {frozen}. Generated {summary['generated']} in {summary['wall_s'] / 60:.0f} min (all runs on its run directory) by",
+        + f". Frozen policies: {frozen}. Generated {summary['generated']} in {summary['wall_s'] / 60:.0f} min "
+        "(all runs on its run directory) by",
         "",
         "```bash",
         command,
