@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import sys
 from pathlib import Path
@@ -137,6 +136,7 @@ def run(args) -> int:
     from agentic_exec.policy import BackendError
     from sim_worker.report import plot_success, print_report
     from sim_worker.rollout import RolloutError, run_rollout
+    from sim_worker.run_dir import RunDir
 
     console = Console(stderr=True)
     try:
@@ -157,6 +157,6 @@ def run(args) -> int:
         return 130
     plot_success(summary, cfg.run_dir / "success.png")
     # Off a terminal rich assumes 80 columns; the instructions read better on one line.
-    episodes = [json.loads(line) for line in (cfg.run_dir / "episodes.jsonl").read_text().splitlines()]
+    episodes = RunDir(cfg.run_dir).read_episodes()
     print_report(summary, Console() if sys.stdout.isatty() else Console(width=160), episodes)
     return 0 if summary["episodes"] else 1

@@ -136,6 +136,7 @@ def run_headroom(cfg: HeadroomConfig, progress: bool = True) -> dict:
 
     from sim_worker.disturbance import DisturbanceConfig
     from sim_worker.rollout import RolloutConfig, run_rollout
+    from sim_worker.run_dir import RunDir
 
     cfg.run_dir.mkdir(parents=True, exist_ok=True)
     (cfg.run_dir / "headroom_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
@@ -164,7 +165,7 @@ def run_headroom(cfg: HeadroomConfig, progress: bool = True) -> dict:
             run_dir=out,
         )
         run_rollout(rollout, progress=progress)
-        rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines() if line.strip()]
+        rows = RunDir(out).read_episodes()
         planned = {(t, e % 50) for t in cfg.tasks[suite] for e in range(cfg.episodes)}
         episodes.setdefault((frozen.name, setting, supervisor), []).extend(
             r for r in rows if (r["task_index"], r["init_state"]) in planned
