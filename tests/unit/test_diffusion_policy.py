@@ -210,3 +210,51 @@ def test_rollout_with_a_bad_checkpoint_is_one_line_too(tmp_path, capsys):
     assert main([*args, "--episodes", "1", "--workers", "0", "--run-dir", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err
     assert "no diffusion policy checkpoint" in err and "Traceback" not in err
+
+
+def test_a_policy_library_serves_each_task_with_its_own_checkpoint(tmp_path):
+    # One action server for a suite: a directory of train-policy outputs, one per task.
+    from agentic_exec.demos import observation_vector
+
+    row = demo_observation(scene_observation())
+    policies = {}
+    for name, task, keys in (
+        ("spatial0", "libero_spatial/0", ["ee_pos"]),
+        ("object0", "libero_object/0", ["ee_pos", "gripper_states"]),
+    ):
+        dim = observation_vector(row, keys).size
+        cfg = DiffusionConfig(obs_keys=keys, obs_dim=dim, **TINY)
+        policies[task] = DiffusionPolicy(
+            cfg, MinMaxNormalizer(-np.ones(dim), np.ones(dim)), MinMaxNormalizer(-np.ones(7), np.ones(7))
+        )
+        save_policy(policies[task], tmp_path / "lib" / name, {"task_id": task})
+    (tmp_path / "lib" / "notes").mkdir()  # a directory without config.json is not a checkpoint
+    backend = create_backend("diffusion", checkpoint=str(tmp_path / "lib"))
+    meta = backend.metadata()
+    assert meta.chunk_size == 8 and backend.policy is None and not meta.requires_privileged_state
+    assert meta.settings["tasks"] == "libero_object/0,libero_spatial/0"
+    assert meta.settings["obs_keys[libero_object/0]"] == "ee_pos,gripper_states"
+    for episode, (task, policy) in zip("ab", policies.items(), strict=True):
+        backend.reset(episode, task, seed=4)
+        obs = scene_observation()
+        obs.episode_id, obs.task_id = episode, task
+        actions = backend.infer(obs)
+        vector = observation_vector(row, policy.config.obs_keys)
+        expected = policy.sample(np.stack([vector, vector])[None], generator=torch.Generator().manual_seed(4))[0]
+        np.testing.assert_allclose(actions, np.clip(expected[:8], -1, 1), atol=1e-5)
+    with pytest.raises(BackendError, match="has no policy for 'libero_goal/0'"):
+        backend.reset("c", "libero_goal/0")
+
+
+def test_a_library_refuses_two_policies_for_one_task_and_checkpoints_without_a_task(tmp_path):
+    save_policy(tiny_policy(), tmp_path / "dup" / "a", {"task_id": "libero_spatial/0"})
+    save_policy(tiny_policy(), tmp_path / "dup" / "b", {"task_id": "libero_spatial/0"})
+    with pytest.raises(BackendError, match="two policies for libero_spatial/0"):
+        create_backend("diffusion", checkpoint=str(tmp_path / "dup"))
+    save_policy(tiny_policy(), tmp_path / "anon" / "a", {"task_id": "libero_spatial/0"})
+    save_policy(tiny_policy(), tmp_path / "anon" / "b")
+    with pytest.raises(BackendError, match="names no task_id"):
+        create_backend("diffusion", checkpoint=str(tmp_path / "anon"))
+    (tmp_path / "none").mkdir()
+    with pytest.raises(BackendError, match="neither a checkpoint nor checkpoint directories"):
+        create_backend("diffusion", checkpoint=str(tmp_path / "none"))

@@ -14,6 +14,7 @@ from __future__ import annotations
 import threading
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -25,120 +26,213 @@ VERSION = "0.1.0"
 
 
 @dataclass
+class _Task:
+    """One task's policy: the loaded checkpoint and the history length its windows need."""
+
+    policy: object
+    config: object
+    checkpoint: str
+    keep: int
+
+
+@dataclass
 class _Episode:
+    task: _Task
     generator: object
     history: deque = field(default_factory=deque)
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+def checkpoint_dirs(path: Path) -> list[Path]:
+    """The checkpoints `path` names: itself (a checkpoint directory or its model.safetensors),
+    or, for a policy library, every subdirectory that holds a config.json."""
+    from services.backends.diffusion.policy import CONFIG_FILE
+
+    if path.is_file() or (path / CONFIG_FILE).is_file() or not path.is_dir():
+        return [path]
+    return sorted(d for d in path.iterdir() if (d / CONFIG_FILE).is_file())
 
 
 class DiffusionBackend(PolicyBackend):
     """The `diffusion` backend.
 
     Options: `checkpoint` (a directory written by `train-policy diffusion`, or its
-    model.safetensors), `inference_steps` (override the DDIM steps of the checkpoint),
-    `threads` (torch CPU threads for this process; default: leave torch's setting). A missing or
-    bad checkpoint raises BackendError naming it. Episodes are independent; each has its own lock.
+    model.safetensors; or a *policy library*, a directory of such directories, one per task,
+    each serving the task its config names), `inference_steps` (override the DDIM steps of the
+    checkpoints), `threads` (torch CPU threads for this process; default: leave torch's
+    setting). A missing or bad checkpoint raises BackendError naming it. Episodes are
+    independent; each has its own lock.
     """
 
     def __init__(self, checkpoint: str = "", inference_steps: int | None = None, threads: int | None = None):
         import torch
 
-        from services.backends.diffusion.policy import CheckpointError, load_policy
-
         if not checkpoint:
             raise BackendError("diffusion backend needs --option checkpoint=PATH (a train-policy output directory)")
-        try:
-            self.policy, header = load_policy(checkpoint)
-        except CheckpointError as exc:
-            raise BackendError(f"diffusion backend: {exc}") from None
         if threads is not None:
             if int(threads) < 1:
                 raise BackendError(f"diffusion backend: threads must be >= 1, got {threads!r}")
             torch.set_num_threads(int(threads))
-        config = self.policy.config
-        if inference_steps is not None:
-            if not 1 <= int(inference_steps) <= config.train_timesteps:
-                raise BackendError(
-                    f"diffusion backend: inference_steps must be 1-{config.train_timesteps}, got {inference_steps!r}"
-                )
-            config = config.replace(inference_steps=int(inference_steps))
-            self.policy.config = config
-        self.config = config
         self.checkpoint = str(checkpoint)
-        self.task_id = (header.get("notes") or {}).get("task_id") or ""
+        dirs = checkpoint_dirs(Path(checkpoint))
+        if not dirs:
+            raise BackendError(
+                f"diffusion backend: {checkpoint} holds neither a checkpoint nor checkpoint directories "
+                "(each with config.json and model.safetensors)"
+            )
+        loaded = [_load(d, inference_steps) for d in dirs]
         self._torch = torch
         self._episodes: EpisodeTable[_Episode] = EpisodeTable()
-        self._keep = (config.obs_horizon - 1) * config.obs_stride + 2
+        if len(loaded) == 1:
+            self._single: _Task | None = loaded[0][1]
+            self.task_id = loaded[0][0]
+            self.tasks = {self.task_id: self._single} if self.task_id else {}
+        else:
+            self._single, self.task_id = None, ""
+            self.tasks = _library(loaded, self.checkpoint)
+
+    @property
+    def policy(self):
+        """The policy of a single checkpoint (None for a library: see `tasks`)."""
+        return self._single.policy if self._single else None
+
+    @property
+    def config(self):
+        """The settings of a single checkpoint, or a library's first (they share the chunk size)."""
+        return (self._single or next(iter(self.tasks.values()))).config
 
     def metadata(self) -> BackendMetadata:
         c = self.config
+        policies = [self._single] if self._single else list(self.tasks.values())
+        settings = {"checkpoint": self.checkpoint, "chunk_size": str(c.action_horizon)}
+        if self._single:
+            settings.update(
+                task_id=self.task_id,
+                obs_keys=",".join(c.obs_keys),
+                obs_dim=str(c.obs_dim),
+                obs_horizon=str(c.obs_horizon),
+                obs_stride=str(c.obs_stride),
+                pred_horizon=str(c.pred_horizon),
+                inference_steps=str(c.inference_steps),
+            )
+        else:
+            settings["tasks"] = ",".join(self.tasks)
+            for task_id, task in self.tasks.items():
+                settings[f"obs_keys[{task_id}]"] = ",".join(task.config.obs_keys)
         return BackendMetadata(
             backend="diffusion",
             version=VERSION,
             chunk_size=c.action_horizon,
-            requires_privileged_state=any(k not in PROPRIO_KEYS for k in c.obs_keys),
+            requires_privileged_state=any(k not in PROPRIO_KEYS for p in policies for k in p.config.obs_keys),
             description=(
                 "Diffusion Policy (Chi et al., RSS 2023; 1-D temporal U-Net with FiLM, DDIM sampling) on "
                 "low-dimensional observations (proprioception and object poses), trained on demonstrations; "
-                f"checkpoint {self.checkpoint}"
+                + (
+                    f"checkpoint {self.checkpoint}"
+                    if self._single
+                    else f"library {self.checkpoint}, tasks " + ", ".join(self.tasks)
+                )
             ),
-            settings={
-                "checkpoint": self.checkpoint,
-                "task_id": self.task_id,
-                "chunk_size": str(c.action_horizon),
-                "obs_keys": ",".join(c.obs_keys),
-                "obs_dim": str(c.obs_dim),
-                "obs_horizon": str(c.obs_horizon),
-                "obs_stride": str(c.obs_stride),
-                "pred_horizon": str(c.pred_horizon),
-                "inference_steps": str(c.inference_steps),
-            },
+            settings=settings,
         )
 
     def reset(self, episode_id: str, task_id: str, seed: int = 0) -> None:
         """Start (or restart) an episode: its observation history is cleared and its sampling
-        noise seeded from `seed`. A task other than the checkpoint's is refused."""
+        noise seeded from `seed`. A task the checkpoint (or library) was not trained on is refused."""
         if not episode_id:
             raise BackendError("diffusion backend: episode_id is empty")
-        if self.task_id and task_id and task_id != self.task_id:
+        if self._single is not None:
+            if self.task_id and task_id and task_id != self.task_id:
+                raise BackendError(
+                    f"diffusion backend: checkpoint {self.checkpoint} was trained on {self.task_id}, not {task_id}"
+                )
+            task = self._single
+        elif task_id in self.tasks:
+            task = self.tasks[task_id]
+        else:
             raise BackendError(
-                f"diffusion backend: checkpoint {self.checkpoint} was trained on {self.task_id}, not {task_id}"
+                f"diffusion backend: library {self.checkpoint} has no policy for {task_id!r} "
+                f"(it has {', '.join(self.tasks)})"
             )
         generator = self._torch.Generator().manual_seed(int(seed) % (2**63))
-        self._episodes.start(episode_id, task_id, _Episode(generator, deque(maxlen=self._keep)))
+        self._episodes.start(episode_id, task_id, _Episode(task, generator, deque(maxlen=task.keep)))
 
     def infer(self, obs: Observation) -> np.ndarray:
         try:
             episode = self._episodes.get(obs.episode_id, obs.task_id)
         except BackendError as error:
             raise BackendError(f"diffusion backend: {error}") from None
+        config = episode.task.config
         try:
-            vector = observation_vector(demo_observation(obs), self.config.obs_keys)
+            vector = observation_vector(demo_observation(obs), config.obs_keys)
         except KeyError as error:
             hint = "" if obs.privileged else " (Observation.privileged is empty: the policy needs object poses)"
             raise BackendError(f"diffusion backend: {error.args[0]}{hint}") from None
-        if vector.shape != (self.config.obs_dim,):
+        if vector.shape != (config.obs_dim,):
             raise BackendError(
-                f"diffusion backend: observation has {vector.size} values, the policy takes {self.config.obs_dim}"
+                f"diffusion backend: observation has {vector.size} values, the policy takes {config.obs_dim}"
             )
         with episode.lock:
             history = episode.history
             if history and history[-1][0] == obs.step:  # the same step again (a retried call)
                 history.pop()
             history.append((obs.step, vector))
-            stacked = np.stack(self._window(history, obs.step))[None]
-            actions = self.policy.sample(stacked, generator=episode.generator)[0]
-        return np.clip(actions[: self.config.action_horizon], -1.0, 1.0).astype(np.float32)
+            stacked = np.stack(_window(config, history, obs.step))[None]
+            # Looked up through self.policy for a single checkpoint, so a wrapper set on it is used.
+            policy = self.policy if self._single is not None else episode.task.policy
+            actions = policy.sample(stacked, generator=episode.generator)[0]
+        return np.clip(actions[: config.action_horizon], -1.0, 1.0).astype(np.float32)
 
-    def _window(self, history: deque, step: int) -> list[np.ndarray]:
-        """For k = obs_horizon - 1 ... 0: the latest vector at or before step - k * obs_stride,
-        else the earliest kept (the episode's first)."""
-        out = []
-        for k in range(self.config.obs_horizon - 1, -1, -1):
-            target = step - k * self.config.obs_stride
-            chosen = history[0][1]
-            for s, v in history:
-                if s <= target:
-                    chosen = v
-            out.append(chosen)
-        return out
+
+def _load(directory: Path, inference_steps: int | None) -> tuple[str, _Task]:
+    """(task_id or "", the task's policy) of one checkpoint; BackendError when it cannot load."""
+    from services.backends.diffusion.policy import CheckpointError, load_policy
+
+    try:
+        policy, header = load_policy(directory)
+    except CheckpointError as exc:
+        raise BackendError(f"diffusion backend: {exc}") from None
+    config = policy.config
+    if inference_steps is not None:
+        if not 1 <= int(inference_steps) <= config.train_timesteps:
+            raise BackendError(
+                f"diffusion backend: inference_steps must be 1-{config.train_timesteps}, got {inference_steps!r}"
+            )
+        config = config.replace(inference_steps=int(inference_steps))
+        policy.config = config
+    keep = (config.obs_horizon - 1) * config.obs_stride + 2
+    task_id = (header.get("notes") or {}).get("task_id") or ""
+    return task_id, _Task(policy, config, str(directory), keep)
+
+
+def _library(loaded: list[tuple[str, _Task]], root: str) -> dict[str, _Task]:
+    """task_id -> policy of a library's checkpoints; BackendError when one names no task, two
+    name the same task, or their chunk sizes differ (the metadata has one)."""
+    tasks: dict[str, _Task] = {}
+    for task_id, task in loaded:
+        if not task_id:
+            raise BackendError(f"diffusion backend: {task.checkpoint} in library {root} names no task_id in its notes")
+        if task_id in tasks:
+            raise BackendError(
+                f"diffusion backend: library {root} has two policies for {task_id}: "
+                f"{tasks[task_id].checkpoint} and {task.checkpoint}"
+            )
+        tasks[task_id] = task
+    horizons = {t.config.action_horizon for t in tasks.values()}
+    if len(horizons) > 1:
+        raise BackendError(f"diffusion backend: library {root} mixes action horizons {sorted(horizons)}")
+    return tasks
+
+
+def _window(config, history: deque, step: int) -> list[np.ndarray]:
+    """For k = obs_horizon - 1 ... 0: the latest vector at or before step - k * obs_stride,
+    else the earliest kept (the episode's first)."""
+    out = []
+    for k in range(config.obs_horizon - 1, -1, -1):
+        target = step - k * config.obs_stride
+        chosen = history[0][1]
+        for s, v in history:
+            if s <= target:
+                chosen = v
+        out.append(chosen)
+    return out
