@@ -30,7 +30,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "--diffusion-checkpoint",
         type=Path,
         metavar="PATH",
-        help="also measure backend diffusion serving this checkpoint, or a policy library (a directory of checkpoints, one per task) for several tasks (diffusion=diffusion,checkpoint=PATH)",
+        help=(
+            "also measure backend diffusion serving this checkpoint, or a policy library (a directory of "
+            "checkpoints, one per task) for several tasks (diffusion=diffusion,checkpoint=PATH)"
+        ),
     )
     parser.add_argument("--tasks", default=DEFAULT_TASKS, help="SUITE:TASKS[,SUITE:TASKS...], e.g. libero_object:0-2")
     parser.add_argument("--episodes", type=int, default=fields["episodes"].default, help=fields["episodes"].description)
