@@ -27,12 +27,19 @@ VERSION = "0.1.0"
 
 @dataclass
 class _Task:
-    """One task's policy: the loaded checkpoint and the history length its windows need."""
+    """One task's policy, loaded from `checkpoint`."""
 
     policy: object
-    config: object
     checkpoint: str
-    keep: int
+
+    @property
+    def config(self):
+        return self.policy.config
+
+    @property
+    def keep(self) -> int:
+        """Observations an episode must keep for its windows."""
+        return (self.config.obs_horizon - 1) * self.config.obs_stride + 2
 
 
 @dataclass
@@ -178,9 +185,7 @@ class DiffusionBackend(PolicyBackend):
                 history.pop()
             history.append((obs.step, vector))
             stacked = np.stack(_window(config, history, obs.step))[None]
-            # Looked up through self.policy for a single checkpoint, so a wrapper set on it is used.
-            policy = self.policy if self._single is not None else episode.task.policy
-            actions = policy.sample(stacked, generator=episode.generator)[0]
+            actions = episode.task.policy.sample(stacked, generator=episode.generator)[0]
         return np.clip(actions[: config.action_horizon], -1.0, 1.0).astype(np.float32)
 
 
@@ -192,17 +197,13 @@ def _load(directory: Path, inference_steps: int | None) -> tuple[str, _Task]:
         policy, header = load_policy(directory)
     except CheckpointError as exc:
         raise BackendError(f"diffusion backend: {exc}") from None
-    config = policy.config
     if inference_steps is not None:
-        if not 1 <= int(inference_steps) <= config.train_timesteps:
-            raise BackendError(
-                f"diffusion backend: inference_steps must be 1-{config.train_timesteps}, got {inference_steps!r}"
-            )
-        config = config.replace(inference_steps=int(inference_steps))
-        policy.config = config
-    keep = (config.obs_horizon - 1) * config.obs_stride + 2
+        limit = policy.config.train_timesteps
+        if not 1 <= int(inference_steps) <= limit:
+            raise BackendError(f"diffusion backend: inference_steps must be 1-{limit}, got {inference_steps!r}")
+        policy.config = policy.config.replace(inference_steps=int(inference_steps))
     task_id = (header.get("notes") or {}).get("task_id") or ""
-    return task_id, _Task(policy, config, str(directory), keep)
+    return task_id, _Task(policy, str(directory))
 
 
 def _library(loaded: list[tuple[str, _Task]], root: str) -> dict[str, _Task]:
