@@ -19,6 +19,7 @@ import logging
 import statistics
 import sys
 import time
+from dataclasses import dataclass, field
 
 from agentic_exec.processes import server_process
 from services.action_server.backend import create_backend
@@ -29,15 +30,36 @@ from sim_worker.episode import EpisodeSpec, run_episode
 from sim_worker.supervision import SupervisorLink
 
 
-def run_arm(env, source, specs, supervisor=None) -> tuple[int, float, list[float]]:
-    steps, busy, infer = 0, 0.0, []
+@dataclass
+class Tally:
+    """One arm's totals: steps, seconds of episodes, and where the seconds went."""
+
+    steps: int = 0
+    seconds: float = 0.0
+    env_s: float = 0.0
+    infer_s: float = 0.0
+    calls: int = 0
+    infer_p50: list[float] = field(default_factory=list)
+
+    def add(self, record, seconds: float) -> None:
+        t = record.timings
+        self.steps += record.steps
+        self.seconds += seconds
+        self.env_s += t["env_step_ms"] * record.steps / 1e3
+        self.infer_s += t["infer_ms_mean"] * t["infer_calls"] / 1e3
+        self.calls += int(t["infer_calls"])
+        self.infer_p50.append(t["infer_ms_p50"])
+
+    @property
+    def rate(self) -> float:
+        return self.steps / self.seconds
+
+
+def run_arm(env, source, specs, tally: Tally, supervisor=None) -> None:
     for spec in specs:
         t0 = time.perf_counter()
         record = run_episode(env, source, spec, DisturbanceConfig(), supervisor=supervisor)
-        busy += time.perf_counter() - t0
-        steps += record.steps
-        infer.append(record.timings["infer_ms_p50"])
-    return steps, busy, infer
+        tally.add(record, time.perf_counter() - t0)
 
 
 def main() -> int:
@@ -69,29 +91,30 @@ def main() -> int:
         }
         specs = [EpisodeSpec(args.suite, args.task, i, 1000 + i) for i in range(args.episodes)]
         for source, supervisor in arms.values():  # warm-up: numba JIT and first-call costs
-            run_arm(env, source, specs[:1], supervisor)
-        totals = {name: [0, 0.0] for name in arms}
-        infer: dict[str, list[float]] = {name: [] for name in arms}
+            run_arm(env, source, specs[:1], Tally(), supervisor)
+        tallies = {name: Tally() for name in arms}
         for _ in range(args.rounds):
             for name, (source, supervisor) in arms.items():
-                steps, busy, calls = run_arm(env, source, specs, supervisor)
-                totals[name][0] += steps
-                totals[name][1] += busy
-                infer[name] += calls
+                run_arm(env, source, specs, tallies[name], supervisor)
         remote.close()
         unary.close()
         link.close()
     env.close()
-    rate = {name: steps / busy for name, (steps, busy) in totals.items()}
+    base = tallies["in-process"]
     print(
         f"\nsteps/s, {args.suite} task {args.task}, backend {args.backend}, "
         f"{args.rounds}x{args.episodes} episodes per arm"
     )
-    print(f"{'arm':<18}{'steps':>8}{'seconds':>10}{'steps/s':>10}{'ratio':>8}{'infer p50 ms':>14}")
-    for name, (steps, busy) in totals.items():
-        ratio = rate[name] / rate["in-process"]
+    print(
+        f"{'arm':<18}{'steps':>7}{'seconds':>9}{'steps/s':>9}{'ratio':>7}"
+        f"{'env ms/step':>13}{'infer ms/call':>15}{'p50':>7}{'rest ms/step':>14}"
+    )
+    for name, t in tallies.items():
+        rest = (t.seconds - t.env_s - t.infer_s) / t.steps * 1e3
         print(
-            f"{name:<18}{steps:>8}{busy:>10.2f}{rate[name]:>10.1f}{ratio:>8.3f}{statistics.median(infer[name]):>14.3f}"
+            f"{name:<18}{t.steps:>7}{t.seconds:>9.2f}{t.rate:>9.1f}{t.rate / base.rate:>7.3f}"
+            f"{t.env_s / t.steps * 1e3:>13.3f}{t.infer_s / t.calls * 1e3:>15.3f}"
+            f"{statistics.median(t.infer_p50):>7.3f}{rest:>14.3f}"
         )
     print("targets: gRPC / in-process >= 0.90; gRPC+supervisor / in-process >= 0.85")
     return 0

@@ -267,6 +267,7 @@ def run_episode(
         "wall_s": time.perf_counter() - t_start,
         "loop_s": time.perf_counter() - t_loop,
         "env_step_ms": env_ms / max(steps, 1),
+        "infer_ms_mean": float(infer.mean()),
         "infer_ms_p50": float(np.percentile(infer, 50)),
         "infer_ms_p99": float(np.percentile(infer, 99)),
         "infer_calls": float(len(queue.infer_ms)),

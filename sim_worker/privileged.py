@@ -49,6 +49,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from agentic_exec.privileged import PackedPrivileged, PrivilegedLayout
+
 _CACHE_ATTRIBUTE = "_agentic_exec_privileged_index"
 
 
@@ -74,40 +76,38 @@ class _Index:
     #: constant entries (bboxes, site sizes), copied into every result.
     constants: dict[str, np.ndarray]
     model: object = None
+    #: Every entry's name and shape in result order; the constants' values flattened.
+    layout: PrivilegedLayout | None = None
+    constant_values: np.ndarray | None = None
 
 
-def privileged_state(env) -> dict[str, np.ndarray]:
-    """The privileged state of a LIBERO env as documented in the module docstring.
+def privileged_state(env) -> PackedPrivileged:
+    """The privileged state of a LIBERO env as documented in the module docstring, packed into
+    one fresh float32 vector in the index's fixed layout (`agentic_exec.privileged`), so it goes
+    on the wire without being gathered entry by entry.
 
-    `env` is the raw `BDDLBaseDomain` (not the OffScreenRenderEnv wrapper). The returned
-    arrays are fresh copies, safe to keep after the next step.
+    `env` is the raw `BDDLBaseDomain` (not the OffScreenRenderEnv wrapper). The result is a
+    fresh, read-only copy, safe to keep after the next step.
     """
     index = getattr(env, _CACHE_ATTRIBUTE, None)
     if index is None or index.sim is not env.sim:
         index = _build_index(env)
         setattr(env, _CACHE_ATTRIBUTE, index)
     data = env.sim.data._data
-    out: dict[str, np.ndarray] = dict(index.constants)
-
-    body_pos = data.xpos[index.body_ids].astype(np.float32)
-    # MuJoCo stores wxyz; roll to xyzw to match robosuite's observation convention.
-    body_quat = data.xquat[index.body_ids][:, [1, 2, 3, 0]].astype(np.float32)
-    out.update(zip(index.body_pos_keys, body_pos, strict=True))
-    out.update(zip(index.body_quat_keys, body_quat, strict=True))
-
+    # In the layout's order (_build_index): constants, body poses, site poses, joint entries.
+    # MuJoCo stores quaternions wxyz; roll to xyzw to match robosuite's observation convention.
+    blocks = [index.constant_values, data.xpos[index.body_ids], data.xquat[index.body_ids][:, [1, 2, 3, 0]]]
     if index.site_names:
-        out.update(zip(index.site_pos_keys, data.site_xpos[index.site_ids].astype(np.float32), strict=True))
-        site_quat = _mat_to_quat_xyzw(data.site_xmat[index.site_ids].reshape(-1, 3, 3)).astype(np.float32)
-        out.update(zip(index.site_quat_keys, site_quat, strict=True))
-
-    for key, addresses in index.joint_addresses.items():
-        out[key] = data.qpos[addresses].astype(np.float32)
+        blocks += [data.site_xpos[index.site_ids], _mat_to_quat_xyzw(data.site_xmat[index.site_ids].reshape(-1, 3, 3))]
+    blocks += [data.qpos[addresses] for addresses in index.joint_addresses.values()]
     for name, joint_ids in index.joint_ids.items():
-        out[f"{name}/joint_axes"] = data.xaxis[joint_ids].astype(np.float32)
-        out[f"{name}/joint_anchors"] = data.xanchor[joint_ids].astype(np.float32)
-        out[f"{name}/joint_parts"] = np.stack([_world_box(data, index.model, g) for g in index.part_geoms[name]])
-        out[f"{name}/joint_handles"] = np.stack([_world_box(data, index.model, [g]) for g in index.handle_geoms[name]])
-    return out
+        blocks += [
+            data.xaxis[joint_ids],
+            data.xanchor[joint_ids],
+            np.stack([_world_box(data, index.model, g) for g in index.part_geoms[name]]),
+            np.stack([_world_box(data, index.model, [g]) for g in index.handle_geoms[name]]),
+        ]
+    return PackedPrivileged(np.concatenate([block.ravel() for block in blocks], dtype=np.float32), index.layout)
 
 
 _SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
@@ -224,23 +224,37 @@ def _build_index(env) -> _Index:
             if positions:
                 constants[f"{site_name}/joint_index"] = np.array(positions, dtype=np.float32)
 
-    for value in constants.values():
-        value.setflags(write=False)
+    body_pos_keys = [f"{name}/pos" for name in body_names]
+    body_quat_keys = [f"{name}/quat" for name in body_names]
+    site_pos_keys = [f"{name}/pos" for name in site_names]
+    site_quat_keys = [f"{name}/quat" for name in site_names]
+    entries = [(key, value.shape) for key, value in constants.items()]
+    entries += [(key, (3,)) for key in body_pos_keys] + [(key, (4,)) for key in body_quat_keys]
+    entries += [(key, (3,)) for key in site_pos_keys] + [(key, (4,)) for key in site_quat_keys]
+    entries += [(key, addresses.shape) for key, addresses in joint_addresses.items()]
+    for name, ids in joint_ids.items():
+        n = len(ids)
+        entries += [(f"{name}/joint_axes", (n, 3)), (f"{name}/joint_anchors", (n, 3))]
+        entries += [(f"{name}/joint_parts", (len(part_geoms[name]), 6))]
+        entries += [(f"{name}/joint_handles", (len(handle_geoms[name]), 6))]
+    values = [np.asarray(v, dtype=np.float32).ravel() for v in constants.values()]
     return _Index(
         sim=env.sim,
         body_ids=body_ids,
-        body_pos_keys=[f"{name}/pos" for name in body_names],
-        body_quat_keys=[f"{name}/quat" for name in body_names],
+        body_pos_keys=body_pos_keys,
+        body_quat_keys=body_quat_keys,
         site_names=site_names,
         site_ids=np.array(site_ids, dtype=np.int64),
-        site_pos_keys=[f"{name}/pos" for name in site_names],
-        site_quat_keys=[f"{name}/quat" for name in site_names],
+        site_pos_keys=site_pos_keys,
+        site_quat_keys=site_quat_keys,
         joint_addresses=joint_addresses,
         joint_ids=joint_ids,
         part_geoms=part_geoms,
         handle_geoms=handle_geoms,
         constants=constants,
         model=model,
+        layout=PrivilegedLayout(tuple(entries)),
+        constant_values=np.concatenate(values) if values else np.zeros(0, np.float32),
     )
 
 

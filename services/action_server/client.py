@@ -381,7 +381,10 @@ class RemoteBackend(PolicyBackend):
             return self.client.infer(obs)
         request_id = next(self.client._ids)
         request = action_server_pb2.InferRequest(request_id=request_id)
-        request.observation.CopyFrom(_as_proto(obs))
+        if isinstance(obs, observation_pb2.Observation):
+            request.observation.CopyFrom(obs)
+        else:
+            observation_to_proto(obs, into=request.observation)
         try:
             response = self.stream.call(request)
         except grpc.RpcError as exc:

@@ -8,6 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agentic_exec.observation import observation_from_proto, observation_to_proto
+from agentic_exec.privileged import PackedPrivileged
 from services.action_server.backend import BackendError
 from services.backends.scripted.backend import ScriptedBackend
 from sim_worker.disturbance import DisturbanceConfig
@@ -44,6 +46,24 @@ def test_privileged_state_is_documented_float32_and_matches_the_simulator(spatia
     bowl = raw.sim.data.body_xpos[raw.obj_body_id["akita_black_bowl_1"]]
     assert np.allclose(state["akita_black_bowl_1/pos"], bowl, atol=1e-6)
     assert privileged_state(raw).keys() == state.keys()
+    xyzw = raw.sim.data.body_xquat[raw.obj_body_id["akita_black_bowl_1"]][[1, 2, 3, 0]]
+    assert np.allclose(state["akita_black_bowl_1/quat"], xyzw, atol=1e-6)
+
+
+def test_privileged_state_is_packed_fresh_every_step_and_travels_as_that_vector(spatial_env):
+    first, _ = spatial_env.reset(options={"init_state": 0})
+    packed = first.privileged
+    assert isinstance(packed, PackedPrivileged) and packed.flat.dtype == np.float32
+    before = packed.flat.copy()
+    second, *_ = spatial_env.step(np.array([0.5, 0, 0, 0, 0, 0, -1.0]))
+    np.testing.assert_array_equal(packed.flat, before)  # the next step did not write into it
+    assert second.privileged.layout is packed.layout and not np.array_equal(second.privileged.flat, before)
+    wire = observation_to_proto(second)
+    assert wire.privileged_packed.data == second.privileged.flat.tobytes()
+    back = observation_from_proto(wire).privileged
+    assert list(back) == list(second.privileged)
+    for key in second.privileged:
+        np.testing.assert_array_equal(back[key], second.privileged[key])
 
 
 def test_noise_free_expert_solves_libero_spatial_task_0(spatial_env):
