@@ -107,8 +107,7 @@ class PackedPrivileged(Mapping):
         if not PrivilegedLayout.fits(values):
             return None
         arrays = {name: np.asarray(value, dtype=np.float32) for name, value in values.items()}
-        layout = PrivilegedLayout(tuple((name, array.shape) for name, array in arrays.items()))
-        return layout.pack(arrays)
+        return _layout_of(tuple((name, array.shape) for name, array in arrays.items())).pack(arrays)
 
     def __getitem__(self, name: str) -> np.ndarray:
         view = self._views.get(name)
@@ -128,3 +127,10 @@ class PackedPrivileged(Mapping):
 
     def __repr__(self) -> str:
         return f"PackedPrivileged({len(self)} entries, {self.layout.size} floats)"
+
+
+@functools.lru_cache(maxsize=64)
+def _layout_of(entries: tuple[tuple[str, tuple[int, ...]], ...]) -> PrivilegedLayout:
+    """One layout object per distinct set of entries: a sender of dicts sends the same entries
+    at every step of an episode."""
+    return PrivilegedLayout(entries)

@@ -1,9 +1,11 @@
-"""The privileged state on the wire: one packed tensor (what senders use) against one tensor per
-entry (the map form), for a real LIBERO scene's privileged state (~70 entries).
+"""The privileged state on the wire, for a real LIBERO scene's privileged state (~90 entries):
+one tensor per entry (the map form), one packed tensor gathered from a name -> array dict at
+every call, and the vector the worker's env builds packed (`agentic_exec.privileged`, what
+workers send).
 
-Times observation_to_proto -> SerializeToString -> FromString -> observation_from_proto per
-observation, both forms alternating so machine noise hits both alike, and the message size.
-Prints figures only; asserts nothing.
+Times observation_to_proto -> SerializeToString -> FromString -> observation_from_proto and a
+read of every entry per observation, the forms alternating so machine noise hits all alike, and
+the message size. Prints figures only; asserts nothing.
 
     python benchmarks/bench_privileged_codec.py --n 2000
 """
@@ -11,6 +13,7 @@ Prints figures only; asserts nothing.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import statistics
 import sys
@@ -33,11 +36,18 @@ def map_form(obs) -> observation_pb2.Observation:
     return message
 
 
+def dict_form(obs) -> observation_pb2.Observation:
+    """Packed, but gathered from a plain dict at every call (how senders packed before the env
+    built the vector)."""
+    return observation_to_proto(dataclasses.replace(obs, privileged=dict(obs.privileged)))
+
+
 def time_form(obs, encode, n: int) -> float:
     t0 = time.perf_counter()
     for _ in range(n):
         wire = observation_pb2.Observation.FromString(encode(obs).SerializeToString())
-        observation_from_proto(wire)
+        for _value in observation_from_proto(wire).privileged.values():
+            pass
     return (time.perf_counter() - t0) / n * 1e6
 
 
@@ -54,15 +64,21 @@ def main() -> int:
     env = LiberoEnv(LiberoEnvConfig(args.suite, args.task, privileged=True))
     obs, _ = env.reset(seed=0, options={"init_state": 0, "episode_id": "bench"})
     env.close()
-    forms = {"map (one tensor per entry)": map_form, "packed (one tensor)": observation_to_proto}
+    forms = {
+        "map (one tensor per entry)": map_form,
+        "packed from a dict": dict_form,
+        "packed by the env": observation_to_proto,
+    }
     times: dict[str, list[float]] = {name: [] for name in forms}
     for _ in range(args.rounds):
         for name, encode in forms.items():
             times[name].append(time_form(obs, encode, args.n))
     print(f"\nprivileged state of {args.suite} task {args.task}: {len(obs.privileged)} entries")
-    print(f"{'form':<30}{'bytes':>8}{'us/obs (median)':>18}")
+    print(f"{'form':<30}{'bytes':>8}{'us/obs (median)':>18}{'ratio':>8}")
+    base = statistics.median(times["packed by the env"])
     for name, encode in forms.items():
-        print(f"{name:<30}{encode(obs).ByteSize():>8}{statistics.median(times[name]):>18.1f}")
+        median = statistics.median(times[name])
+        print(f"{name:<30}{encode(obs).ByteSize():>8}{median:>18.1f}{median / base:>8.2f}")
     return 0
 
 

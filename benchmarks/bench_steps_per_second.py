@@ -3,13 +3,15 @@ the gRPC action server running in its own process (target: >= 0.90 of in process
 loop with a gRPC supervisor (always-execute, so the episodes stay identical; target >= 0.85).
 
 The gRPC arms: "gRPC" is RemoteBackend as workers use it (one reused InferStream), "gRPC unary"
-one unary Infer per step (how it called before). `infer p50` is the median per-episode p50 of
-the policy call as the episode loop times it (ActionQueue).
+one unary Infer per step (how it called before).
 
-Both arms run the same episodes (same task, initial states and seeds) on one env, alternating
-arm by arm so machine noise hits both alike. Prints figures and the ratio; asserts nothing.
+Every episode (task, initial state, seed) is run by every arm back to back, in an order that
+rotates from episode to episode, so the machine's drift hits all arms alike; the ratio's 95%
+interval is a bootstrap over those episodes. Where the time goes, per arm: the env's step
+(physics, observation), the policy call as the episode loop times it (ActionQueue; mean per call
+and the median of the per-episode p50) and the rest of the loop. Prints figures; asserts nothing.
 
-    python benchmarks/bench_steps_per_second.py --episodes 6 --backend scripted
+    python benchmarks/bench_steps_per_second.py --episodes 6 --rounds 2 --backend scripted
 """
 
 from __future__ import annotations
@@ -20,6 +22,9 @@ import statistics
 import sys
 import time
 from dataclasses import dataclass, field
+
+import numpy as np
+from tqdm import tqdm
 
 from agentic_exec.processes import server_process
 from services.action_server.backend import create_backend
@@ -55,19 +60,31 @@ class Tally:
         return self.steps / self.seconds
 
 
-def run_arm(env, source, specs, tally: Tally, supervisor=None) -> None:
-    for spec in specs:
-        t0 = time.perf_counter()
-        record = run_episode(env, source, spec, DisturbanceConfig(), supervisor=supervisor)
-        tally.add(record, time.perf_counter() - t0)
+def run_one(env, source, spec, tally: Tally, supervisor=None) -> tuple[int, float]:
+    t0 = time.perf_counter()
+    record = run_episode(env, source, spec, DisturbanceConfig(), supervisor=supervisor)
+    seconds = time.perf_counter() - t0
+    tally.add(record, seconds)
+    return record.steps, seconds
+
+
+def ratio_interval(units: list[dict[str, tuple[int, float]]], arm: str, base: str, draws: int = 2000) -> tuple:
+    """95% bootstrap interval of rate(arm) / rate(base) over the paired episodes `units`."""
+    rng = np.random.default_rng(0)
+    ratios = []
+    for _ in range(draws):
+        picked = [units[i] for i in rng.integers(0, len(units), len(units))]
+        rate = {name: sum(u[name][0] for u in picked) / sum(u[name][1] for u in picked) for name in (arm, base)}
+        ratios.append(rate[arm] / rate[base])
+    return tuple(np.percentile(ratios, [2.5, 97.5]))
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", default="libero_spatial")
     parser.add_argument("--task", type=int, default=0)
-    parser.add_argument("--episodes", type=int, default=6, help="episodes per arm and round")
-    parser.add_argument("--rounds", type=int, default=2, help="alternations of the two arms")
+    parser.add_argument("--episodes", type=int, default=6, help="initial states (episodes per arm and round)")
+    parser.add_argument("--rounds", type=int, default=2, help="times each episode is run by every arm")
     parser.add_argument("--backend", default="scripted")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -91,11 +108,16 @@ def main() -> int:
         }
         specs = [EpisodeSpec(args.suite, args.task, i, 1000 + i) for i in range(args.episodes)]
         for source, supervisor in arms.values():  # warm-up: numba JIT and first-call costs
-            run_arm(env, source, specs[:1], Tally(), supervisor)
+            run_one(env, source, specs[0], Tally(), supervisor)
         tallies = {name: Tally() for name in arms}
-        for _ in range(args.rounds):
-            for name, (source, supervisor) in arms.items():
-                run_arm(env, source, specs, tallies[name], supervisor)
+        names = list(arms)
+        units: list[dict[str, tuple[int, float]]] = []
+        for k, spec in enumerate(tqdm([s for _ in range(args.rounds) for s in specs], desc="episodes", unit="ep")):
+            unit = {}
+            for name in names[k % len(names) :] + names[: k % len(names)]:
+                source, supervisor = arms[name]
+                unit[name] = run_one(env, source, spec, tallies[name], supervisor)
+            units.append(unit)
         remote.close()
         unary.close()
         link.close()
@@ -103,16 +125,18 @@ def main() -> int:
     base = tallies["in-process"]
     print(
         f"\nsteps/s, {args.suite} task {args.task}, backend {args.backend}, "
-        f"{args.rounds}x{args.episodes} episodes per arm"
+        f"{args.rounds}x{args.episodes} episodes per arm, paired"
     )
     print(
-        f"{'arm':<18}{'steps':>7}{'seconds':>9}{'steps/s':>9}{'ratio':>7}"
+        f"{'arm':<18}{'steps':>7}{'seconds':>9}{'steps/s':>9}{'ratio':>7}{'95% CI':>16}"
         f"{'env ms/step':>13}{'infer ms/call':>15}{'p50':>7}{'rest ms/step':>14}"
     )
     for name, t in tallies.items():
         rest = (t.seconds - t.env_s - t.infer_s) / t.steps * 1e3
+        low, high = ratio_interval(units, name, "in-process")
         print(
             f"{name:<18}{t.steps:>7}{t.seconds:>9.2f}{t.rate:>9.1f}{t.rate / base.rate:>7.3f}"
+            f"{f'[{low:.3f}, {high:.3f}]':>16}"
             f"{t.env_s / t.steps * 1e3:>13.3f}{t.infer_s / t.calls * 1e3:>15.3f}"
             f"{statistics.median(t.infer_p50):>7.3f}{rest:>14.3f}"
         )

@@ -1,9 +1,10 @@
 """Privileged simulator state for state-based experts (the `scripted` backend).
 
 `privileged_state(env)` reads the raw LIBERO env (`OffScreenRenderEnv(...).env`, a
-`BDDLBaseDomain`) and returns float32 arrays keyed by name. The simulation worker calls it
-every step and puts the result into `Observation.privileged`; a visuomotor policy never
-sees it.
+`BDDLBaseDomain`) and returns float32 arrays keyed by name, packed into one vector
+(`agentic_exec.privileged.PackedPrivileged`, a read-only mapping) so it goes on the wire as one
+tensor without being gathered. The simulation worker calls it every step and puts the result
+into `Observation.privileged`; a visuomotor policy never sees it.
 
 Keys (all float32, world frame, metres / radians; quaternions are (x, y, z, w) like the
 rest of the observation):
@@ -36,9 +37,10 @@ rest of the observation):
   checks use.
 
 Cost: ids, joint addresses, the geoms of each moving part, handle choices and the constant
-arrays are computed once per MjSim and cached on the env object; a call is then a few
-fancy-indexed reads plus the world boxes of the moving parts (about 0.3 ms for the
-libero_goal scene with a three-drawer cabinet and a stove, against ~30 ms per `env.step`).
+arrays, and the layout of the packed vector, are computed once per MjSim and cached on the env
+object; a call is then a few fancy-indexed reads plus the world boxes of the moving parts,
+written into the vector in one concatenation (0.23-0.24 ms for libero_spatial 0 and
+libero_goal 0 with a three-drawer cabinet and a stove, against ~6 ms per `env.step`).
 The cache is rebuilt when LIBERO replaces the MjSim (hard reset).
 """
 
