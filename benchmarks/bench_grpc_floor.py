@@ -1,7 +1,9 @@
-"""The floor under any policy call through gRPC on this machine: the round trip of an echo
-(no policy, no decoding) of an Infer-sized message (4.3 KB) between two Python processes on
-loopback, with the caller busy for `--gap-ms` of CPU between calls as a worker is with its
-physics step (a loop that calls back to back keeps both processes hot and measures less).
+"""The floor under any policy call through gRPC on this machine: the round trip of a bare
+exchange (no policy, no decoding) of Infer-sized messages (a 4.3 KB request, a 128 B reply)
+between two Python processes on loopback, with the caller busy for `--gap-ms` of CPU between
+calls as a worker is with its physics step (a loop that calls back to back keeps both processes
+hot and measures less). bench_steps_per_second.py runs the same exchange inside the episode loop
+(its "in-process + bare gRPC" arm).
 
 Arms: the server is grpcio's thread-pool server or its asyncio server; the client streams with
 the blocking API (a reused stream fed from a queue, as RemoteBackend does) or with the asyncio
@@ -26,6 +28,7 @@ from concurrent import futures
 import grpc
 
 PAYLOAD = b"x" * 4300
+REPLY_BYTES = 128
 METHOD = "/bench.Echo/Stream"
 
 
@@ -33,18 +36,19 @@ def _identity(message: bytes) -> bytes:
     return message
 
 
-def _echo(requests, context):
-    yield from requests
+def _bare(requests, context):
+    for request in requests:
+        yield request[:REPLY_BYTES]
 
 
-async def _aecho(requests, context):
+async def _abare(requests, context):
     async for request in requests:
-        yield request
+        yield request[:REPLY_BYTES]
 
 
 def serve(kind: str, port_file: str) -> None:
-    """Run an echo server of `kind` ("thread-pool" or "asyncio") on a free port; write the port."""
-    handler = grpc.stream_stream_rpc_method_handler(_aecho if kind == "asyncio" else _echo, _identity, _identity)
+    """Run a bare server of `kind` ("thread-pool" or "asyncio") on a free port; write the port."""
+    handler = grpc.stream_stream_rpc_method_handler(_abare if kind == "asyncio" else _bare, _identity, _identity)
     handlers = (grpc.method_handlers_generic_handler("bench.Echo", {"Stream": handler}),)
     if kind == "thread-pool":
         server = grpc.server(futures.ThreadPoolExecutor(8))
@@ -69,6 +73,7 @@ def serve(kind: str, port_file: str) -> None:
 
 
 def start(kind: str, port_file: str) -> tuple[subprocess.Popen, str]:
+    """Start a bare server of `kind` in its own process; (the process, "127.0.0.1:PORT")."""
     proc = subprocess.Popen([sys.executable, __file__, "--serve", kind, "--port-file", port_file])
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -81,16 +86,18 @@ def start(kind: str, port_file: str) -> tuple[subprocess.Popen, str]:
             pass
         time.sleep(0.05)
     proc.kill()
-    raise SystemExit(f"echo server ({kind}) did not start within 30 s")
+    raise SystemExit(f"bare server ({kind}) did not start within 30 s")
 
 
-def blocking_client(target: str):
+def blocking_client(target: str, payload: bytes = PAYLOAD):
+    """A call(message=payload) -> reply over one reused stream, fed from a queue as RemoteBackend
+    feeds its InferStream."""
     channel = grpc.insecure_channel(target)
     requests: queue.SimpleQueue = queue.SimpleQueue()
     replies = channel.stream_stream(METHOD)(iter(requests.get, None))
 
-    def call() -> bytes:
-        requests.put(PAYLOAD)
+    def call(message: bytes = payload) -> bytes:
+        requests.put(message)
         return next(replies)
 
     return call
@@ -157,7 +164,7 @@ def main() -> int:
         finally:
             for proc in servers:
                 proc.kill()
-    print(f"\necho round trip, {len(PAYLOAD)} B each way, {args.gap_ms} ms of caller CPU between calls")
+    print(f"\nround trip, {len(PAYLOAD)} B out, {REPLY_BYTES} B back, {args.gap_ms} ms of caller CPU between calls")
     print(f"{'arm':<38}{'mean us':>9}   per round")
     for name, means in results.items():
         print(f"{name:<38}{statistics.mean(means):>9.0f}   {', '.join(f'{m:.0f}' for m in means)}")

@@ -3,7 +3,10 @@ the gRPC action server running in its own process (target: >= 0.90 of in process
 loop with a gRPC supervisor (always-execute, so the episodes stay identical; target >= 0.85).
 
 The gRPC arms: "gRPC" is RemoteBackend as workers use it (one reused InferStream), "gRPC unary"
-one unary Infer per step (how it called before).
+one unary Infer per step (how it called before). "in-process + bare gRPC" is the floor under any
+remote policy here: the policy runs in process, and each call also encodes its request as
+RemoteBackend does and makes the round trip to a server that does nothing but answer 128 bytes
+(bench_grpc_floor.py); what a real action server costs beyond that floor is its own overhead.
 
 Every episode (task, initial state, seed) is run by every arm back to back, in an order that
 rotates from episode to episode, so the machine's drift hits all arms alike; the ratio's 95%
@@ -20,13 +23,18 @@ import argparse
 import logging
 import statistics
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 
+import bench_grpc_floor
 import numpy as np
 from tqdm import tqdm
 
+from agentic_exec.observation import observation_to_proto
+from agentic_exec.policy import PolicyBackend
 from agentic_exec.processes import server_process
+from agentic_exec.v1 import action_server_pb2
 from services.action_server.backend import create_backend
 from services.action_server.client import RemoteBackend
 from sim_worker.disturbance import DisturbanceConfig
@@ -58,6 +66,26 @@ class Tally:
     @property
     def rate(self) -> float:
         return self.steps / self.seconds
+
+
+class BareRoundTrip(PolicyBackend):
+    """`backend` in process, plus, per call, the round trip of its encoded request to a bare
+    server (`call(bytes) -> bytes`, bench_grpc_floor.blocking_client)."""
+
+    def __init__(self, backend: PolicyBackend, call) -> None:
+        self.backend, self.call = backend, call
+
+    def metadata(self):
+        return self.backend.metadata()
+
+    def reset(self, episode_id: str, task_id: str, seed: int = 0) -> None:
+        self.backend.reset(episode_id, task_id, seed)
+
+    def infer(self, obs):
+        request = action_server_pb2.InferRequest(request_id=1)
+        observation_to_proto(obs, into=request.observation)
+        self.call(request.SerializeToString())
+        return self.backend.infer(obs)
 
 
 def run_one(env, source, spec, tally: Tally, supervisor=None) -> tuple[int, float]:
@@ -95,13 +123,16 @@ def main() -> int:
         LiberoEnvConfig(args.suite, args.task, cameras=dict(meta.cameras), privileged=meta.requires_privileged_state)
     )
     with (
+        tempfile.TemporaryDirectory() as tmp,
         server_process("serve", "--backend", args.backend, "--port", "0") as target,
         server_process("supervise", "--policy", "always-execute", "--port", "0", "--no-rest") as supervised,
     ):
+        bare, bare_target = bench_grpc_floor.start("thread-pool", f"{tmp}/bare.port")
         local, remote, unary = backend, RemoteBackend(target), RemoteBackend(target, stream=False)
         link = SupervisorLink(supervised)
         arms = {
             "in-process": (local, None),
+            "in-process + bare gRPC": (BareRoundTrip(local, bench_grpc_floor.blocking_client(bare_target)), None),
             "gRPC": (remote, None),
             "gRPC unary": (unary, None),
             "gRPC+supervisor": (remote, link),
@@ -121,6 +152,7 @@ def main() -> int:
         remote.close()
         unary.close()
         link.close()
+        bare.kill()
     env.close()
     base = tallies["in-process"]
     print(
@@ -128,14 +160,14 @@ def main() -> int:
         f"{args.rounds}x{args.episodes} episodes per arm, paired"
     )
     print(
-        f"{'arm':<18}{'steps':>7}{'seconds':>9}{'steps/s':>9}{'ratio':>7}{'95% CI':>16}"
+        f"{'arm':<24}{'steps':>7}{'seconds':>9}{'steps/s':>9}{'ratio':>7}{'95% CI':>16}"
         f"{'env ms/step':>13}{'infer ms/call':>15}{'p50':>7}{'rest ms/step':>14}"
     )
     for name, t in tallies.items():
         rest = (t.seconds - t.env_s - t.infer_s) / t.steps * 1e3
         low, high = ratio_interval(units, name, "in-process")
         print(
-            f"{name:<18}{t.steps:>7}{t.seconds:>9.2f}{t.rate:>9.1f}{t.rate / base.rate:>7.3f}"
+            f"{name:<24}{t.steps:>7}{t.seconds:>9.2f}{t.rate:>9.1f}{t.rate / base.rate:>7.3f}"
             f"{f'[{low:.3f}, {high:.3f}]':>16}"
             f"{t.env_s / t.steps * 1e3:>13.3f}{t.infer_s / t.calls * 1e3:>15.3f}"
             f"{statistics.median(t.infer_p50):>7.3f}{rest:>14.3f}"
