@@ -1,9 +1,12 @@
 """The worker's side of supervision: one Supervise stream per episode, and the rollback that
 carries out a RETRY or REPAIR directive.
 
-The worker streams a StepRecord for every control step without waiting; only after every
-K-th nominal step does it block for the Directive the supervisor owes it, so there is one
-round trip per decision, not per step.
+The worker records every control step and sends the records of a decision interval together,
+in one StepRecords message with the K-th nominal step that ends it; only then does it block for
+the Directive the supervisor owes it. So there is one message and one round trip per decision,
+not per step (fewer messages and thread wake-ups in both processes; the supervisor's view of
+the episode, e.g. on the live page, lags by at most one interval). Recovery steps wait for the
+next decision step, or the episode's end.
 """
 
 from __future__ import annotations
@@ -148,6 +151,15 @@ class EpisodeStream:
         )
         self._stream.send(supervisor_pb2.WorkerMessage(start=start))
         self._closed = False
+        self._pending: list[supervisor_pb2.StepRecord] = []
+
+    def _flush(self) -> None:
+        """Send the records held since the last decision, in one message."""
+        if len(self._pending) == 1:
+            self._stream.send(supervisor_pb2.WorkerMessage(step=self._pending[0]))
+        elif self._pending:
+            self._stream.send(supervisor_pb2.WorkerMessage(steps=supervisor_pb2.StepRecords(records=self._pending)))
+        self._pending = []
 
     def step(
         self,
@@ -159,7 +171,8 @@ class EpisodeStream:
         privileged=None,
         oracle: OracleFacts | None = None,
     ) -> Directive | None:
-        """Send one step; after every K-th nominal step, wait for and return its Directive.
+        """Record one step; after every K-th nominal step, send the records held since the last
+        decision and wait for and return its Directive.
         `privileged` (the critic's vector, training only) is sent with nominal steps that end a
         decision interval and, as the final state, with every step (the supervisor keeps the last).
         `oracle` (the oracle supervisor's facts, a diagnostic) goes with the record when given."""
@@ -174,12 +187,13 @@ class EpisodeStream:
             record.privileged.CopyFrom(encode_tensor(np.asarray(privileged, dtype=np.float32)))
         if oracle is not None:
             record.oracle.CopyFrom(supervisor_pb2.OracleFacts(**asdict(oracle)))
-        self._stream.send(supervisor_pb2.WorkerMessage(step=record))
+        self._pending.append(record)
         if recovery:
             return None
         self.nominal += 1
         if self.nominal % self.interval:
             return None
+        self._flush()
         try:
             reply = self._stream.receive(timeout=self.link.timeout_s)
         except queue.Empty:
@@ -199,6 +213,7 @@ class EpisodeStream:
         """Report the outcome and half-close the stream."""
         if self._closed:
             return
+        self._flush()
         self._stream.send(supervisor_pb2.WorkerMessage(end=supervisor_pb2.EpisodeEnd(success=success, reason=reason)))
         self._closed = True
         self._stream.close(wait_s=self.link.timeout_s)

@@ -1,8 +1,9 @@
 from agentic_exec.v1 import tensor_pb2 as _tensor_pb2
+from google.protobuf.internal import containers as _containers
 from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from collections.abc import Mapping as _Mapping
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
@@ -19,14 +20,22 @@ REPAIR: ExecutionMode
 RESET: ExecutionMode
 
 class WorkerMessage(_message.Message):
-    __slots__ = ("start", "step", "end")
+    __slots__ = ("start", "step", "end", "steps")
     START_FIELD_NUMBER: _ClassVar[int]
     STEP_FIELD_NUMBER: _ClassVar[int]
     END_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
     start: EpisodeStart
     step: StepRecord
     end: EpisodeEnd
-    def __init__(self, start: _Optional[_Union[EpisodeStart, _Mapping]] = ..., step: _Optional[_Union[StepRecord, _Mapping]] = ..., end: _Optional[_Union[EpisodeEnd, _Mapping]] = ...) -> None: ...
+    steps: StepRecords
+    def __init__(self, start: _Optional[_Union[EpisodeStart, _Mapping]] = ..., step: _Optional[_Union[StepRecord, _Mapping]] = ..., end: _Optional[_Union[EpisodeEnd, _Mapping]] = ..., steps: _Optional[_Union[StepRecords, _Mapping]] = ...) -> None: ...
+
+class StepRecords(_message.Message):
+    __slots__ = ("records",)
+    RECORDS_FIELD_NUMBER: _ClassVar[int]
+    records: _containers.RepeatedCompositeFieldContainer[StepRecord]
+    def __init__(self, records: _Optional[_Iterable[_Union[StepRecord, _Mapping]]] = ...) -> None: ...
 
 class EpisodeStart(_message.Message):
     __slots__ = ("episode_id", "task_id", "low_level_policy", "explore", "seed", "worker_id", "sequence")

@@ -55,7 +55,9 @@ class SupervisorServicer:
         """One stream per episode. The worker sends EpisodeStart, then a StepRecord for every
         control step (nominal and recovery), then EpisodeEnd. After every K-th nominal step the
         supervisor answers with exactly one Directive and sends nothing otherwise, so the worker
-        waits for a reply only at decision steps. A malformed or out-of-order message ends the
+        waits for a reply only at decision steps. Consecutive records may travel together in one
+        StepRecords message (the worker sends a decision interval's records with the step that
+        ends it); they are handled exactly as the same records sent one by one. A malformed or out-of-order message ends the
         stream with INVALID_ARGUMENT; the session is freed when the stream ends or is cancelled.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)

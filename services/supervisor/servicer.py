@@ -109,14 +109,16 @@ class SupervisorServicer(supervisor_pb2_grpc.SupervisorServicer):
             for message in request_iterator:
                 received = time.perf_counter()
                 kind = message.WhichOneof("kind")
-                if kind == "step":
-                    if session is None:
-                        raise SessionError(f"step {message.step.step} before EpisodeStart")
-                    decision = session.step(step_from_proto(message.step), received_at=received)
-                    if decision is not None:
-                        directive = directive_from_decision(decision)
-                        self.registry.record_decision(decision.mode, (time.perf_counter() - received) * 1000.0)
-                        yield directive
+                if kind in ("step", "steps"):
+                    records = [message.step] if kind == "step" else message.steps.records
+                    for record in records:
+                        if session is None:
+                            raise SessionError(f"step {record.step} before EpisodeStart")
+                        decision = session.step(step_from_proto(record), received_at=received)
+                        if decision is not None:
+                            directive = directive_from_decision(decision)
+                            self.registry.record_decision(decision.mode, (time.perf_counter() - received) * 1000.0)
+                            yield directive
                 elif kind == "start":
                     if session is not None:
                         raise SessionError(f"second EpisodeStart on the stream of {session.episode_id!r}")
@@ -138,7 +140,7 @@ class SupervisorServicer(supervisor_pb2_grpc.SupervisorServicer):
                         raise SessionError(f"second EpisodeEnd for {session.episode_id!r}")
                     self.registry.close(session, "finished", message.end.success, message.end.reason)
                 else:
-                    raise SessionError("empty WorkerMessage (none of start, step, end is set)")
+                    raise SessionError("empty WorkerMessage (none of start, step, steps, end is set)")
         except (SessionError, TensorError) as exc:
             _release("error", str(exc))
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))

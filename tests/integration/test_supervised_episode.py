@@ -72,3 +72,38 @@ def test_always_execute_never_intervenes(loop):
     nominal = record.steps
     assert stats["decisions"]["EXECUTE"] == nominal // 5  # one decision every K=5 nominal steps
     assert np.all(np.abs(record.actions) <= 1.0)
+
+
+def test_the_worker_sends_its_records_once_per_decision_interval(loop):
+    env, source, refs = loop
+    supervisor = start_supervisor(SupervisorSettings(port=0, rest_port=None, policy="threshold", references_dir=refs))
+    link = SupervisorLink(f"127.0.0.1:{supervisor.port}")
+    sent: list[tuple[str, int]] = []  # (message kind, records in it) after EpisodeStart
+    opened = link.open
+
+    def open_counting(*args, **kwargs):
+        stream = opened(*args, **kwargs)
+        send = stream._stream.send
+
+        def counting(message):
+            kind = message.WhichOneof("kind")
+            sent.append((kind, len(message.steps.records) if kind == "steps" else int(kind == "step")))
+            send(message)
+
+        stream._stream.send = counting
+        return stream
+
+    link.open = open_counting
+    spec = EpisodeSpec("libero_spatial", 0, 0, seed=3)
+    try:
+        record = run_episode(env, source, spec, DisturbanceConfig(enabled=True, window=(40 / 220, 40 / 220)), link)
+        snapshot = supervisor.registry.snapshot(spec.episode_id)
+    finally:
+        link.close()
+        supervisor.stop(0)
+    nominal = record.steps - int(record.recovery.sum())
+    assert record.recovery.sum() > 0  # the rollbacks' steps are among the batched records
+    assert sent[-1] == ("end", 0) and all(kind in ("step", "steps") for kind, _ in sent[:-1])
+    assert sum(n for _, n in sent) == record.steps == snapshot.steps  # every record arrived, once
+    assert len(sent) - 1 <= nominal // link.decision_interval + 1  # one message per interval
+    assert snapshot.decisions_made == nominal // link.decision_interval

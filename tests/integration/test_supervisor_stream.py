@@ -152,6 +152,35 @@ def test_recovery_steps_do_not_count(stub):
     assert [d.step for d in directives] == [nominal[n - 1] for n in (5, 10, 15, 20, 25)]
 
 
+def test_records_batched_in_one_message_are_handled_as_sent_one_by_one(stub, supervisor):
+    recovery = {3, 4, 12}
+    one_by_one = _run_episode(stub, "unbatched", 30, recovery_at=recovery)
+
+    def batched():
+        yield start_msg("batched")
+        batch = []
+        for step in range(30):
+            batch.append(step_msg(step, recovery=step in recovery).step)
+            if len(batch) == 7 or step == 29:  # batches that straddle decision steps, too
+                yield pb.WorkerMessage(steps=pb.StepRecords(records=batch))
+                batch = []
+        yield end_msg()
+
+    directives = list(stub.Supervise(batched(), timeout=30))
+    assert [(d.nominal_step, d.step, d.mode) for d in directives] == [
+        (d.nominal_step, d.step, d.mode) for d in one_by_one
+    ]
+    assert [d.actor_observation.data for d in directives] == [d.actor_observation.data for d in one_by_one]
+    a, b = supervisor.registry.snapshot("unbatched"), supervisor.registry.snapshot("batched")
+    assert (b.status, b.steps, b.nominal_steps, b.decisions_made) == (
+        a.status,
+        a.steps,
+        a.nominal_steps,
+        a.decisions_made,
+    )
+    assert b.steps == 30 and b.decisions_made == len(directives) == 5
+
+
 def test_out_of_order_step_fails_only_its_own_stream(stub, supervisor):
     good = WorkerStream(stub)
     good.send(start_msg("good"))
@@ -184,6 +213,13 @@ def test_out_of_order_step_fails_only_its_own_stream(stub, supervisor):
         ([start_msg("shape"), step_msg(0, proprio_dim=15)], "step.proprio: shape [15], expected [16]"),
         ([start_msg(""), step_msg(0)], "episode_id is empty"),
         ([pb.WorkerMessage()], "empty WorkerMessage"),
+        (
+            [
+                start_msg("bad-batch"),
+                pb.WorkerMessage(steps=pb.StepRecords(records=[step_msg(0).step, step_msg(2).step])),
+            ],
+            "step 2 out of order, expected 1",
+        ),
         ([start_msg("after-end"), end_msg(), step_msg(0)], "after the episode finished"),
     ],
 )
