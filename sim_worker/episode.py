@@ -168,8 +168,9 @@ def run_episode(
     """Run one episode to success, the step budget or a RESET directive.
 
     With a supervisor, every control step goes to it (a decision interval's steps in one
-    message, `sim_worker.supervision`) and its directives are carried out: RETRY/REPAIR servo the end-effector to the target pose with the gripper open (these
-    recovery steps count toward the budget but not as nominal steps), after which the queued
+    message, `sim_worker.supervision`) and its directives are carried out: RETRY/REPAIR servo
+    the end-effector to the target pose with the gripper open (these recovery steps count
+    toward the budget but not as nominal steps), after which the queued
     low-level actions are dropped and the frozen policy's episode is Reset with a fresh attempt
     seed (`attempt_seed`); RESET ends the episode as a failure. The disturbance applies at its
     control steps, whatever runs then. `explore` asks the supervisor to sample modes (training);
