@@ -4,9 +4,9 @@ carries out a RETRY or REPAIR directive.
 The worker records every control step and sends the records of a decision interval together,
 in one StepRecords message with the K-th nominal step that ends it; only then does it block for
 the Directive the supervisor owes it. So there is one message and one round trip per decision,
-not per step (fewer messages and thread wake-ups in both processes; the supervisor's view of
-the episode, e.g. on the live page, lags by at most one interval). Recovery steps wait for the
-next decision step, or the episode's end.
+not per step (fewer messages and thread wake-ups in both processes). Recovery steps wait for
+the next decision step, or the episode's end, so the supervisor's view of the episode (the live
+page included) lags by up to one interval, and through a rollback by the rollback as well.
 """
 
 from __future__ import annotations
