@@ -7,7 +7,8 @@ hot and measures less). bench_steps_per_second.py runs the same exchange inside 
 
 Arms: the server is grpcio's thread-pool server or its asyncio server; the client streams with
 the blocking API (a reused stream fed from a queue, as RemoteBackend does) or with the asyncio
-API driven from the caller's thread; the arms alternate round by round. Compare the result with
+API driven from the caller's thread; and, for scale, the same exchange over a plain socket pair
+between the same two kinds of process, without gRPC. The arms alternate round by round. Compare the result with
 `infer ms/call` of bench_steps_per_second.py minus the in-process call. Prints figures; asserts
 nothing.
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import queue
+import socket
 import statistics
 import subprocess
 import sys
@@ -70,6 +72,40 @@ def serve(kind: str, port_file: str) -> None:
         await server.wait_for_termination()
 
     asyncio.run(run())
+
+
+def _read_exactly(sock: socket.socket, n: int) -> bytes:
+    """`n` bytes from `sock`, or b"" when the peer closed it first."""
+    chunks, got = [], 0
+    while got < n:
+        chunk = sock.recv(n - got)
+        if not chunk:
+            return b""
+        chunks.append(chunk)
+        got += len(chunk)
+    return b"".join(chunks)
+
+
+def serve_socket(fd: int) -> None:
+    """Answer REPLY_BYTES to every length-prefixed message on the socket `fd`, until it closes."""
+    sock = socket.socket(fileno=fd)
+    while header := _read_exactly(sock, 4):
+        _read_exactly(sock, int.from_bytes(header, "little"))
+        sock.sendall(b"\0" * REPLY_BYTES)
+
+
+def socket_peer() -> tuple[subprocess.Popen, object]:
+    """(the process, call(message=PAYLOAD) -> reply): the same exchange over a socket pair."""
+    ours, theirs = socket.socketpair()
+    fd = theirs.fileno()
+    proc = subprocess.Popen([sys.executable, __file__, "--serve", "socket", "--fd", str(fd)], pass_fds=(fd,))
+    theirs.close()
+
+    def call(message: bytes = PAYLOAD) -> bytes:
+        ours.sendall(len(message).to_bytes(4, "little") + message)
+        return _read_exactly(ours, REPLY_BYTES)
+
+    return proc, call
 
 
 def start(kind: str, port_file: str) -> tuple[subprocess.Popen, str]:
@@ -141,9 +177,13 @@ def main() -> int:
     parser.add_argument("--calls", type=int, default=500, help="calls per arm and round")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--gap-ms", type=float, default=7.0, help="caller's CPU work between calls, ms")
-    parser.add_argument("--serve", choices=("thread-pool", "asyncio"), help=argparse.SUPPRESS)
+    parser.add_argument("--serve", choices=("thread-pool", "asyncio", "socket"), help=argparse.SUPPRESS)
     parser.add_argument("--port-file", help=argparse.SUPPRESS)
+    parser.add_argument("--fd", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.serve == "socket":
+        serve_socket(args.fd)
+        return 0
     if args.serve:
         serve(args.serve, args.port_file)
         return 0
@@ -157,6 +197,8 @@ def main() -> int:
                 servers.append(proc)
                 arms[f"{kind} server, blocking client"] = blocking_client(target)
                 arms[f"{kind} server, asyncio client"] = asyncio_client(target)
+            proc, arms["socket pair, no gRPC"] = socket_peer()
+            servers.append(proc)
             results: dict[str, list[float]] = {name: [] for name in arms}
             for _ in range(args.rounds):
                 for name, call in arms.items():

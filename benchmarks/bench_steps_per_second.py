@@ -7,6 +7,8 @@ one unary Infer per step (how it called before). "in-process + bare gRPC" is the
 remote policy here: the policy runs in process, and each call also encodes its request as
 RemoteBackend does and makes the round trip to a server that does nothing but answer 128 bytes
 (bench_grpc_floor.py); what a real action server costs beyond that floor is its own overhead.
+"in-process + socket" makes the same exchange over a plain socket pair instead, without gRPC:
+the part of the floor that is the two processes and the kernel.
 
 Every episode (task, initial state, seed) is run by every arm back to back, in an order that
 rotates from episode to episode, so the machine's drift hits all arms alike; the ratio's 95%
@@ -69,8 +71,8 @@ class Tally:
 
 
 class BareRoundTrip(PolicyBackend):
-    """`backend` in process, plus, per call, the round trip of its encoded request to a bare
-    server (`call(bytes) -> bytes`, bench_grpc_floor.blocking_client)."""
+    """`backend` in process, plus, per call, the round trip of its encoded request to a peer
+    that only answers (`call(bytes) -> bytes`: bench_grpc_floor.blocking_client, or .socket_peer)."""
 
     def __init__(self, backend: PolicyBackend, call) -> None:
         self.backend, self.call = backend, call
@@ -128,10 +130,12 @@ def main() -> int:
         server_process("supervise", "--policy", "always-execute", "--port", "0", "--no-rest") as supervised,
     ):
         bare, bare_target = bench_grpc_floor.start("thread-pool", f"{tmp}/bare.port")
+        peer, peer_call = bench_grpc_floor.socket_peer()
         local, remote, unary = backend, RemoteBackend(target), RemoteBackend(target, stream=False)
         link = SupervisorLink(supervised)
         arms = {
             "in-process": (local, None),
+            "in-process + socket": (BareRoundTrip(local, peer_call), None),
             "in-process + bare gRPC": (BareRoundTrip(local, bench_grpc_floor.blocking_client(bare_target)), None),
             "gRPC": (remote, None),
             "gRPC unary": (unary, None),
@@ -153,6 +157,7 @@ def main() -> int:
         unary.close()
         link.close()
         bare.kill()
+        peer.kill()
     env.close()
     base = tallies["in-process"]
     print(
