@@ -61,13 +61,14 @@ class _Index:
     """Everything about one MjSim that does not change from step to step."""
 
     sim: object
+    model: object
+    #: Every entry's name and shape, in the order privileged_state writes them.
+    layout: PrivilegedLayout
+    #: The constant entries (bboxes, site sizes, ...), flattened: the vector's first part.
+    constant_values: np.ndarray
     body_ids: np.ndarray
-    body_pos_keys: list[str]
-    body_quat_keys: list[str]
     site_names: list[str]
     site_ids: np.ndarray
-    site_pos_keys: list[str]
-    site_quat_keys: list[str]
     #: "<name>/joints" -> qpos addresses of its non-free joints.
     joint_addresses: dict[str, np.ndarray]
     #: "<name>" -> joint ids of its non-free joints (same order as its "/joints").
@@ -75,12 +76,6 @@ class _Index:
     #: "<name>" -> for each of those joints, the collision geoms it moves, and its handle geom.
     part_geoms: dict[str, list[np.ndarray]]
     handle_geoms: dict[str, np.ndarray]
-    #: constant entries (bboxes, site sizes), copied into every result.
-    constants: dict[str, np.ndarray]
-    model: object = None
-    #: Every entry's name and shape in result order; the constants' values flattened.
-    layout: PrivilegedLayout | None = None
-    constant_values: np.ndarray | None = None
 
 
 def privileged_state(env) -> PackedPrivileged:
@@ -226,13 +221,9 @@ def _build_index(env) -> _Index:
             if positions:
                 constants[f"{site_name}/joint_index"] = np.array(positions, dtype=np.float32)
 
-    body_pos_keys = [f"{name}/pos" for name in body_names]
-    body_quat_keys = [f"{name}/quat" for name in body_names]
-    site_pos_keys = [f"{name}/pos" for name in site_names]
-    site_quat_keys = [f"{name}/quat" for name in site_names]
     entries = [(key, value.shape) for key, value in constants.items()]
-    entries += [(key, (3,)) for key in body_pos_keys] + [(key, (4,)) for key in body_quat_keys]
-    entries += [(key, (3,)) for key in site_pos_keys] + [(key, (4,)) for key in site_quat_keys]
+    entries += [(f"{name}/pos", (3,)) for name in body_names] + [(f"{name}/quat", (4,)) for name in body_names]
+    entries += [(f"{name}/pos", (3,)) for name in site_names] + [(f"{name}/quat", (4,)) for name in site_names]
     entries += [(key, addresses.shape) for key, addresses in joint_addresses.items()]
     for name, ids in joint_ids.items():
         n = len(ids)
@@ -242,21 +233,16 @@ def _build_index(env) -> _Index:
     values = [np.asarray(v, dtype=np.float32).ravel() for v in constants.values()]
     return _Index(
         sim=env.sim,
+        model=model,
+        layout=PrivilegedLayout(tuple(entries)),
+        constant_values=np.concatenate(values) if values else np.zeros(0, np.float32),
         body_ids=body_ids,
-        body_pos_keys=body_pos_keys,
-        body_quat_keys=body_quat_keys,
         site_names=site_names,
         site_ids=np.array(site_ids, dtype=np.int64),
-        site_pos_keys=site_pos_keys,
-        site_quat_keys=site_quat_keys,
         joint_addresses=joint_addresses,
         joint_ids=joint_ids,
         part_geoms=part_geoms,
         handle_geoms=handle_geoms,
-        constants=constants,
-        model=model,
-        layout=PrivilegedLayout(tuple(entries)),
-        constant_values=np.concatenate(values) if values else np.zeros(0, np.float32),
     )
 
 
