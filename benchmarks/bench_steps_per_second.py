@@ -33,12 +33,10 @@ import bench_grpc_floor
 import numpy as np
 from tqdm import tqdm
 
-from agentic_exec.observation import observation_to_proto
 from agentic_exec.policy import PolicyBackend
 from agentic_exec.processes import server_process
-from agentic_exec.v1 import action_server_pb2
 from services.action_server.backend import create_backend
-from services.action_server.client import RemoteBackend
+from services.action_server.client import RemoteBackend, infer_request
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.env import LiberoEnv, LiberoEnvConfig
 from sim_worker.episode import EpisodeSpec, run_episode
@@ -84,9 +82,7 @@ class BareRoundTrip(PolicyBackend):
         self.backend.reset(episode_id, task_id, seed)
 
     def infer(self, obs):
-        request = action_server_pb2.InferRequest(request_id=1)
-        observation_to_proto(obs, into=request.observation)
-        self.call(request.SerializeToString())
+        self.call(infer_request(1, obs).SerializeToString())
         return self.backend.infer(obs)
 
 

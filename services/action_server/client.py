@@ -55,8 +55,14 @@ class ActionServerError(RuntimeError):
         super().__init__(f"ActionServer.{method} failed{tries}: {code.name}: {self.details}")
 
 
-def _as_proto(obs: ObservationLike) -> observation_pb2.Observation:
-    return obs if isinstance(obs, observation_pb2.Observation) else observation_to_proto(obs)
+def infer_request(request_id: int, obs: ObservationLike) -> action_server_pb2.InferRequest:
+    """The InferRequest for `obs`, its observation encoded in place (not built, then copied)."""
+    request = action_server_pb2.InferRequest(request_id=request_id)
+    if isinstance(obs, observation_pb2.Observation):
+        request.observation.CopyFrom(obs)
+    else:
+        observation_to_proto(obs, into=request.observation)
+    return request
 
 
 def _actions_of(method: str, response: action_server_pb2.InferResponse, request_id: int, message) -> np.ndarray:
@@ -125,11 +131,10 @@ class ActionClient:
 
     def infer(self, obs: ObservationLike) -> np.ndarray:
         """Actions for one observation: read-only float32 array [chunk, action_dim], row 0 first."""
-        message = _as_proto(obs)
         request_id = next(self._ids)
-        request = action_server_pb2.InferRequest(request_id=request_id, observation=message)
+        request = infer_request(request_id, obs)
         response = self._call("Infer", self._stub.Infer, request, idempotent=False)
-        return _actions_of("Infer", response, request_id, message)
+        return _actions_of("Infer", response, request_id, request.observation)
 
     def stream(self, timeout_s: float | None = None) -> InferStreamClient:
         """Open an InferStream (see InferStreamClient)."""
@@ -213,9 +218,9 @@ class InferStreamClient:
             raise self._error
         if self._closed:
             raise ActionServerError("InferStream", grpc.StatusCode.CANCELLED, "stream is closed")
-        message = _as_proto(obs)
         request_id = next(self._ids)
-        self._stream.send(action_server_pb2.InferRequest(request_id=request_id, observation=message))
+        request = infer_request(request_id, obs)
+        self._stream.send(request)
         deadline = time.monotonic() + self.timeout_s
         while True:
             try:
@@ -238,7 +243,7 @@ class InferStreamClient:
                 log.info("discarded late reply to abandoned request_id %d", reply.request_id)
                 continue
             try:
-                return _actions_of("InferStream", reply, request_id, message)
+                return _actions_of("InferStream", reply, request_id, request.observation)
             except ActionServerError as exc:
                 raise self._fail(exc) from None
 
@@ -380,11 +385,7 @@ class RemoteBackend(PolicyBackend):
         if self.stream is None:
             return self.client.infer(obs)
         request_id = next(self.client._ids)
-        request = action_server_pb2.InferRequest(request_id=request_id)
-        if isinstance(obs, observation_pb2.Observation):
-            request.observation.CopyFrom(obs)
-        else:
-            observation_to_proto(obs, into=request.observation)
+        request = infer_request(request_id, obs)
         try:
             response = self.stream.call(request)
         except grpc.RpcError as exc:
