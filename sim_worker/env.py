@@ -1,8 +1,8 @@
 """A gymnasium-style LIBERO environment that speaks the project's Observation.
 
 `reset()` restores one of the benchmark's fixed initial states with a soft reset
-(`hard_reset=False` + `set_init_state`, tens of milliseconds instead of seconds) and runs the
-settle steps; `step()` returns `(obs, reward, terminated, truncated, info)`. Cameras are
+(`hard_reset=False` + `set_init_state`, tens of milliseconds instead of seconds) that leaves
+nothing of earlier episodes behind (`sim_worker.soft_reset`) and runs the settle steps; `step()` returns `(obs, reward, terminated, truncated, info)`. Cameras are
 rendered only when asked for, so the CPU default path is state based.
 """
 
@@ -23,6 +23,7 @@ from agentic_exec.observation import Observation
 from agentic_exec.suites import SETTLE_STEPS, STEP_BUDGETS, TaskSelectionError, init_states, task_info
 from sim_worker import speedups
 from sim_worker.contact import DEFAULT_THRESHOLD_N, ContactSensor
+from sim_worker.soft_reset import soft_reset
 
 log = logging.getLogger(__name__)
 
@@ -130,8 +131,7 @@ class LiberoEnv(gym.Env):
         self.init_state_index = index
         self.episode_id = str(options.get("episode_id", f"{self.task.task_id}/{index}"))
         t0 = time.perf_counter()
-        self._env.reset()
-        raw_obs = self._env.set_init_state(self._init_states[index])
+        raw_obs = soft_reset(self._env, self.task.task_id, index, self._init_states[index])
         reset_s = time.perf_counter() - t0
         self.contact.begin_calibration()
         for _ in range(self.cfg.settle_steps):

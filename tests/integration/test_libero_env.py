@@ -22,8 +22,8 @@ def test_reset_restores_the_fixed_initial_state(env):
         env.step(np.array([1, 0, 0, 0, 0, 0, -1.0]))
     again, info = env.reset(options={"init_state": 3})
     other, _ = env.reset(options={"init_state": 4})
-    # The gripper's controller keeps a little state across soft resets: fingers agree to 0.5 mm.
-    np.testing.assert_allclose(first.state, again.state, atol=5e-4)
+    # Nothing of the steps in between survives the soft reset (sim_worker/soft_reset.py).
+    assert np.array_equal(first.state, again.state)
     assert not np.allclose(first.state[:3], other.state[:3], atol=1e-4)
     assert again.step == 0 and again.task_id == "libero_spatial/0" and not info["success"]
     assert env.timings["reset_s"] < 1.0  # soft reset; a hard reset takes seconds
