@@ -123,6 +123,9 @@ class Learner:
             np.concatenate([e.privileged for e in episodes]) if self.network.config.privileged_dim else None,
         )
         batch = ppo.make_batch(batch_episodes, self.network, self.rewards, self.cfg)
+        diagnostics = ppo.batch_diagnostics(
+            self.network, batch, [e.outcome for e in batch_episodes], torch.Generator().manual_seed(self.state.updates)
+        )
         metrics = ppo.ppo_update(self.network, self.optimizer, batch, self.cfg, self.torch_rng)
         n = len(batch)
         self.state.version += 1
@@ -130,6 +133,7 @@ class Learner:
         self.state.decisions += n
         self.state.episodes += len(episodes)
         modes = np.concatenate([e.modes for e in episodes])
+        metrics.update(diagnostics)
         metrics.update(
             {
                 "charts/success_rate": float(np.mean([e.success for e in episodes])),

@@ -25,6 +25,7 @@ from typing import Any, Literal
 from pydantic import Field
 
 from agentic_exec.config import Config
+from agentic_exec.logs import NOTICE
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,11 @@ class TrainConfig(Config):
     """Successful episodes per collected library (the paper's N)."""
     batch_decisions: int = Field(default=512, ge=8)
     """Decisions per PPO update (docs/training.md)."""
+    ppo: dict[str, Any] = Field(default_factory=dict)
+    """Further PPOConfig overrides for the trainer, e.g. {"learning_rate": 3e-4} (docs/training.md)."""
+    timeout: Literal["bootstrap", "failure"] = "bootstrap"
+    """How the trainer counts a training episode whose step budget ran out: truncation bootstrapped
+    from the critic's value of its last state, or a terminal failure as evaluation counts it."""
     hidden: tuple[int, ...] = (256, 256)
     """Hidden sizes of actor and critic."""
     seed: int = 0
@@ -110,7 +116,8 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     backend_name = create_backend(cfg.backend, **cfg.backend_options).metadata().backend
     if not (cfg.references / library_filename(backend_name, cfg.suite, cfg.task)).is_file():
-        log.warning("no reference library for %s / %s task %d: collecting one", backend_name, cfg.suite, cfg.task)
+        what = f"{backend_name} / {cfg.suite} task {cfg.task}"
+        log.info("no reference library for %s: collecting one", what, extra=NOTICE)
         rollout = RolloutConfig(**common, run_dir=run.path / "references", seed=cfg.seed + 2, save_episodes=True)
         (row,) = collect_references(
             CollectConfig(rollout=rollout, successes=cfg.reference_successes, out_dir=cfg.references), progress=progress
@@ -233,7 +240,9 @@ def _trainer(cfg: TrainConfig, run, privileged_dim: int):
         "--privileged-dim",
         str(privileged_dim),
         "--ppo",
-        json.dumps({"batch_decisions": cfg.batch_decisions}),
+        json.dumps({**cfg.ppo, "batch_decisions": cfg.batch_decisions}),
+        "--timeout",
+        cfg.timeout,
         "--hidden",
         json.dumps(list(cfg.hidden)),
         "--task-id",

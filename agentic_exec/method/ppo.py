@@ -316,6 +316,46 @@ def make_batch(episodes: list[Episode], network: ActorCritic, rewards: RewardCon
     )
 
 
+# --- diagnostics --------------------------------------------------------------------------------
+
+
+def batch_diagnostics(network: ActorCritic, batch: PPOBatch, outcomes, generator: torch.Generator) -> dict[str, float]:
+    """What a batch says about why learning is slow or one-sided (docs/training.md, Diagnostics),
+    measured before the update:
+
+    - per mode: the share of decisions that sampled it (`diag/share_<mode>`) and the mean raw
+      advantage, value and return of those decisions (`diag/adv_<mode>`, ...; absent when no
+      decision chose the mode), so one sees whether RETRY/REPAIR/RESET are tried and what they pay;
+    - `diag/outcome_<outcome>`: the share of episodes that ended each way (a "cut" is bootstrapped,
+      everything else terminal);
+    - `diag/privileged_use`: the mean |change| of the critic's value when each decision's privileged
+      vector is swapped for another decision's of the batch (0: the critic ignores it), beside
+      `diag/value_std`, the spread of its values, for scale.
+    """
+    from agentic_exec.contract import ExecutionMode
+
+    metrics: dict[str, float] = {}
+    modes = batch.modes.numpy()
+    for mode in ExecutionMode:
+        chosen = modes == mode
+        name = mode.name.lower()
+        metrics[f"diag/share_{name}"] = float(chosen.mean())
+        if chosen.any():
+            metrics[f"diag/adv_{name}"] = float(batch.advantages.numpy()[chosen].mean())
+            metrics[f"diag/value_{name}"] = float(batch.values.numpy()[chosen].mean())
+            metrics[f"diag/return_{name}"] = float(batch.returns.numpy()[chosen].mean())
+    outcomes = [Outcome(o) for o in outcomes]
+    for outcome in Outcome:
+        metrics[f"diag/outcome_{outcome.value}"] = float(np.mean([o is outcome for o in outcomes]))
+    metrics["diag/value_std"] = float(batch.values.std()) if len(batch) > 1 else 0.0
+    if network.config.privileged_dim and len(batch) > 1:
+        swapped = batch.privileged[torch.randperm(len(batch), generator=generator)]
+        with torch.no_grad():
+            moved = network.value(batch.obs, swapped) - network.value(batch.obs, batch.privileged)
+        metrics["diag/privileged_use"] = float(moved.abs().mean())
+    return metrics
+
+
 # --- the update ---------------------------------------------------------------------------------
 
 

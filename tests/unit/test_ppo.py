@@ -20,6 +20,7 @@ from agentic_exec.method.ppo import (
     PPOBatch,
     PPOConfig,
     apply_mode_prior,
+    batch_diagnostics,
     compute_gae,
     explained_variance,
     make_batch,
@@ -328,3 +329,24 @@ def test_normalizer_round_trip_through_the_checkpoint(tmp_path):
     )
     with pytest.raises(CheckpointError, match="version 1; this code reads 'agentic-exec/agentic-policy' version 2"):
         load_checkpoint(old)
+
+
+def test_batch_diagnostics_per_mode_outcomes_and_the_critics_use_of_privileged_input():
+    network = ActorCritic(SMALL, seed=4)
+    batch = _random_batch(network)
+    modes = batch.modes.numpy()
+    diag = batch_diagnostics(network, batch, ["success", "timeout", "timeout", "cut"], torch.Generator().manual_seed(0))
+    for mode, name in enumerate(("execute", "retry", "repair", "reset")):
+        chosen = modes == mode
+        assert diag[f"diag/share_{name}"] == pytest.approx(chosen.mean())
+        if chosen.any():
+            assert diag[f"diag/adv_{name}"] == pytest.approx(float(batch.advantages[chosen].mean()))
+            assert diag[f"diag/return_{name}"] == pytest.approx(float(batch.returns[chosen].mean()))
+    assert diag["diag/outcome_timeout"] == 0.5 and diag["diag/outcome_cut"] == 0.25
+    assert diag["diag/outcome_failure"] == 0.0
+    assert diag["diag/privileged_use"] > 0.0
+    # a critic whose privileged weights are zero does not use the privileged input
+    with torch.no_grad():
+        first = next(m for m in network.critic if isinstance(m, torch.nn.Linear))
+        first.weight[:, OBS:] = 0.0
+    assert batch_diagnostics(network, batch, ["cut"], torch.Generator())["diag/privileged_use"] == 0.0
