@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from agentic_exec.observation import Observation
-from services.adapters.state import quat2axisangle
+from agentic_exec.rotations import quat2axisangle
 
 #: LIBERO's proprioceptive observation keys, in the order the policy concatenates them.
 PROPRIO_KEYS: tuple[str, ...] = ("ee_pos", "ee_ori", "gripper_states", "joint_states")

@@ -6,8 +6,9 @@ fingers hold a goal object (robosuite's grasp test over each finger's geoms, not
 bowl held by the rim often touches one finger's body, not its pad), the goal
 objects' heights for a fall, and the grip site and finger width from the proprioceptive state
 for misses, drops and stalls. Goal objects are the objects of the task's pick-and-place
-subgoals, parsed from its BDDL file the way the scripted expert parses it; a task without any
-(only articulated subgoals) gets facts without grasps.
+subgoals (`agentic_exec.task_goals`, the parser the scripted expert reads its goals with, and
+`agentic_exec.scene` for whether a placement holds); a task without any (only articulated
+subgoals) gets facts without grasps.
 
 Nothing here changes the simulation; a step costs about 15 µs (geom-id masks over the contact list), plus the
 privileged-state read (~0.3 ms) when `facts()` is asked for the progress.
@@ -205,7 +206,7 @@ class FactTracker:
     def _progress(self) -> int:
         if self._raw is None or not self._goals:
             return 0
-        from services.backends.scripted.scene import Scene, SceneError, subgoal_satisfied
+        from agentic_exec.scene import Scene, SceneError, subgoal_satisfied
         from sim_worker.privileged import privileged_state
 
         scene = Scene(privileged_state(self._raw))
@@ -216,9 +217,8 @@ class FactTracker:
 
 
 def _place_goals(task_id: str) -> list:
-    """The task's pick-and-place subgoals (the scripted expert's goal parser); [] when it has none
-    or cannot be parsed."""
-    from services.backends.scripted.goals import GoalError, PlaceGoal, load_goal
+    """The task's pick-and-place subgoals; [] when it has none or cannot be parsed."""
+    from agentic_exec.task_goals import GoalError, PlaceGoal, load_goal
 
     try:
         goal = load_goal(task_id)

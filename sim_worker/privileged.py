@@ -52,6 +52,7 @@ import mujoco
 import numpy as np
 
 from agentic_exec.privileged import PackedPrivileged, PrivilegedLayout
+from agentic_exec.rotations import mats_to_quats_xyzw
 
 _CACHE_ATTRIBUTE = "_agentic_exec_privileged_index"
 
@@ -95,7 +96,7 @@ def privileged_state(env) -> PackedPrivileged:
     # MuJoCo stores quaternions wxyz; roll to xyzw to match robosuite's observation convention.
     blocks = [index.constant_values, data.xpos[index.body_ids], data.xquat[index.body_ids][:, [1, 2, 3, 0]]]
     if index.site_names:
-        blocks += [data.site_xpos[index.site_ids], _mat_to_quat_xyzw(data.site_xmat[index.site_ids].reshape(-1, 3, 3))]
+        blocks += [data.site_xpos[index.site_ids], mats_to_quats_xyzw(data.site_xmat[index.site_ids].reshape(-1, 3, 3))]
     blocks += [data.qpos[addresses] for addresses in index.joint_addresses.values()]
     for name, joint_ids in index.joint_ids.items():
         blocks += [
@@ -124,25 +125,6 @@ def _world_box(data, model, geoms) -> np.ndarray:
         return np.zeros(6, dtype=np.float32)
     corners = _geom_corners(data, model, geoms)
     return np.concatenate([corners.min(axis=0), corners.max(axis=0)]).astype(np.float32)
-
-
-def _mat_to_quat_xyzw(mats: np.ndarray) -> np.ndarray:
-    """Rotation matrices [n, 3, 3] -> unit quaternions [n, 4] (x, y, z, w), w >= 0."""
-    m = mats
-    w = np.sqrt(np.maximum(0.0, 1.0 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2])) / 2
-    x = np.sqrt(np.maximum(0.0, 1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2])) / 2
-    y = np.sqrt(np.maximum(0.0, 1.0 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2])) / 2
-    z = np.sqrt(np.maximum(0.0, 1.0 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2])) / 2
-    x = np.copysign(x, m[:, 2, 1] - m[:, 1, 2])
-    y = np.copysign(y, m[:, 0, 2] - m[:, 2, 0])
-    z = np.copysign(z, m[:, 1, 0] - m[:, 0, 1])
-    out = np.stack([x, y, z, w], axis=1)
-    # Near half turns the signs above are ill-conditioned: let MuJoCo do those rows.
-    for row in np.flatnonzero(w < 0.1):
-        wxyz = np.empty(4)
-        mujoco.mju_mat2Quat(wxyz, m[row].reshape(9))
-        out[row] = wxyz[[1, 2, 3, 0]] * (1.0 if wxyz[0] >= 0 else -1.0)
-    return out
 
 
 def _build_index(env) -> _Index:

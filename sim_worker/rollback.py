@@ -9,12 +9,11 @@ the execution history (docs/method.md, Recovery). Only the simulation worker run
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from agentic_exec.config import Config
 from agentic_exec.contract import Pose
+from agentic_exec.rotations import rotation_error
 
 
 class RollbackConfig(Config):
@@ -52,34 +51,6 @@ class RollbackConfig(Config):
         if not -1 <= self.gripper <= 1:
             problems.append(f"gripper={self.gripper} must be in [-1, 1]")
         return problems
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (x, y, z, w) quaternions."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ]
-    )
-
-
-def rotation_error(current_quat, target_quat) -> np.ndarray:
-    """World-frame axis-angle vector r (|r| in [0, pi]) with R(r) R_current = R_target."""
-    cur = np.asarray(current_quat, dtype=float)
-    tgt = np.asarray(target_quat, dtype=float)
-    cur, tgt = cur / np.linalg.norm(cur), tgt / np.linalg.norm(tgt)
-    err = _quat_mul(tgt, cur * np.array([-1.0, -1.0, -1.0, 1.0]))
-    if err[3] < 0:  # q and -q are the same rotation; take the short way round
-        err = -err
-    vec_norm = float(np.linalg.norm(err[:3]))
-    if vec_norm < 1e-12:
-        return np.zeros(3)
-    return err[:3] / vec_norm * (2.0 * math.atan2(vec_norm, err[3]))
 
 
 def _limit(vector: np.ndarray, limit: float) -> np.ndarray:

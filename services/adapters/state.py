@@ -14,29 +14,13 @@ evaluator maps [0, 1] -> [-1, +1], binarises with `np.sign` and then inverts
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from agentic_exec.contract import STATE, STATE_DIM
+from agentic_exec.rotations import quat2axisangle
 
 #: The 8-D LIBERO state of openpi and LeRobot: eef_pos 3, eef axis-angle 3, gripper_qpos 2.
 LIBERO_STATE_DIM = 8
-
-
-def quat2axisangle(quat_xyzw: np.ndarray) -> np.ndarray:
-    """robosuite's `transform_utils.quat2axisangle`: (x, y, z, w) -> axis * angle (rad), float64.
-
-    w is clipped to [-1, 1]; a (near) zero rotation gives zeros. Like the original, it does not
-    flip w < 0 to the short way round, so the angle lies in [0, 2 pi]."""
-    quat = np.array(quat_xyzw, dtype=np.float64)
-    if quat.shape != (4,):
-        raise ValueError(f"quaternion must have 4 entries (x, y, z, w), got shape {quat.shape}")
-    quat[3] = min(1.0, max(-1.0, quat[3]))
-    den = np.sqrt(1.0 - quat[3] * quat[3])
-    if math.isclose(den, 0.0):
-        return np.zeros(3)
-    return (quat[:3] * 2.0 * math.acos(quat[3])) / den
 
 
 def libero_state(state: np.ndarray) -> np.ndarray:

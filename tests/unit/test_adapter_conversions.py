@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from agentic_exec.contract import STATE_DIM
+from agentic_exec.rotations import quat2axisangle
 from services.adapters import images, state
 
 
@@ -67,11 +68,11 @@ def test_quat2axisangle_matches_robosuite():
     except ImportError:  # the sim extra is not installed: the copy above is the reference
         original = _robosuite_quat2axisangle
     for quat in [*quats, np.array([0, 0, 0, 1.0]), np.array([1.0, 0, 0, 0])]:
-        np.testing.assert_allclose(state.quat2axisangle(quat), original(quat.copy()), atol=1e-12)
+        np.testing.assert_allclose(quat2axisangle(quat), original(quat.copy()), atol=1e-12)
     # 90 degrees about z; the gripper pointing down (180 degrees about x), as LIBERO starts.
     half = math.sqrt(0.5)
-    np.testing.assert_allclose(state.quat2axisangle([0, 0, half, half]), [0, 0, math.pi / 2], atol=1e-9)
-    np.testing.assert_allclose(state.quat2axisangle([1, 0, 0, 0]), [math.pi, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(quat2axisangle([0, 0, half, half]), [0, 0, math.pi / 2], atol=1e-9)
+    np.testing.assert_allclose(quat2axisangle([1, 0, 0, 0]), [math.pi, 0, 0], atol=1e-9)
 
 
 def test_libero_state_is_pos_axis_angle_fingers():

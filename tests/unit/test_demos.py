@@ -19,7 +19,7 @@ from agentic_exec.demos import (
     observation_vector,
     save_demos,
 )
-from services.adapters.state import quat2axisangle
+from agentic_exec.rotations import quat2axisangle
 from tests.fakes import scene_demo, scene_observation
 
 

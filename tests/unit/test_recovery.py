@@ -5,7 +5,8 @@ import pytest
 
 from agentic_exec.contract import ExecutionMode, Pose
 from agentic_exec.method.recovery import NominalHistory, RecoveryConfig, select_target
-from sim_worker.rollback import Rollback, RollbackConfig, reached, rotation_error, servo_action
+from agentic_exec.rotations import rotation_error
+from sim_worker.rollback import Rollback, RollbackConfig, reached, servo_action
 
 HOME = np.array([1.0, 0.0, 0.0, 0.0])  # gripper down, (x, y, z, w)
 

@@ -12,12 +12,12 @@ import textwrap
 import numpy as np
 import pytest
 
+from agentic_exec.scene import Scene
+from agentic_exec.task_goals import GoalError, JointGoal, PlaceGoal, load_goal, parse_goal
 from services.backends.scripted.articulated import joint_goal_done
-from services.backends.scripted.goals import GoalError, JointGoal, PlaceGoal, load_goal, parse_goal
 from services.backends.scripted.joints import joint_states, relation_holds
 from services.backends.scripted.noise import NoiseDraw
 from services.backends.scripted.phases import Percept, Phase, Plan, active_subgoal, decide, place_slot
-from services.backends.scripted.scene import Scene
 
 DOWN = np.diag([1.0, -1.0, -1.0])
 UPRIGHT = np.array([0.0, 0.0, 0.0, 1.0], dtype=np.float32)
@@ -111,7 +111,7 @@ def test_goals_order_preconditions_and_closes():
 
 
 def test_goals_refuse_predicates_that_do_not_fit_the_fixture(tmp_path):
-    from services.backends.scripted.goals import bddl_path
+    from agentic_exec.task_goals import bddl_path
 
     path, _ = bddl_path("libero_goal/7")  # turn on the stove
     with open(path) as file:

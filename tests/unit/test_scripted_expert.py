@@ -12,14 +12,15 @@ import numpy as np
 import pytest
 
 from agentic_exec.observation import Observation
+from agentic_exec.rotations import rotation_vector, yaw_rotation
+from agentic_exec.scene import Scene, subgoal_satisfied
+from agentic_exec.task_goals import load_goal
 from services.action_server.backend import BackendError, create_backend
 from services.backends.scripted.backend import ScriptedBackend
-from services.backends.scripted.control import nearest_symmetric_yaw, rotation_vector, yaw_rotation
-from services.backends.scripted.goals import load_goal
+from services.backends.scripted.control import nearest_symmetric_yaw
 from services.backends.scripted.grasps import GraspKind, choose_grasp_angle, grasp_kind, hand_clearance, plan_grasp
 from services.backends.scripted.noise import PerceptionNoise
 from services.backends.scripted.phases import Phase, Plan, decide
-from services.backends.scripted.scene import Scene, subgoal_satisfied
 
 TASK = "libero_spatial/0"
 TABLE = 0.90

@@ -23,9 +23,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .goals import JointGoal, TaskGoal
+from agentic_exec.task_goals import KNOBS, JointGoal, TaskGoal
+
 from .grasps import Grasp
-from .joints import KNOBS, MARGIN, JointState, acting_joint, joint_states, relation_holds
+from .joints import MARGIN, JointState, acting_joint, joint_states, relation_holds
 from .phases import CLEARANCE, OPEN_WIDTH, STILL_WIDTH, Decision, Percept, Phase, Plan, obstacle_top
 
 #: Pusher standoff behind the contact face before a push (m), and the finger half thickness.

@@ -16,15 +16,16 @@ import numpy as np
 
 from agentic_exec.observation import Observation
 from agentic_exec.policy import BackendError, BackendMetadata, EpisodeTable, PolicyBackend
+from agentic_exec.rotations import quat_to_mat
+from agentic_exec.scene import Scene, SceneError
+from agentic_exec.task_goals import SUPPORTED, GoalError, JointGoal, TaskGoal, load_goal
 
 from .control import action_for
-from .goals import SUPPORTED, GoalError, JointGoal, TaskGoal, load_goal
 from .grasps import choose_grasp_angle, grasp_kind
 from .joints import JointStateError
 from .noise import PerceptionNoise
 from .phases import Decision, Percept, Phase, Plan, active_subgoal, decide, finished
 from .recovery_off import Commitment, committed_decision, next_believed_subgoal
-from .scene import Scene, SceneError, quat_to_mat
 
 VERSION = "0.1.0"
 #: Default perception noise (m): through `agentic-exec rollout` (5 initial states x 10 tasks)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from agentic_exec.rotations import axis_angle_rotation, rotation_vector, yaw_rotation
+
 from .phases import Decision, Percept
 
 #: Action per metre of position error (saturates at 1 beyond 6.7 cm).
@@ -20,21 +22,6 @@ ROTATION_GAIN = 1.6
 DOWN = np.diag([1.0, -1.0, -1.0])
 #: Panda joint 7 (the wrist) turns within +-2.897 rad; keep a margin.
 WRIST_LIMIT = 2.7
-
-
-def yaw_rotation(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def axis_angle_rotation(vector: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a rotation vector (axis times angle), by Rodrigues' formula."""
-    angle = float(np.linalg.norm(vector))
-    if angle < 1e-9:
-        return np.eye(3)
-    k = np.asarray(vector, dtype=float) / angle
-    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
 
 
 def nearest_symmetric_yaw(target: float, current: float, wrist: float | None = None) -> float:
@@ -49,20 +36,6 @@ def nearest_symmetric_yaw(target: float, current: float, wrist: float | None = N
         reachable = [c for c in candidates if abs(wrist - (c - current)) <= WRIST_LIMIT]
         candidates = reachable or candidates
     return min(candidates, key=lambda c: abs(c - current))
-
-
-def rotation_vector(rot: np.ndarray) -> np.ndarray:
-    """Axis-angle vector of a rotation matrix (angle in [0, pi])."""
-    cos_angle = np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
-    angle = float(np.arccos(cos_angle))
-    if angle < 1e-6:
-        return np.zeros(3)
-    if np.pi - angle < 1e-3:  # near a half turn: the axis is the dominant column of (R + I) / 2
-        sym = (rot + np.eye(3)) / 2.0
-        axis = sym[:, int(np.argmax(np.diag(sym)))]
-        return axis / np.linalg.norm(axis) * angle
-    axis = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]]) / (2.0 * np.sin(angle))
-    return axis * angle
 
 
 def action_for(decision: Decision, percept: Percept) -> np.ndarray:

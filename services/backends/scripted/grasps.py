@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scene import Body
+from agentic_exec.scene import Body
 
 #: Panda finger pads open to 7.8 cm; leave a margin for approach errors.
 MAX_WIDTH = 0.07

@@ -1,9 +1,10 @@
-"""Articulated fixtures as the scripted expert sees them: LIBERO's joint thresholds per fixture
-category, the `Open`/`Close`/`Turnon`/`Turnoff` tests that mirror LIBERO's predicates, and
-one joint's state (position, axis, handle) read from the privileged state.
+"""Articulated fixtures as the scripted expert sees them: the `Open`/`Close`/`Turnon`/`Turnoff`
+tests that mirror LIBERO's predicates, and one joint's state (position, axis, handle) read from
+the privileged state.
 
 LIBERO tests a joint position against per-category ranges (libero/envs/objects/
-articulated_objects.py); the table below copies the thresholds it compares with. `Open` holds
+articulated_objects.py); `agentic_exec.task_goals.ARTICULATED` copies the thresholds it compares
+with, per fixture category. `Open` holds
 when any of the target's joints is open, `Close` when all are closed, `Turnon` when any is on,
 `Turnoff` when all are off (`ObjectState` / `SiteObjectState` in LIBERO). A region target
 (`wooden_cabinet_1_middle_region`) tests the joints its site lists (`<site>/joint_index`); a
@@ -16,21 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Per fixture category: which way a joint is "open"/"on" (+1: larger positions, -1: smaller),
-#: the open (or on) threshold and the closed (or off) threshold, as LIBERO compares them.
-#: A closed drawer of the wooden cabinet must be pushed past 0 (its slide stops at 0.01).
-ARTICULATED: dict[str, tuple[int, float, float]] = {
-    "wooden_cabinet": (-1, -0.14, 0.0),
-    "white_cabinet": (-1, -0.14, 0.0),
-    "yellow_cabinet": (-1, -0.14, 0.0),
-    "short_cabinet": (+1, 0.10, 0.0),
-    "short_fridge": (+1, 2.0, 0.0),
-    "microwave": (-1, -1.3, -0.005),
-    "flat_stove": (+1, 0.5, 0.0),
-    "yellow_stove": (+1, 0.5, 0.0),
-}
-#: Categories whose joint is a knob that `Turnon`/`Turnoff` turn (the others open and close).
-KNOBS = frozenset({"flat_stove", "yellow_stove"})
+from agentic_exec.task_goals import ARTICULATED
+
 #: How far past LIBERO's threshold the expert drives a joint before it lets go (m or rad),
 #: so that a little spring-back or a release jolt does not undo the goal.
 MARGIN = {"slide": 0.012, "hinge": 0.15, "knob": 0.3}
@@ -83,13 +71,6 @@ class JointState:
         direction = np.asarray(direction, dtype=float).copy()
         direction[2] = 0.0
         return direction / max(float(np.linalg.norm(direction)), 1e-9)
-
-
-def fixture_of(target: str, categories: dict[str, str]) -> str | None:
-    """The articulated fixture a target names: itself, or the fixture whose region it is."""
-    candidates = [name for name in categories if target == name or target.startswith(name + "_")]
-    candidates = [name for name in candidates if categories[name] in ARTICULATED]
-    return max(candidates, key=len) if candidates else None
 
 
 def joint_states(raw: dict[str, np.ndarray], target: str, fixture: str, category: str) -> list[JointState]:

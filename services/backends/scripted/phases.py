@@ -27,10 +27,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .goals import JointGoal, PlaceGoal, TaskGoal
+from agentic_exec.scene import Body, Scene, subgoal_satisfied
+from agentic_exec.task_goals import JointGoal, PlaceGoal, TaskGoal
+
 from .grasps import Grasp, grasp_kind, plan_grasp
 from .noise import NoiseDraw
-from .scene import Body, Scene, subgoal_satisfied, target_point
 
 #: Finger width (m) above which the gripper counts as open; fully open is about 0.078.
 OPEN_WIDTH = 0.07
@@ -226,6 +227,28 @@ def place_slot(goal: TaskGoal, k: int) -> np.ndarray:
     if len(shared) < 2:
         return np.zeros(2)
     return np.array([(shared.index(k) - (len(shared) - 1) / 2) * SLOT_SPACING, 0.0])
+
+
+def target_point(scene: Scene, goal: PlaceGoal) -> tuple[np.ndarray, float, float]:
+    """(xy the object's origin should reach, support height, xy tolerance) for a subgoal.
+
+    The support height is where the object's bottom comes to rest: the target's top for
+    On, the region's floor for In.
+    """
+    if not goal.target_is_site:
+        target = scene.body(goal.target)
+        return target.pos[:2].copy(), target.top, 0.008
+    site = scene.site(goal.target)
+    half = np.abs(site.rot @ site.size)
+    if goal.relation == "in":
+        return site.pos[:2].copy(), site.bottom, float(max(0.006, min(half[0], half[1]) * 0.3))
+    # On a fixture's region (a stove's burner, a cabinet's top): the object rests on the
+    # fixture, whose top may stand above the site's own box.
+    support = site.top
+    parents = [name for name in scene.body_names if goal.target.startswith(name + "_")]
+    if parents:
+        support = max(support, scene.body(max(parents, key=len)).top)
+    return site.pos[:2].copy(), support, float(max(0.006, min(site.size[0], site.size[1]) * 0.3))
 
 
 def _carry(percept: Percept, scene: Scene, sub: PlaceGoal, obj: Body, plan: Plan, slot: np.ndarray) -> Decision:

@@ -26,10 +26,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agentic_exec.scene import Body, Scene, subgoal_satisfied
+from agentic_exec.task_goals import JointGoal, PlaceGoal, TaskGoal
+
 from .articulated import joint_goal_done
-from .goals import JointGoal, PlaceGoal, TaskGoal
 from .phases import Decision, Percept, Phase, Plan, _carry, place_slot
-from .scene import Body, Scene, subgoal_satisfied
 
 #: Phases in which the expert is carrying, or placing, what it believes it holds.
 _CARRYING = (Phase.CLOSE, Phase.LIFT, Phase.TRANSPORT, Phase.LOWER, Phase.RELEASE)

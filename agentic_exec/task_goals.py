@@ -1,10 +1,12 @@
-"""Task goals for the scripted expert: task id -> BDDL file -> ordered subgoals.
+"""LIBERO task goals: task id -> BDDL file -> ordered subgoals, and the articulated fixtures
+LIBERO's predicates test (`ARTICULATED`, `KNOBS`).
 
-The backend process has no simulator, so goals come from the BDDL file that the LIBERO
-benchmark names for a task id "<suite>/<task index>" (e.g. "libero_spatial/3"). Parsed
-goals are cached per task id. Supported predicates: `On`, `In` (pick and place) and `Open`,
+Goals come from the BDDL file that the LIBERO benchmark names for a task id "<suite>/<task
+index>" (e.g. "libero_spatial/3"), so a process without a simulator (the scripted expert's action
+server) reads them as the simulation worker does (its failure facts, `sim_worker/oracle.py`).
+Parsed goals are cached per task id. Supported predicates: `On`, `In` (pick and place) and `Open`,
 `Close`, `Turnon`, `Turnoff` of LIBERO's articulated fixtures (drawers, the microwave door,
-stove knobs; `joints.ARTICULATED`); anything else makes `load_goal` raise GoalError.
+stove knobs; `ARTICULATED`); anything else makes `load_goal` raise GoalError.
 
 Order and preconditions come from the goal itself: `In(x, <region of an articulated
 fixture>)` needs that region open, so an `Open` precondition subgoal goes before it (pending
@@ -17,9 +19,23 @@ import functools
 import threading
 from dataclasses import dataclass
 
-from .joints import ARTICULATED, KNOBS, fixture_of
+#: Per fixture category: which way a joint is "open"/"on" (+1: larger positions, -1: smaller),
+#: the open (or on) threshold and the closed (or off) threshold, as LIBERO compares them.
+#: A closed drawer of the wooden cabinet must be pushed past 0 (its slide stops at 0.01).
+ARTICULATED: dict[str, tuple[int, float, float]] = {
+    "wooden_cabinet": (-1, -0.14, 0.0),
+    "white_cabinet": (-1, -0.14, 0.0),
+    "yellow_cabinet": (-1, -0.14, 0.0),
+    "short_cabinet": (+1, 0.10, 0.0),
+    "short_fridge": (+1, 2.0, 0.0),
+    "microwave": (-1, -1.3, -0.005),
+    "flat_stove": (+1, 0.5, 0.0),
+    "yellow_stove": (+1, 0.5, 0.0),
+}
+#: Categories whose joint is a knob that `Turnon`/`Turnoff` turn (the others open and close).
+KNOBS = frozenset({"flat_stove", "yellow_stove"})
 
-#: What the expert can do, quoted in every refusal.
+#: What the scripted expert can do, quoted in every refusal.
 SUPPORTED = (
     "goals made of On(<object>, <object or region>), In(<object>, <region>) and Open/Close/Turnon/Turnoff"
     "(<articulated fixture or its region>) predicates (all 40 tasks of libero_spatial, libero_object, "
@@ -31,7 +47,7 @@ SUPPORTED_PREDICATES = PLACE_PREDICATES + JOINT_PREDICATES
 
 
 class GoalError(ValueError):
-    """A task id cannot be resolved, or its goal uses predicates the expert lacks."""
+    """A task id cannot be resolved, or its goal uses predicates outside `SUPPORTED_PREDICATES`."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +94,13 @@ class TaskGoal:
     categories: dict[str, str]
     #: names declared as fixtures in the BDDL (tables, cabinets, stoves).
     fixtures: frozenset[str]
+
+
+def fixture_of(target: str, categories: dict[str, str]) -> str | None:
+    """The articulated fixture a target names: itself, or the fixture whose region it is."""
+    candidates = [name for name in categories if target == name or target.startswith(name + "_")]
+    candidates = [name for name in candidates if categories[name] in ARTICULATED]
+    return max(candidates, key=len) if candidates else None
 
 
 def bddl_path(task_id: str) -> tuple[str, str]:

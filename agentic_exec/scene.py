@@ -1,6 +1,11 @@
-"""The scene as the scripted expert sees it: object poses and region sites read from the
-privileged state (keys documented in `sim_worker.privileged`), with the geometry the
-phase logic needs (world bounding boxes, resting checks that mirror LIBERO's `On`/`In`).
+"""A LIBERO scene as its privileged state describes it: object poses and region sites (keys
+documented in `sim_worker.privileged`), with their geometry (world bounding boxes) and LIBERO's
+`On`/`In` resting checks (`subgoal_satisfied`).
+
+Two readers share it, so that they judge a placement alike: the scripted expert's phase logic
+(`services/backends/scripted/`) and the simulation worker's failure facts (`sim_worker/oracle.py`).
+It sits here, below both, because it reads only the privileged state (a dict of arrays) and
+needs neither the simulator nor the expert.
 """
 
 from __future__ import annotations
@@ -10,26 +15,15 @@ from functools import cached_property
 
 import numpy as np
 
-from .goals import PlaceGoal
+from agentic_exec.rotations import quat_to_mat
+from agentic_exec.task_goals import PlaceGoal
 
 # Quaternions everywhere are (x, y, z, w), as in the observation.
 _CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (0, 1) for sy in (0, 1) for sz in (0, 1)], dtype=float)
 
 
 class SceneError(KeyError):
-    """The privileged state lacks an entry the expert needs."""
-
-
-def quat_to_mat(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (x, y, z, w)."""
-    x, y, z, w = np.asarray(quat_xyzw, dtype=float) / max(np.linalg.norm(quat_xyzw), 1e-12)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """The privileged state lacks an entry a reader needs."""
 
 
 @dataclass(frozen=True)
@@ -121,12 +115,6 @@ class Scene:
         base = self._raw.get("robot0_base/pos")
         return None if base is None else np.asarray(base, dtype=float)
 
-    def has_body(self, name: str) -> bool:
-        return f"{name}/bbox" in self._raw
-
-    def has_site(self, name: str) -> bool:
-        return f"{name}/size" in self._raw
-
     def body(self, name: str) -> Body:
         try:
             return Body(
@@ -190,25 +178,3 @@ def subgoal_satisfied(scene: Scene, goal: PlaceGoal) -> bool:
         return bool(np.all(obj.pos > lower) and np.all(obj.pos < site.pos + half))
     delta = site.rot @ (obj.pos - site.pos)
     return bool(site.size[2] - 0.005 < delta[2] < site.size[2] + 0.10 and np.all(np.abs(delta[:2]) < site.size[:2]))
-
-
-def target_point(scene: Scene, goal: PlaceGoal) -> tuple[np.ndarray, float, float]:
-    """(xy the object's origin should reach, support height, xy tolerance) for a subgoal.
-
-    The support height is where the object's bottom comes to rest: the target's top for
-    On, the region's floor for In.
-    """
-    if not goal.target_is_site:
-        target = scene.body(goal.target)
-        return target.pos[:2].copy(), target.top, 0.008
-    site = scene.site(goal.target)
-    half = np.abs(site.rot @ site.size)
-    if goal.relation == "in":
-        return site.pos[:2].copy(), site.bottom, float(max(0.006, min(half[0], half[1]) * 0.3))
-    # On a fixture's region (a stove's burner, a cabinet's top): the object rests on the
-    # fixture, whose top may stand above the site's own box.
-    support = site.top
-    parents = [name for name in scene.body_names if goal.target.startswith(name + "_")]
-    if parents:
-        support = max(support, scene.body(max(parents, key=len)).top)
-    return site.pos[:2].copy(), support, float(max(0.006, min(site.size[0], site.size[1]) * 0.3))
