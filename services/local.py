@@ -16,6 +16,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from agentic_exec.logs import NOTICE
+
 log = logging.getLogger(__name__)
 
 
@@ -59,5 +61,5 @@ def local_services(
             )
             stack.callback(running.stop)
             supervisor_server, rest = f"127.0.0.1:{running.port}", running.rest.url
-            log.warning("supervisor (%s) live page: %s/", supervisor, rest)
+            log.info("supervisor (%s) live page: %s/", supervisor, rest, extra=NOTICE)
         yield Endpoints(policy_server, supervisor_server, rest)

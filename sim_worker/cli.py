@@ -133,11 +133,13 @@ def _references_dir(args) -> Path | None:
 def run(args) -> int:
     from rich.console import Console
 
+    from agentic_exec.logs import configure_job_logging
     from agentic_exec.policy import BackendError
     from sim_worker.report import plot_success, print_report
     from sim_worker.rollout import RolloutError, run_rollout
     from sim_worker.run_dir import RunDir
 
+    configure_job_logging()
     console = Console(stderr=True)
     try:
         cfg = rollout_config_from_args(args)

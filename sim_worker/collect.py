@@ -143,9 +143,11 @@ def run(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
+    from agentic_exec.logs import configure_job_logging
     from agentic_exec.settings_cli import name_flags
     from sim_worker.cli import cli_message, rollout_config_from_args
 
+    configure_job_logging()
     console = Console(stderr=True)
     try:
         rollout = rollout_config_from_args(args, default_name="collect")

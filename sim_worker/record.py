@@ -158,9 +158,11 @@ def run(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
+    from agentic_exec.logs import configure_job_logging
     from agentic_exec.settings_cli import name_flags
     from sim_worker.cli import cli_message, rollout_config_from_args
 
+    configure_job_logging()
     console = Console(stderr=True)
     if args.backend == "scripted" and not any(o.strip().startswith("noise=") for o in args.option):
         args.option = [*args.option, "noise=0"]

@@ -20,6 +20,7 @@ from pydantic import Field, model_validator
 
 from agentic_exec.config import Config
 from agentic_exec.contract import RECOVERY_MODE_NAMES
+from agentic_exec.logs import NOTICE
 from agentic_exec.suites import STEP_BUDGETS, check_suite
 from services.action_server.backend import check_backend
 from sim_worker.disturbance import DisturbanceConfig
@@ -329,7 +330,7 @@ def resume(cfg: RolloutConfig, run_dir: RunDir, jobs: list[list[EpisodeSpec]]) -
     os.replace(tmp, run_dir.episodes_log)
     kept = {k: r for k, r in rows.items() if k in planned}
     if kept:
-        log.warning("resuming %s: %d of %d episodes already finished", run_dir.path, len(kept), len(planned))
+        log.info("resuming %s: %d of %d episodes already finished", run_dir.path, len(kept), len(planned), extra=NOTICE)
     left = [[s for s in job if s.episode_id not in kept] for job in jobs]
     return list(kept.values()), [job for job in left if job]
 

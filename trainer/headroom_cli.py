@@ -79,13 +79,12 @@ def config_from_args(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    import logging
-
     from rich.console import Console
 
+    from agentic_exec.logs import configure_job_logging
     from agentic_exec.settings_cli import describe_validation_error
 
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    configure_job_logging()
     console = Console(stderr=True)
     from pydantic import ValidationError
 

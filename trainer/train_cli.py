@@ -25,16 +25,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    import logging
-
     from pydantic import ValidationError
     from rich.console import Console
 
+    from agentic_exec.logs import configure_job_logging
     from agentic_exec.settings_cli import describe_validation_error, model_overrides
     from trainer.evaluation import comparison_table
     from trainer.train import TrainConfig, run_train
 
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    configure_job_logging()
     console = Console(stderr=True)
     try:
         cfg = TrainConfig(**model_overrides(args, TrainConfig))

@@ -29,16 +29,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    import logging
-
     from pydantic import ValidationError
     from rich.console import Console
 
     from agentic_exec.demos import DemoError
+    from agentic_exec.logs import configure_job_logging
     from agentic_exec.settings_cli import describe_validation_error, model_overrides, name_flags
     from services.backends.diffusion.settings import TrainPolicyConfig
 
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    configure_job_logging()
     console = Console(stderr=True)
     try:
         cfg = TrainPolicyConfig(**model_overrides(args, TrainPolicyConfig))

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from agentic_exec.demos import DemoSet, load_demos, observation_matrix
+from agentic_exec.logs import NOTICE
 from services.backends.diffusion.policy import DiffusionPolicy, MinMaxNormalizer, save_policy
 from services.backends.diffusion.settings import DiffusionConfig, TrainPolicyConfig
 
@@ -119,7 +120,8 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
         while step < cfg.steps:
             elapsed = time.perf_counter() - t_loop
             if elapsed >= cfg.time_limit_s:
-                log.warning("time limit %.0f s reached after %d of %d steps", cfg.time_limit_s, step, cfg.steps)
+                limit = cfg.time_limit_s
+                log.info("time limit %.0f s reached after %d of %d steps", limit, step, cfg.steps, extra=NOTICE)
                 break
             lr = learning_rate(cfg, step, max(step / cfg.steps, elapsed / cfg.time_limit_s))
             for group in optimizer.param_groups:
