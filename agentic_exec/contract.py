@@ -4,6 +4,10 @@
   actor's history rows all use, and the history row layout (`ROW_DIM` and its slices).
 - `ExecutionMode`, the agentic policy's action, whose values are the wire values of the proto
   enum `agentic_exec.v1.ExecutionMode`, and `RECOVERY_MODE_NAMES`.
+- The agentic policy's defaults that several settings name: the decision interval K and the
+  history length L (`DECISION_INTERVAL`, `HISTORY_LENGTH`), the hidden sizes of the actor-critic
+  (`HIDDEN_SIZES`), and the fixed policies by name (`POLICY_NAMES`).
+- `EndReason`, why an episode ended, as the worker reports it.
 - `Pose`, an end-effector pose as rollback targets and the rollback servo use it.
 - `BackendMetadata`, what a frozen low-level policy needs and produces.
 - `OracleFacts`, the privileged facts the oracle supervisor reads (a diagnostic, docs/oracle.md).
@@ -15,7 +19,7 @@ See docs/method.md for how these are used.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import IntEnum
+from enum import IntEnum, StrEnum
 
 import numpy as np
 
@@ -66,6 +70,32 @@ N_MODES = len(ExecutionMode)
 RECOVERY_MODE_NAMES: tuple[str, ...] = ("RETRY", "REPAIR", "RESET")
 #: Modes that roll the arm back to an earlier pose (and so have a target).
 ROLLBACK_MODES = frozenset({ExecutionMode.RETRY, ExecutionMode.REPAIR})
+
+#: K: the agentic policy decides after every K-th nominal step (docs/method.md). The supervisor,
+#: the trainer and a checkpoint must agree on it; this is every setting's default.
+DECISION_INTERVAL = 5
+#: L: nominal steps in the actor observation, which is L history rows of ROW_DIM values.
+HISTORY_LENGTH = 20
+#: Hidden layer sizes of the actor and of the critic (CleanRL's 2 x 256 for vector observations).
+HIDDEN_SIZES: tuple[int, ...] = (256, 256)
+
+#: The fixed agentic policies by name (`agentic_exec.method.policies.make_policy`); anything else
+#: a supervisor is given is the path of a learned checkpoint. The oracle is a diagnostic on
+#: privileged simulator facts (docs/oracle.md).
+ALWAYS_EXECUTE, THRESHOLD, ORACLE = "always-execute", "threshold", "oracle"
+POLICY_NAMES: tuple[str, ...] = (ALWAYS_EXECUTE, THRESHOLD, ORACLE)
+
+
+class EndReason(StrEnum):
+    """Why an episode ended (`EpisodeEnd.reason`, `EpisodeRecord.end_reason`); the values are
+    what travels on the wire and into episodes.jsonl."""
+
+    SUCCESS = "success"
+    """The task was achieved."""
+    BUDGET = "budget"
+    """The step budget ran out."""
+    RESET = "reset"
+    """The agentic policy chose RESET."""
 
 
 @dataclass(frozen=True)
@@ -134,5 +164,3 @@ class OracleFacts:
     """Pick-and-place subgoals of the task."""
     misplaced: int = 0
     """Times the fingers opened and let a held goal object go where its subgoal does not hold."""
-    pushes: int = 0
-    """Disturbances (bursts of noise in place of the policy's actions) that have ended so far."""

@@ -17,6 +17,14 @@ STEP_BUDGETS: dict[str, int] = {
 }
 SUITES = tuple(STEP_BUDGETS)
 SETTLE_STEPS = 10
+#: Fixed initial states per task: every LIBERO task has 50, and episode e of a task starts from
+#: initial state `init_state_of(e)`.
+INIT_STATES = 50
+
+
+def init_state_of(episode: int) -> int:
+    """The initial state episode number `episode` of a task starts from: they repeat every INIT_STATES."""
+    return episode % INIT_STATES
 
 
 class TaskSelectionError(ValueError):

@@ -16,6 +16,7 @@ import copy
 from dataclasses import dataclass, field
 
 from agentic_exec.config import Config
+from agentic_exec.contract import ALWAYS_EXECUTE, THRESHOLD
 
 ACTION_SERVER_SERVICE = "agentic_exec.v1.ActionServer"
 SUPERVISOR_SERVICE = "agentic_exec.v1.Supervisor"
@@ -38,7 +39,7 @@ class TopologyConfig(Config):
     """Frozen policy backend of the action server."""
     training: bool = True
     """A trainer, a supervisor that learns from it and exploring workers; False: evaluation with `policy`."""
-    policy: str = "threshold"
+    policy: str = THRESHOLD
     """The supervisor's agentic policy when not training."""
     max_steps: int | None = None
     """Step budget override for the workers (smoke runs); None: the suite's."""
@@ -164,7 +165,7 @@ def services(cfg: TopologyConfig, where: Placement) -> list[Service]:
                 volumes=("checkpoints",),
             )
         )
-        supervise += ["--policy", "always-execute", "--trainer", where.address("trainer")]
+        supervise += ["--policy", ALWAYS_EXECUTE, "--trainer", where.address("trainer")]
         depends = ("trainer",)
     else:
         supervise += ["--policy", cfg.policy]

@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 
+from agentic_exec.suites import init_state_of
 from sim_worker.env import LiberoEnv, LiberoEnvConfig
 from sim_worker.soft_reset import soft_reset
 
@@ -48,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
                 for _ in range(5):
                     env.step(rng.uniform(-1, 1, 7))
                 t0 = time.perf_counter()
-                arms[name](env, r % 50)
+                arms[name](env, init_state_of(r))
                 times[name].append(time.perf_counter() - t0)
     finally:
         env.close()

@@ -33,6 +33,7 @@ import bench_grpc_floor
 import numpy as np
 from tqdm import tqdm
 
+from agentic_exec.contract import ALWAYS_EXECUTE
 from agentic_exec.policy import PolicyBackend
 from agentic_exec.processes import server_process
 from services.action_server.backend import create_backend
@@ -123,7 +124,7 @@ def main() -> int:
     with (
         tempfile.TemporaryDirectory() as tmp,
         server_process("serve", "--backend", args.backend, "--port", "0") as target,
-        server_process("supervise", "--policy", "always-execute", "--port", "0", "--no-rest") as supervised,
+        server_process("supervise", "--policy", ALWAYS_EXECUTE, "--port", "0", "--no-rest") as supervised,
     ):
         bare, bare_target = bench_grpc_floor.start("thread-pool", f"{tmp}/bare.port")
         peer, peer_call = bench_grpc_floor.socket_peer()

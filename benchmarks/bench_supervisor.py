@@ -28,10 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
+from agentic_exec.contract import ALWAYS_EXECUTE, THRESHOLD
+from agentic_exec.contract import DECISION_INTERVAL as K
 from agentic_exec.processes import server_process
 
 ROOT = Path(__file__).resolve().parents[1]
-K = 5
 _DONE = object()
 
 
@@ -159,7 +160,7 @@ def learned_checkpoint(directory: Path) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", default="learned", choices=["always-execute", "threshold", "learned"])
+    parser.add_argument("--policy", default="learned", choices=[ALWAYS_EXECUTE, THRESHOLD, "learned"])
     parser.add_argument("--streams", default="1,8", help="comma-separated numbers of concurrent worker streams")
     parser.add_argument("--decisions", type=int, default=300, help="timed decisions per stream")
     parser.add_argument("--warmup", type=int, default=30, help="untimed decisions per stream first")

@@ -45,7 +45,6 @@ def _episodes(n: int, length: int, generation: int = 1, version: int = 0, worker
             sequence=i,
             episode_id=f"e{i}",
             task_id="t/0",
-            truncated=True,
             reason="budget",
             steps=5 * length,
         )
@@ -59,7 +58,6 @@ def _episodes(n: int, length: int, generation: int = 1, version: int = 0, worker
                 log_prob=-1.386,
                 policy_version=version,
                 generation=generation,
-                reward=-0.02,
             )
         out.append(m)
     return out
@@ -74,8 +72,9 @@ def update_time(tmp: Path, decisions: int) -> tuple[float, float]:
     from trainer.settings import TrainerSettings
 
     torch.set_num_threads(1)
-    learner = Learner(TrainerSettings(checkpoint_dir=tmp / "upd", privileged_dim=P, ppo={"batch_decisions": decisions}))
-    episodes = [decode_episode(m, 500, P) for m in _episodes(decisions // 40, 40)]
+    settings = TrainerSettings(checkpoint_dir=tmp / "upd", privileged_dim=P, ppo={"batch_decisions": decisions})
+    learner = Learner(settings)
+    episodes = [decode_episode(m, 500, P, learner.rewards, settings.timeout) for m in _episodes(decisions // 40, 40)]
     learner.update(episodes, [0])  # warm-up
     t0 = time.perf_counter()
     learner.update(episodes, [0])

@@ -24,6 +24,7 @@ import numpy as np
 
 from agentic_exec.observation import Observation
 from agentic_exec.policy import PolicyBackend
+from agentic_exec.suites import init_state_of
 from services.action_server.backend import create_backend
 from services.action_server.cli import parse_options
 from sim_worker.disturbance import DisturbanceConfig
@@ -73,7 +74,7 @@ def main() -> int:
     failures: dict[str, collections.Counter] = {k: collections.Counter() for k in outcomes}
     late = 0
     for e in range(args.episodes):
-        spec = EpisodeSpec(args.suite, args.task, e % 50, episode_seed(args.seed, args.suite, args.task, e))
+        spec = EpisodeSpec(args.suite, args.task, init_state_of(e), episode_seed(args.seed, args.suite, args.task, e))
         at = int(rng.integers(0, env.max_steps // 2 + 1))
         for name in outcomes:
             source = backend if name == "plain" else RestartOnce(backend, at, spec.seed)

@@ -11,13 +11,13 @@ from __future__ import annotations
 import json
 import time
 import zlib
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
-from agentic_exec.contract import RECOVERY_MODE_NAMES, ExecutionMode, Pose
+from agentic_exec.contract import RECOVERY_MODE_NAMES, EndReason, ExecutionMode, Pose
 from agentic_exec.observation import Observation
 from agentic_exec.policy import PolicyBackend
 from sim_worker.action_queue import ActionQueue
@@ -101,7 +101,7 @@ class EpisodeRecord:
     contact: np.ndarray  # [T] bool, force >= threshold after the step
     contact_force: np.ndarray  # [T] newtons, bias removed
     recovery: np.ndarray | None = None  # [T] bool, step taken by a rollback
-    #: "success", "budget" (step budget ran out) or "reset" (a RESET directive).
+    #: `EndReason`: "success", "budget" (step budget ran out) or "reset" (a RESET directive).
     end_reason: str = ""
     #: How a failure ended (`sim_worker.oracle.FAILURES`: "budget", "stalled", "dropped",
     #: "missed_grasp", "fell", "reset"); "" for a success or an env without a FactTracker.
@@ -191,14 +191,14 @@ def run_episode(
     send_facts = stream is not None and stream.oracle_facts
     if send_facts and tracker is None:
         raise ValueError("the supervisor's policy reads oracle facts, and this environment has no FactTracker")
-    attempt = pushes = 0
+    attempt = 0
     rollback_cfg = rollback or RollbackConfig()
     servo: Rollback | None = None
     decisions: list[dict] = []
     t_loop = time.perf_counter()
     actions, policy_actions, proprio, contact, force, recovery = [], [], [obs.state], [], [], []
     env_ms = 0.0
-    reason = "budget"
+    reason = EndReason.BUDGET
     recorded: list[dict[str, np.ndarray]] = []
     sim_states: list[np.ndarray] = []
     if record:
@@ -216,14 +216,12 @@ def run_episode(
                 servo = None
             in_recovery = servo_action is not None
             policy_action = servo_action if in_recovery else queue.next(obs)
-            action, pushed = schedule.apply(env.step_count, policy_action)
+            action, _ = schedule.apply(env.step_count, policy_action)
             if record:
                 recorded.append(demo_observation(obs, images=True))
                 sim_states.append(env.sim_state())
             t0 = time.perf_counter()
             obs, _, terminated, truncated, info = env.step(action)
-            if pushed and not schedule.active(env.step_count):
-                pushes += 1
             env_ms += (time.perf_counter() - t0) * 1e3
             actions.append(action)
             policy_actions.append(policy_action)
@@ -232,12 +230,12 @@ def run_episode(
             force.append(info["contact_force"])
             recovery.append(in_recovery)
             if terminated or truncated:
-                reason = "success" if info["success"] else "budget"
+                reason = EndReason.SUCCESS if info["success"] else EndReason.BUDGET
                 break
             if stream is None:
                 continue
             critic = env.critic_state() if explore else None
-            facts = replace(tracker.facts(), pushes=pushes) if send_facts and not in_recovery else None
+            facts = tracker.facts() if send_facts and not in_recovery else None
             directive = stream.step(
                 env.step_count - 1, obs.state, action, info["contact"], in_recovery, critic, oracle=facts
             )
@@ -245,7 +243,7 @@ def run_episode(
                 continue
             decisions.append(_decision_row(directive))
             if directive.mode is ExecutionMode.RESET:
-                reason = "reset"
+                reason = EndReason.RESET
                 break
             # Queued actions were planned for a state the robot is about to leave.
             queue.drop()
@@ -259,7 +257,7 @@ def run_episode(
     if servo is not None:  # the episode ended during a rollback
         decisions[-1].update(rollback="interrupted", rollback_steps=servo.steps)
     if stream is not None:
-        stream.end(reason == "success", reason)
+        stream.end(reason == EndReason.SUCCESS, reason)
     steps = len(actions)
     infer = np.array(queue.infer_ms or [0.0])
     timings = {
@@ -275,7 +273,7 @@ def run_episode(
     }
     return EpisodeRecord(
         spec=spec,
-        success=reason == "success",
+        success=reason == EndReason.SUCCESS,
         steps=steps,
         disturbed_at=schedule.start if schedule.start is not None and schedule.start < steps else None,
         actions=np.asarray(actions, dtype=np.float32),

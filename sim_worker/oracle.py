@@ -21,7 +21,7 @@ import logging
 import mujoco
 import numpy as np
 
-from agentic_exec.contract import OracleFacts
+from agentic_exec.contract import EndReason, OracleFacts
 
 log = logging.getLogger(__name__)
 
@@ -128,15 +128,15 @@ class FactTracker:
         )
 
     def classify(self, reason: str) -> str:
-        """How an episode that ended for `reason` ("success", "budget", "reset") failed: "" for a
+        """How an episode that ended for `reason` (an `EndReason`) failed: "" for a
         success, else one of FAILURES: "reset" (a RESET directive), "fell" (a goal object fell off
         the table), "dropped" / "missed_grasp" / "misplaced" (the last grasp slipped out of the
         closed fingers, closed on nothing, or was let go off the target, and nothing was held at
         the end), "stalled" (the arm stood still for the last STALL_STEPS
         steps), "budget" (the budget ran out while the policy was still at work)."""
-        if reason == "success":
+        if reason == EndReason.SUCCESS:
             return ""
-        if reason == "reset":
+        if reason == EndReason.RESET:
             return "reset"
         if self._fallen():
             return "fell"

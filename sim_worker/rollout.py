@@ -21,7 +21,7 @@ from pydantic import Field, model_validator
 from agentic_exec.config import Config
 from agentic_exec.contract import RECOVERY_MODE_NAMES
 from agentic_exec.logs import NOTICE
-from agentic_exec.suites import STEP_BUDGETS, check_suite
+from agentic_exec.suites import STEP_BUDGETS, check_suite, init_state_of
 from services.action_server.backend import check_backend
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.episode import EpisodeSpec, episode_seed, run_episode
@@ -38,7 +38,7 @@ class RolloutConfig(Config):
     tasks: list[int] = Field(default_factory=lambda: list(range(10)))
     """Task indices."""
     episodes: int = 5
-    """Episodes per task; episode e starts from the benchmark's initial state e mod 50."""
+    """Episodes per task; episode e starts from the benchmark's initial state `init_state_of(e)` (e mod 50)."""
     disturbance: DisturbanceConfig = Field(default_factory=DisturbanceConfig)
     """The disturbance setting (disabled: the standard setting)."""
     workers: int = Field(default_factory=lambda: min(4, os.cpu_count() or 1))
@@ -131,7 +131,7 @@ def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
     jobs = []
     for task in cfg.tasks:
         specs = [
-            EpisodeSpec(cfg.suite, task, e % 50, episode_seed(cfg.seed, cfg.suite, task, e))
+            EpisodeSpec(cfg.suite, task, init_state_of(e), episode_seed(cfg.seed, cfg.suite, task, e))
             for e in range(cfg.first_episode, cfg.first_episode + cfg.episodes)
         ]
         size = math.ceil(len(specs) / splits)

@@ -57,6 +57,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _jobs(cfg, seed: int, episodes: int | None):
+    from agentic_exec.suites import init_state_of
     from sim_worker.episode import EpisodeSpec, episode_seed
 
     blocks = itertools.count() if episodes is None else range(-(-episodes // BLOCK))
@@ -64,7 +65,7 @@ def _jobs(cfg, seed: int, episodes: int | None):
         for task in cfg.tasks:
             last = (block + 1) * BLOCK if episodes is None else min((block + 1) * BLOCK, episodes)
             yield [
-                EpisodeSpec(cfg.suite, task, e % 50, episode_seed(seed, cfg.suite, task, e))
+                EpisodeSpec(cfg.suite, task, init_state_of(e), episode_seed(seed, cfg.suite, task, e))
                 for e in range(block * BLOCK, last)
             ]
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agentic_exec.contract import RECOVERY_MODE_NAMES
+from agentic_exec.contract import ALWAYS_EXECUTE, RECOVERY_MODE_NAMES
 
 Z95 = 1.959963984540054
 
@@ -54,7 +54,7 @@ def outcomes_by_episode(episodes: list[dict]) -> dict[str, bool]:
     return {r["episode_id"]: bool(r["success"]) for r in episodes}
 
 
-def compare(results: dict[str, dict[str, list[dict]]], baseline: str = "always-execute") -> list[dict]:
+def compare(results: dict[str, dict[str, list[dict]]], baseline: str = ALWAYS_EXECUTE) -> list[dict]:
     """Rows (setting, policy, n, successes, rate, ci, delta vs baseline with ci, recoveries) from
     results[setting][policy] = episode rows. Only episodes every policy of a setting finished count."""
     rows = []

@@ -23,11 +23,11 @@ from typing import Any
 from pydantic import Field
 
 from agentic_exec.config import Config
-from agentic_exec.suites import check_suite, parse_task_range
+from agentic_exec.contract import POLICY_NAMES
+from agentic_exec.suites import check_suite, init_state_of, parse_task_range
 from sim_worker.oracle import FAILURES
 
 SETTINGS = ("standard", "disturbance")
-SUPERVISORS = ("always-execute", "threshold", "oracle")
 #: The frozen policies measured by default (a diffusion checkpoint adds a third).
 DEFAULT_FROZEN = ("scripted=scripted", "scripted-no-recovery=scripted,recover=false")
 DEFAULT_TASKS = "libero_spatial:0-2,libero_object:0-2"
@@ -72,7 +72,7 @@ class HeadroomConfig(Config):
     """Episodes per task (initial states 0 .. episodes-1), the same for every supervisor."""
     settings: list[str] = Field(default_factory=lambda: list(SETTINGS))
     """"standard" and/or "disturbance" (one 5-step action disturbance per episode)."""
-    supervisors: list[str] = Field(default_factory=lambda: list(SUPERVISORS))
+    supervisors: list[str] = Field(default_factory=lambda: list(POLICY_NAMES))
     """Agentic policies compared; the first is the baseline of the paired differences."""
     seed: int = 0
     """Base seed: initial states, disturbances and the frozen policies' noise follow from it."""
@@ -95,7 +95,6 @@ class HeadroomConfig(Config):
         if not self.supervisors or not self.tasks or not all(self.tasks.values()):
             problems.append("need at least one supervisor and one task")
         # Checked up front, so that a typo does not fail the run hours in.
-        from agentic_exec.method.policies import POLICY_NAMES
         from services.action_server.backend import check_backend
 
         for frozen in self.frozen:
@@ -166,7 +165,7 @@ def run_headroom(cfg: HeadroomConfig, progress: bool = True) -> dict:
         )
         run_rollout(rollout, progress=progress)
         rows = RunDir(out).read_episodes()
-        planned = {(t, e % 50) for t in cfg.tasks[suite] for e in range(cfg.episodes)}
+        planned = {(t, init_state_of(e)) for t in cfg.tasks[suite] for e in range(cfg.episodes)}
         episodes.setdefault((frozen.name, setting, supervisor), []).extend(
             r for r in rows if (r["task_index"], r["init_state"]) in planned
         )

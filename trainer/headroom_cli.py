@@ -8,7 +8,8 @@ from pathlib import Path
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from trainer.headroom import DEFAULT_FROZEN, DEFAULT_TASKS, SETTINGS, SUPERVISORS, HeadroomConfig
+    from agentic_exec.contract import POLICY_NAMES
+    from trainer.headroom import DEFAULT_FROZEN, DEFAULT_TASKS, SETTINGS, HeadroomConfig
 
     fields = HeadroomConfig.model_fields
     parser = subparsers.add_parser(
@@ -39,7 +40,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--episodes", type=int, default=fields["episodes"].default, help=fields["episodes"].description)
     parser.add_argument("--settings", default=",".join(SETTINGS), help="comma-separated: standard, disturbance")
     parser.add_argument(
-        "--supervisors", default=",".join(SUPERVISORS), help="comma-separated; the first is the paired baseline"
+        "--supervisors", default=",".join(POLICY_NAMES), help="comma-separated; the first is the paired baseline"
     )
     parser.add_argument("--seed", type=int, default=0, help=fields["seed"].description)
     parser.add_argument("--workers", type=int, default=fields["workers"].default, help=fields["workers"].description)

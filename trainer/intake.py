@@ -1,4 +1,11 @@
-"""Intake of finished training episodes: decoding, validation, de-duplication, staleness.
+"""Intake of finished training episodes: decoding, validation, de-duplication, staleness, and
+the rewards.
+
+Supervisors send what happened (the decisions' modes, why the episode ended, whether it
+succeeded); the intake gives each episode its outcome (`rewards.episode_outcome`, with the
+trainer's timeout setting) and its per-decision rewards (`rewards.episode_rewards`, with the
+trainer's `RewardConfig`), the same ones the PPO batch is built from, so what the trainer logs
+(`charts/episode_return`) is what it trains on.
 
 An episode is accepted whole or not at all. It is refused (and counted by reason) when:
 - "duplicate": its (worker id, sequence number) is not newer than the last one consumed from
@@ -9,7 +16,7 @@ An episode is accepted whole or not at all. It is refused (and counted by reason
 - "stale": a decision's policy version is more than `max_lag` versions behind the current one
   (Sample Factory masks such samples, RLinf drops them; we drop the whole episode so that
   GAE never runs over a partial trajectory);
-- "malformed": shapes, sizes, modes or flags that do not fit.
+- "malformed": shapes, sizes, modes, an end reason or a RESET that do not fit.
 """
 
 from __future__ import annotations
@@ -19,7 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agentic_exec.contract import N_MODES
+from agentic_exec.contract import N_MODES, EndReason
+from agentic_exec.method.rewards import Outcome, RewardConfig, TimeoutRule, episode_outcome, episode_rewards
 from agentic_exec.tensor import TensorError, decode_tensor
 from agentic_exec.v1 import trainer_pb2
 
@@ -37,11 +45,12 @@ class Episode:
     modes: np.ndarray  # [T] int64
     log_probs: np.ndarray  # [T] float32
     values: np.ndarray  # [T] float32
-    rewards: np.ndarray  # [T] float32
+    rewards: np.ndarray  # [T] float64, the trainer's (`episode_rewards` of `outcome`)
     versions: np.ndarray  # [T] int64
     terminated: bool
     truncated: bool
     success: bool
+    outcome: Outcome
     final_obs: np.ndarray  # [D]
     final_privileged: np.ndarray  # [P]
     steps: int
@@ -60,15 +69,22 @@ class EpisodeRefused(ValueError):
         self.reason = reason
 
 
-def decode_episode(message: trainer_pb2.TrainingEpisode, obs_dim: int, privileged_dim: int) -> Episode:
-    """Arrays of a TrainingEpisode; EpisodeRefused("malformed") when anything does not fit."""
+def decode_episode(
+    message: trainer_pb2.TrainingEpisode,
+    obs_dim: int,
+    privileged_dim: int,
+    rewards: RewardConfig,
+    timeout: TimeoutRule,
+) -> Episode:
+    """Arrays of a TrainingEpisode, with its outcome and rewards as `rewards` and `timeout` make
+    them; EpisodeRefused("malformed") when anything does not fit."""
     try:
         if not message.worker_id:
             raise ValueError("worker_id is empty")
         if not message.decisions:
             raise ValueError("no decisions")
-        if message.terminated == message.truncated:
-            raise ValueError("exactly one of terminated and truncated must be set")
+        if message.reason not in tuple(EndReason):
+            raise ValueError(f"reason {message.reason!r} is not one of {', '.join(EndReason)}")
         obs = np.stack(
             [
                 decode_tensor(d.actor_observation, name="actor_observation", dtype=np.float32, shape=(obs_dim,))
@@ -90,9 +106,11 @@ def decode_episode(message: trainer_pb2.TrainingEpisode, obs_dim: int, privilege
             final_priv = decode_tensor(
                 message.final_privileged, name="final_privileged", dtype=np.float32, shape=(privileged_dim,)
             ).copy()
-        floats = np.array([[d.log_prob, d.value, d.reward] for d in message.decisions], dtype=np.float32)
+        floats = np.array([[d.log_prob, d.value] for d in message.decisions], dtype=np.float32)
         if not (np.isfinite(obs).all() and np.isfinite(priv).all() and np.isfinite(floats).all()):
             raise ValueError("non-finite values")
+        outcome = episode_outcome(message.reason, message.success, int(modes[-1]), timeout)
+        scored = episode_rewards(modes, outcome, rewards)  # ValueError for a RESET that does not fit
     except (TensorError, ValueError) as exc:
         raise EpisodeRefused("malformed", f"episode {message.episode_id!r}: {exc}") from None
     return Episode(
@@ -103,11 +121,12 @@ def decode_episode(message: trainer_pb2.TrainingEpisode, obs_dim: int, privilege
         modes=modes,
         log_probs=floats[:, 0],
         values=floats[:, 1],
-        rewards=floats[:, 2],
+        rewards=scored.rewards,
         versions=np.array([d.policy_version for d in message.decisions], dtype=np.int64),
-        terminated=message.terminated,
-        truncated=message.truncated,
+        terminated=bool(scored.terminated[-1]),
+        truncated=bool(scored.truncated[-1]),
         success=message.success,
+        outcome=outcome,
         final_obs=final_obs,
         final_privileged=final_priv,
         steps=message.steps,
@@ -122,10 +141,19 @@ class EpisodeIntake:
     `last_sequence` (worker id -> last sequence accepted) refuses duplicates; `consumed` (worker id
     -> last sequence an update used) is what a checkpoint saves, so a restarted trainer starts from
     it and never counts an episode twice (episodes accepted but not yet used when it died are
-    lost, never doubled)."""
+    lost, never doubled). `rewards` and `timeout` are the trainer's (`decode_episode`)."""
 
-    def __init__(self, obs_dim: int, privileged_dim: int, max_lag: int = 2, last_sequence: dict | None = None):
+    def __init__(
+        self,
+        obs_dim: int,
+        privileged_dim: int,
+        rewards: RewardConfig,
+        timeout: TimeoutRule,
+        max_lag: int = 2,
+        last_sequence: dict | None = None,
+    ):
         self.obs_dim, self.privileged_dim, self.max_lag = obs_dim, privileged_dim, max_lag
+        self.rewards, self.timeout = rewards, timeout
         self.last_sequence: dict[str, int] = dict(last_sequence or {})
         self.consumed: dict[str, int] = dict(last_sequence or {})
         self.dropped = dict.fromkeys(REASONS, 0)
@@ -144,7 +172,7 @@ class EpisodeIntake:
             oldest = min((d.policy_version for d in message.decisions), default=version)
             if version - oldest > self.max_lag:
                 raise EpisodeRefused("stale", f"version {oldest} is {version - oldest} behind {version}")
-            episode = decode_episode(message, self.obs_dim, self.privileged_dim)
+            episode = decode_episode(message, self.obs_dim, self.privileged_dim, self.rewards, self.timeout)
             with self._lock:
                 last = self.last_sequence.get(episode.worker_id, -1)
                 if episode.sequence <= last:

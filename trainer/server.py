@@ -59,7 +59,12 @@ def start_trainer(settings: TrainerSettings) -> RunningTrainer:
     torch.set_num_threads(1)  # batch-sized MLPs: threads only fight the simulation workers
     learner = Learner(settings)
     intake = EpisodeIntake(
-        learner.network.config.obs_dim, settings.privileged_dim, settings.max_lag, learner.state.consumed
+        learner.network.config.obs_dim,
+        settings.privileged_dim,
+        learner.rewards,
+        settings.timeout,
+        settings.max_lag,
+        learner.state.consumed,
     )
     intake.dropped.update({k: v for k, v in learner.state.dropped.items() if k in intake.dropped})
     core = TrainerCore(learner, intake)

@@ -8,10 +8,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import Field, model_validator
 
+from agentic_exec.contract import DECISION_INTERVAL, HIDDEN_SIZES, HISTORY_LENGTH
+from agentic_exec.method.rewards import TimeoutRule
 from services.grpc_serving import Host, TlsServerSettings
 
 ENV_PREFIX = "AGENTIC_EXEC_TRAINER_"
@@ -31,20 +33,21 @@ class TrainerSettings(TlsServerSettings):
     """Newest checkpoints kept."""
     max_lag: int = Field(default=2, ge=0)
     """Episodes with a decision more than this many policy versions behind are dropped."""
-    history_length: int = Field(default=20, ge=1)
+    history_length: int = Field(default=HISTORY_LENGTH, ge=1)
     """L of the actor observation (must match the supervisors')."""
-    decision_interval: int = Field(default=5, ge=1)
+    decision_interval: int = Field(default=DECISION_INTERVAL, ge=1)
     """K (must match the supervisors')."""
     privileged_dim: int = Field(default=0, ge=0)
     """Size of the critic's privileged input (0: the critic sees the actor observation only)."""
-    hidden: tuple[int, ...] = (256, 256)
+    hidden: tuple[int, ...] = HIDDEN_SIZES
     """Hidden layer sizes of actor and critic."""
     ppo: dict[str, Any] = Field(default_factory=dict)
     """PPOConfig overrides (agentic_exec/method/ppo.py, docs/training.md), e.g. {"batch_decisions": 512}."""
     rewards: dict[str, Any] = Field(default_factory=dict)
     """RewardConfig overrides (tests and ablations only)."""
-    timeout: Literal["bootstrap", "failure"] = "bootstrap"
-    """A budget timeout is truncation (bootstrap from the critic's value of the final state) or a terminal failure."""
+    timeout: TimeoutRule = "bootstrap"
+    """A budget timeout is truncation (bootstrap from the critic's value of the final state) or a terminal failure;
+    the trainer alone decides it (supervisors send how an episode ended, never rewards)."""
     seed: int = 0
     """Seed of the initial weights and the minibatch order."""
     log_dir: Path | None = None

@@ -25,12 +25,14 @@ from typing import Any, Literal
 from pydantic import Field
 
 from agentic_exec.config import Config
+from agentic_exec.contract import ALWAYS_EXECUTE, HIDDEN_SIZES, THRESHOLD
 from agentic_exec.logs import NOTICE
+from agentic_exec.method.rewards import TimeoutRule
 
 log = logging.getLogger(__name__)
 
 SETTINGS = ("standard", "disturbance")
-BASELINES = ("always-execute", "threshold")
+BASELINES = (ALWAYS_EXECUTE, THRESHOLD)
 
 
 class TrainConfig(Config):
@@ -61,10 +63,10 @@ class TrainConfig(Config):
     """Decisions per PPO update (docs/training.md)."""
     ppo: dict[str, Any] = Field(default_factory=dict)
     """Further PPOConfig overrides for the trainer, e.g. {"learning_rate": 3e-4} (docs/training.md)."""
-    timeout: Literal["bootstrap", "failure"] = "bootstrap"
+    timeout: TimeoutRule = "bootstrap"
     """How the trainer counts a training episode whose step budget ran out: truncation bootstrapped
     from the critic's value of its last state, or a terminal failure as evaluation counts it."""
-    hidden: tuple[int, ...] = (256, 256)
+    hidden: tuple[int, ...] = HIDDEN_SIZES
     """Hidden sizes of actor and critic."""
     seed: int = 0
     """Seed of evaluation episodes (training episodes use seed + 1)."""
@@ -154,7 +156,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             episodes=episodes,
             seed=cfg.seed + 1,
             explore=True,
-            supervisor="always-execute",
+            supervisor=ALWAYS_EXECUTE,
             trainer=trainer,
             references_dir=cfg.references,
             disturbance=train_disturbance,

@@ -26,7 +26,15 @@ import torch
 from torch import nn
 
 from agentic_exec.config import Config
-from agentic_exec.contract import ACTION_DIM, N_MODES, PROPRIO_DIM, ROW_DIM
+from agentic_exec.contract import (
+    ACTION_DIM,
+    DECISION_INTERVAL,
+    HIDDEN_SIZES,
+    HISTORY_LENGTH,
+    N_MODES,
+    PROPRIO_DIM,
+    ROW_DIM,
+)
 from agentic_exec.method.normalization import RunningNormalizer
 
 __all__ = ["ACTION_DIM", "PROPRIO_DIM", "ROW_DIM", "N_MODES"]  # re-exported for callers of the network
@@ -44,12 +52,12 @@ class NetworkConfig(Config):
     """Sizes of the actor-critic. Defaults: 2 x 256 tanh for both, as CleanRL's PPO uses for
     vector observations (our 500-entry observation needs no wider); orthogonal init."""
 
-    obs_dim: int = 20 * ROW_DIM
-    """Actor input L x ROW_DIM (L = 20 nominal steps)."""
+    obs_dim: int = HISTORY_LENGTH * ROW_DIM
+    """Actor input L x ROW_DIM (L = HISTORY_LENGTH nominal steps)."""
     privileged_dim: int = 0
     """Extra critic input (privileged simulator state); 0: the critic sees the observation only."""
-    actor_hidden: tuple[int, ...] = (256, 256)
-    critic_hidden: tuple[int, ...] = (256, 256)
+    actor_hidden: tuple[int, ...] = HIDDEN_SIZES
+    critic_hidden: tuple[int, ...] = HIDDEN_SIZES
     activation: str = "tanh"
     """"tanh" or "relu"; tanh keeps the hidden activations bounded."""
     obs_clip: float = 10.0
@@ -154,8 +162,8 @@ class CheckpointMeta:
     policy_version: int = 0
     generation: int = 0
     """Generation of the trainer that published it (bumped on every trainer restart)."""
-    decision_interval: int = 5
-    history_length: int = 20
+    decision_interval: int = DECISION_INTERVAL
+    history_length: int = HISTORY_LENGTH
     row_dim: int = ROW_DIM
     created: float = field(default_factory=time.time)
     """Unix time the checkpoint was made."""

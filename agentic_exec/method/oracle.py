@@ -22,9 +22,9 @@ previous decision's counters:
    already a stall RETRY and no subgoal has been achieved since;
 7. otherwise EXECUTE.
 
-The facts also count the pushes of the disturbance setting (`OracleFacts.pushes`). A rule that
-REPAIRs right after every push, while the rollback horizon still holds poses from before it, was
-measured and left out: it won nothing back (docs/oracle.md, "Measured").
+A rule that REPAIRs right after every push of the disturbance setting, while the rollback
+horizon still holds poses from before it, was measured and left out: it won nothing back
+(docs/oracle.md, "Measured").
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from agentic_exec.config import Config
-from agentic_exec.contract import ExecutionMode, OracleFacts
+from agentic_exec.contract import ORACLE, ExecutionMode, OracleFacts
 from agentic_exec.method.policies import AgenticPolicy
 
 
@@ -68,7 +68,7 @@ class OraclePolicy(AgenticPolicy):
     """Decides from `OracleFacts` (see the module docstring); deterministic, log_prob 0.
     `act` without facts raises ValueError (the supervisor reports it as a broken episode)."""
 
-    kind = "oracle"
+    kind = ORACLE
     reads_oracle_facts = True
 
     def __init__(self, config: OracleConfig | None = None):

@@ -31,7 +31,18 @@ import numpy as np
 import torch
 
 from agentic_exec.config import Config
-from agentic_exec.contract import N_MODES, ROW_ACTION, ROW_DIM, ROW_Q_GLOBAL, ROW_Q_LOCAL, ExecutionMode
+from agentic_exec.contract import (
+    ALWAYS_EXECUTE,
+    N_MODES,
+    ORACLE,
+    POLICY_NAMES,
+    ROW_ACTION,
+    ROW_DIM,
+    ROW_Q_GLOBAL,
+    ROW_Q_LOCAL,
+    THRESHOLD,
+    ExecutionMode,
+)
 from agentic_exec.method.network import (
     ActorCritic,
     CheckpointMeta,
@@ -55,7 +66,7 @@ class AgenticPolicy:
     deterministic rule); value the critic's estimate (0.0 without a critic).
     """
 
-    #: "always-execute", "threshold" or "learned" (SupervisorConfig.policy).
+    #: One of `contract.POLICY_NAMES`, or "learned" (SupervisorConfig.policy).
     kind: str = "abstract"
     #: Version published with every decision; 0 for the fixed rules.
     version: int = 0
@@ -81,7 +92,7 @@ class AgenticPolicy:
 class AlwaysExecutePolicy(AgenticPolicy):
     """EXECUTE at every decision: the frozen policy runs unregulated."""
 
-    kind = "always-execute"
+    kind = ALWAYS_EXECUTE
 
     def act(self, obs, explore, rng, state=None, privileged=None, oracle=None):
         return ExecutionMode.EXECUTE, 0.0, 0.0
@@ -158,7 +169,7 @@ class ThresholdPolicy(AgenticPolicy):
     `new_state()`; without one it behaves as if each decision were the session's first.
     """
 
-    kind = "threshold"
+    kind = THRESHOLD
 
     def __init__(self, config: ThresholdConfig | None = None):
         self.config = config or ThresholdConfig()
@@ -267,25 +278,20 @@ class LearnedPolicy(AgenticPolicy):
 
 # --- factory and holder ---------------------------------------------------------------------------
 
-#: The fixed policies by name; anything else given to make_policy must be a checkpoint path.
-POLICIES: dict[str, type[AgenticPolicy]] = {"always-execute": AlwaysExecutePolicy, "threshold": ThresholdPolicy}
-#: Every policy name make_policy knows ("oracle" is imported lazily: it builds on this module).
-POLICY_NAMES = ("always-execute", "threshold", "oracle")
-
 
 def make_policy(spec: str, *, threshold: ThresholdConfig | None = None, **expect) -> AgenticPolicy:
     """ "always-execute", "threshold" (with `threshold`'s constants), "oracle" (a diagnostic on
     privileged facts) or the path of a learned checkpoint (checked against `expect`: obs_dim,
     decision_interval, history_length). Raises ValueError naming the known policies for anything
     else, CheckpointError for a bad file."""
-    if spec == "threshold":
+    if spec == ALWAYS_EXECUTE:
+        return AlwaysExecutePolicy()
+    if spec == THRESHOLD:
         return ThresholdPolicy(threshold)
-    if spec == "oracle":
-        from agentic_exec.method.oracle import OraclePolicy
+    if spec == ORACLE:
+        from agentic_exec.method.oracle import OraclePolicy  # imported here: it builds on this module
 
         return OraclePolicy()
-    if spec in POLICIES:
-        return POLICIES[spec]()
     if Path(spec).is_file():
         return LearnedPolicy.load_checkpoint(spec, **expect)
     raise ValueError(f"unknown policy {spec!r}: use one of {', '.join(POLICY_NAMES)} or a checkpoint file path")

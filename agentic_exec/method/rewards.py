@@ -12,8 +12,14 @@ chose; the decision that ends the episode also receives the outcome's reward:
     last decision, cut            ... nothing more                 (the episode goes on)
 
 `episode_rewards(modes, outcome)` turns one episode's decisions into per-decision rewards and the
-`terminated` / `truncated` flags that GAE (agentic_exec/method/ppo.py) needs:
+`terminated` / `truncated` flags that GAE (agentic_exec/method/ppo.py) needs, and
+`episode_outcome(reason, success, last_mode, timeout)` is the one mapping from how an episode
+ended (`EndReason`) to its outcome. Only the trainer calls them for LIBERO episodes (its intake
+and its PPO batch, with its own `RewardConfig` and timeout setting): supervisors send what
+happened (modes, reason, success), never rewards.
 
+- A step budget that ran out (`EndReason.BUDGET`) is a "cut" or a "timeout" as the trainer's
+  `timeout` setting says (`TimeoutRule`): "bootstrap" (the default) or "failure".
 - success, failure, reset and timeout are terminal: the return ends there, no bootstrap. A
   timeout is a failure of the task (evaluation counts it as one), so it is treated exactly as a
   failure: -1.0 and terminal. Adding -1.0 *and* bootstrapping from the state after the budget
@@ -37,11 +43,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import Literal
 
 import numpy as np
 
 from agentic_exec.config import Config
-from agentic_exec.contract import N_MODES, ExecutionMode
+from agentic_exec.contract import N_MODES, EndReason, ExecutionMode
 
 
 class Outcome(StrEnum):
@@ -60,6 +67,21 @@ class Outcome(StrEnum):
 
 
 TERMINAL_OUTCOMES = frozenset({Outcome.SUCCESS, Outcome.FAILURE, Outcome.RESET, Outcome.TIMEOUT})
+
+#: How the trainer counts an episode whose step budget ran out (TrainerSettings.timeout):
+#: "bootstrap" makes it a cut (GAE bootstraps from the critic's value of its last state),
+#: "failure" a timeout (terminal, the failure reward), as evaluation counts it.
+TimeoutRule = Literal["bootstrap", "failure"]
+
+
+def episode_outcome(reason: str, success: bool, last_mode: int, timeout: TimeoutRule) -> Outcome:
+    """The outcome of an episode that ended for `reason` (an `EndReason`) with `success`, whose
+    last decision chose `last_mode`; a budget that ran out counts as `timeout` says."""
+    if reason == EndReason.BUDGET:
+        return Outcome.CUT if timeout == "bootstrap" else Outcome.TIMEOUT
+    if success:
+        return Outcome.SUCCESS
+    return Outcome.RESET if last_mode == ExecutionMode.RESET else Outcome.FAILURE
 
 
 class RewardConfig(Config):

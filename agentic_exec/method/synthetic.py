@@ -34,7 +34,17 @@ import numpy as np
 import torch
 
 from agentic_exec.config import Config
-from agentic_exec.contract import N_MODES, ROW_ACTION, ROW_DIM, ROW_Q_GLOBAL, ROW_Q_LOCAL, STATE, ExecutionMode
+from agentic_exec.contract import (
+    DECISION_INTERVAL,
+    HISTORY_LENGTH,
+    N_MODES,
+    ROW_ACTION,
+    ROW_DIM,
+    ROW_Q_GLOBAL,
+    ROW_Q_LOCAL,
+    STATE,
+    ExecutionMode,
+)
 from agentic_exec.method.network import ActorCritic
 from agentic_exec.method.ppo import Episode
 from agentic_exec.method.rewards import Outcome, RewardConfig, episode_return
@@ -46,9 +56,9 @@ PRIVILEGED_DIM = 5
 class SyntheticConfig(Config):
     """The environment's constants (defaults: the learning test's)."""
 
-    history_length: int = 20
+    history_length: int = HISTORY_LENGTH
     """L: rows in the observation."""
-    decision_interval: int = 5
+    decision_interval: int = DECISION_INTERVAL
     """K: low-level steps per decision."""
     task_decisions: int = 50
     """Nominal intervals the task needs: ~50-60 decisions an episode under the oracle."""

@@ -26,7 +26,7 @@ from agentic_exec.v1 import supervisor_pb2 as agentic__exec_dot_v1_dot_superviso
 from agentic_exec.v1 import tensor_pb2 as agentic__exec_dot_v1_dot_tensor__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1d\x61gentic_exec/v1/trainer.proto\x12\x0f\x61gentic_exec.v1\x1a agentic_exec/v1/supervisor.proto\x1a\x1c\x61gentic_exec/v1/tensor.proto\"\x94\x02\n\x10TrainingDecision\x12\x14\n\x0cnominal_step\x18\x01 \x01(\x05\x12\x32\n\x11\x61\x63tor_observation\x18\x02 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12+\n\nprivileged\x18\x03 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12,\n\x04mode\x18\x04 \x01(\x0e\x32\x1e.agentic_exec.v1.ExecutionMode\x12\x10\n\x08log_prob\x18\x05 \x01(\x02\x12\r\n\x05value\x18\x06 \x01(\x02\x12\x16\n\x0epolicy_version\x18\x07 \x01(\x03\x12\x12\n\ngeneration\x18\x08 \x01(\x03\x12\x0e\n\x06reward\x18\t \x01(\x02\"\xe7\x02\n\x0fTrainingEpisode\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x10\n\x08sequence\x18\x02 \x01(\x04\x12\x12\n\nepisode_id\x18\x03 \x01(\t\x12\x0f\n\x07task_id\x18\x04 \x01(\t\x12\x34\n\tdecisions\x18\x05 \x03(\x0b\x32!.agentic_exec.v1.TrainingDecision\x12\x12\n\nterminated\x18\x06 \x01(\x08\x12\x11\n\ttruncated\x18\x07 \x01(\x08\x12\x0f\n\x07success\x18\x08 \x01(\x08\x12\x0e\n\x06reason\x18\t \x01(\t\x12\x32\n\x11\x66inal_observation\x18\n \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\x31\n\x10\x66inal_privileged\x18\x0b \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\r\n\x05steps\x18\x0c \x01(\x05\x12\x16\n\x0erecovery_steps\x18\r \x01(\x05\"[\n\x0bSubmitReply\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x0e\n\x06reason\x18\x02 \x01(\t\x12\x16\n\x0epolicy_version\x18\x03 \x01(\x03\x12\x12\n\ngeneration\x18\x04 \x01(\x03\"C\n\x12WatchPolicyRequest\x12\x17\n\x0fhave_generation\x18\x01 \x01(\x03\x12\x14\n\x0chave_version\x18\x02 \x01(\x03\"N\n\x0cPolicyUpdate\x12\x12\n\ngeneration\x18\x01 \x01(\x03\x12\x16\n\x0epolicy_version\x18\x02 \x01(\x03\x12\x12\n\ncheckpoint\x18\x03 \x01(\x0c\"\x12\n\x10GetStatusRequest\"\xe9\x01\n\rTrainerStatus\x12\x12\n\ngeneration\x18\x01 \x01(\x03\x12\x16\n\x0epolicy_version\x18\x02 \x01(\x03\x12\x11\n\tdecisions\x18\x03 \x01(\x03\x12\x10\n\x08\x65pisodes\x18\x04 \x01(\x03\x12<\n\x07\x64ropped\x18\x05 \x03(\x0b\x32+.agentic_exec.v1.TrainerStatus.DroppedEntry\x12\x19\n\x11pending_decisions\x18\x06 \x01(\x03\x1a.\n\x0c\x44roppedEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x03:\x02\x38\x01\x32\xff\x01\n\x07Trainer\x12O\n\rSubmitEpisode\x12 .agentic_exec.v1.TrainingEpisode\x1a\x1c.agentic_exec.v1.SubmitReply\x12S\n\x0bWatchPolicy\x12#.agentic_exec.v1.WatchPolicyRequest\x1a\x1d.agentic_exec.v1.PolicyUpdate0\x01\x12N\n\tGetStatus\x12!.agentic_exec.v1.GetStatusRequest\x1a\x1e.agentic_exec.v1.TrainerStatusb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1d\x61gentic_exec/v1/trainer.proto\x12\x0f\x61gentic_exec.v1\x1a agentic_exec/v1/supervisor.proto\x1a\x1c\x61gentic_exec/v1/tensor.proto\"\x92\x02\n\x10TrainingDecision\x12\x14\n\x0cnominal_step\x18\x01 \x01(\x05\x12\x32\n\x11\x61\x63tor_observation\x18\x02 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12+\n\nprivileged\x18\x03 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12,\n\x04mode\x18\x04 \x01(\x0e\x32\x1e.agentic_exec.v1.ExecutionMode\x12\x10\n\x08log_prob\x18\x05 \x01(\x02\x12\r\n\x05value\x18\x06 \x01(\x02\x12\x16\n\x0epolicy_version\x18\x07 \x01(\x03\x12\x12\n\ngeneration\x18\x08 \x01(\x03J\x04\x08\t\x10\nR\x06reward\"\xe3\x02\n\x0fTrainingEpisode\x12\x11\n\tworker_id\x18\x01 \x01(\t\x12\x10\n\x08sequence\x18\x02 \x01(\x04\x12\x12\n\nepisode_id\x18\x03 \x01(\t\x12\x0f\n\x07task_id\x18\x04 \x01(\t\x12\x34\n\tdecisions\x18\x05 \x03(\x0b\x32!.agentic_exec.v1.TrainingDecision\x12\x0f\n\x07success\x18\x08 \x01(\x08\x12\x0e\n\x06reason\x18\t \x01(\t\x12\x32\n\x11\x66inal_observation\x18\n \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\x31\n\x10\x66inal_privileged\x18\x0b \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\r\n\x05steps\x18\x0c \x01(\x05\x12\x16\n\x0erecovery_steps\x18\r \x01(\x05J\x04\x08\x06\x10\x07J\x04\x08\x07\x10\x08R\nterminatedR\ttruncated\"[\n\x0bSubmitReply\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x0e\n\x06reason\x18\x02 \x01(\t\x12\x16\n\x0epolicy_version\x18\x03 \x01(\x03\x12\x12\n\ngeneration\x18\x04 \x01(\x03\"C\n\x12WatchPolicyRequest\x12\x17\n\x0fhave_generation\x18\x01 \x01(\x03\x12\x14\n\x0chave_version\x18\x02 \x01(\x03\"N\n\x0cPolicyUpdate\x12\x12\n\ngeneration\x18\x01 \x01(\x03\x12\x16\n\x0epolicy_version\x18\x02 \x01(\x03\x12\x12\n\ncheckpoint\x18\x03 \x01(\x0c\"\x12\n\x10GetStatusRequest\"\xe9\x01\n\rTrainerStatus\x12\x12\n\ngeneration\x18\x01 \x01(\x03\x12\x16\n\x0epolicy_version\x18\x02 \x01(\x03\x12\x11\n\tdecisions\x18\x03 \x01(\x03\x12\x10\n\x08\x65pisodes\x18\x04 \x01(\x03\x12<\n\x07\x64ropped\x18\x05 \x03(\x0b\x32+.agentic_exec.v1.TrainerStatus.DroppedEntry\x12\x19\n\x11pending_decisions\x18\x06 \x01(\x03\x1a.\n\x0c\x44roppedEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x03:\x02\x38\x01\x32\xff\x01\n\x07Trainer\x12O\n\rSubmitEpisode\x12 .agentic_exec.v1.TrainingEpisode\x1a\x1c.agentic_exec.v1.SubmitReply\x12S\n\x0bWatchPolicy\x12#.agentic_exec.v1.WatchPolicyRequest\x1a\x1d.agentic_exec.v1.PolicyUpdate0\x01\x12N\n\tGetStatus\x12!.agentic_exec.v1.GetStatusRequest\x1a\x1e.agentic_exec.v1.TrainerStatusb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -36,21 +36,21 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_TRAINERSTATUS_DROPPEDENTRY']._loaded_options = None
   _globals['_TRAINERSTATUS_DROPPEDENTRY']._serialized_options = b'8\001'
   _globals['_TRAININGDECISION']._serialized_start=115
-  _globals['_TRAININGDECISION']._serialized_end=391
-  _globals['_TRAININGEPISODE']._serialized_start=394
-  _globals['_TRAININGEPISODE']._serialized_end=753
-  _globals['_SUBMITREPLY']._serialized_start=755
-  _globals['_SUBMITREPLY']._serialized_end=846
-  _globals['_WATCHPOLICYREQUEST']._serialized_start=848
-  _globals['_WATCHPOLICYREQUEST']._serialized_end=915
-  _globals['_POLICYUPDATE']._serialized_start=917
-  _globals['_POLICYUPDATE']._serialized_end=995
-  _globals['_GETSTATUSREQUEST']._serialized_start=997
-  _globals['_GETSTATUSREQUEST']._serialized_end=1015
-  _globals['_TRAINERSTATUS']._serialized_start=1018
-  _globals['_TRAINERSTATUS']._serialized_end=1251
-  _globals['_TRAINERSTATUS_DROPPEDENTRY']._serialized_start=1205
-  _globals['_TRAINERSTATUS_DROPPEDENTRY']._serialized_end=1251
-  _globals['_TRAINER']._serialized_start=1254
-  _globals['_TRAINER']._serialized_end=1509
+  _globals['_TRAININGDECISION']._serialized_end=389
+  _globals['_TRAININGEPISODE']._serialized_start=392
+  _globals['_TRAININGEPISODE']._serialized_end=747
+  _globals['_SUBMITREPLY']._serialized_start=749
+  _globals['_SUBMITREPLY']._serialized_end=840
+  _globals['_WATCHPOLICYREQUEST']._serialized_start=842
+  _globals['_WATCHPOLICYREQUEST']._serialized_end=909
+  _globals['_POLICYUPDATE']._serialized_start=911
+  _globals['_POLICYUPDATE']._serialized_end=989
+  _globals['_GETSTATUSREQUEST']._serialized_start=991
+  _globals['_GETSTATUSREQUEST']._serialized_end=1009
+  _globals['_TRAINERSTATUS']._serialized_start=1012
+  _globals['_TRAINERSTATUS']._serialized_end=1245
+  _globals['_TRAINERSTATUS_DROPPEDENTRY']._serialized_start=1199
+  _globals['_TRAINERSTATUS_DROPPEDENTRY']._serialized_end=1245
+  _globals['_TRAINER']._serialized_start=1248
+  _globals['_TRAINER']._serialized_end=1503
 # @@protoc_insertion_point(module_scope)

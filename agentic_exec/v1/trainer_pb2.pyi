@@ -9,7 +9,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class TrainingDecision(_message.Message):
-    __slots__ = ("nominal_step", "actor_observation", "privileged", "mode", "log_prob", "value", "policy_version", "generation", "reward")
+    __slots__ = ("nominal_step", "actor_observation", "privileged", "mode", "log_prob", "value", "policy_version", "generation")
     NOMINAL_STEP_FIELD_NUMBER: _ClassVar[int]
     ACTOR_OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     PRIVILEGED_FIELD_NUMBER: _ClassVar[int]
@@ -18,7 +18,6 @@ class TrainingDecision(_message.Message):
     VALUE_FIELD_NUMBER: _ClassVar[int]
     POLICY_VERSION_FIELD_NUMBER: _ClassVar[int]
     GENERATION_FIELD_NUMBER: _ClassVar[int]
-    REWARD_FIELD_NUMBER: _ClassVar[int]
     nominal_step: int
     actor_observation: _tensor_pb2.Tensor
     privileged: _tensor_pb2.Tensor
@@ -27,18 +26,15 @@ class TrainingDecision(_message.Message):
     value: float
     policy_version: int
     generation: int
-    reward: float
-    def __init__(self, nominal_step: _Optional[int] = ..., actor_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., privileged: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., mode: _Optional[_Union[_supervisor_pb2.ExecutionMode, str]] = ..., log_prob: _Optional[float] = ..., value: _Optional[float] = ..., policy_version: _Optional[int] = ..., generation: _Optional[int] = ..., reward: _Optional[float] = ...) -> None: ...
+    def __init__(self, nominal_step: _Optional[int] = ..., actor_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., privileged: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., mode: _Optional[_Union[_supervisor_pb2.ExecutionMode, str]] = ..., log_prob: _Optional[float] = ..., value: _Optional[float] = ..., policy_version: _Optional[int] = ..., generation: _Optional[int] = ...) -> None: ...
 
 class TrainingEpisode(_message.Message):
-    __slots__ = ("worker_id", "sequence", "episode_id", "task_id", "decisions", "terminated", "truncated", "success", "reason", "final_observation", "final_privileged", "steps", "recovery_steps")
+    __slots__ = ("worker_id", "sequence", "episode_id", "task_id", "decisions", "success", "reason", "final_observation", "final_privileged", "steps", "recovery_steps")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     TASK_ID_FIELD_NUMBER: _ClassVar[int]
     DECISIONS_FIELD_NUMBER: _ClassVar[int]
-    TERMINATED_FIELD_NUMBER: _ClassVar[int]
-    TRUNCATED_FIELD_NUMBER: _ClassVar[int]
     SUCCESS_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
     FINAL_OBSERVATION_FIELD_NUMBER: _ClassVar[int]
@@ -50,15 +46,13 @@ class TrainingEpisode(_message.Message):
     episode_id: str
     task_id: str
     decisions: _containers.RepeatedCompositeFieldContainer[TrainingDecision]
-    terminated: bool
-    truncated: bool
     success: bool
     reason: str
     final_observation: _tensor_pb2.Tensor
     final_privileged: _tensor_pb2.Tensor
     steps: int
     recovery_steps: int
-    def __init__(self, worker_id: _Optional[str] = ..., sequence: _Optional[int] = ..., episode_id: _Optional[str] = ..., task_id: _Optional[str] = ..., decisions: _Optional[_Iterable[_Union[TrainingDecision, _Mapping]]] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., success: _Optional[bool] = ..., reason: _Optional[str] = ..., final_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_privileged: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., steps: _Optional[int] = ..., recovery_steps: _Optional[int] = ...) -> None: ...
+    def __init__(self, worker_id: _Optional[str] = ..., sequence: _Optional[int] = ..., episode_id: _Optional[str] = ..., task_id: _Optional[str] = ..., decisions: _Optional[_Iterable[_Union[TrainingDecision, _Mapping]]] = ..., success: _Optional[bool] = ..., reason: _Optional[str] = ..., final_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_privileged: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., steps: _Optional[int] = ..., recovery_steps: _Optional[int] = ...) -> None: ...
 
 class SubmitReply(_message.Message):
     __slots__ = ("accepted", "reason", "policy_version", "generation")

@@ -29,6 +29,8 @@ from pydantic import Field
 from agentic_exec.config import Config
 from agentic_exec.contract import (
     ACTION_DIM,
+    DECISION_INTERVAL,
+    HISTORY_LENGTH,
     PROPRIO_DIM,
     ROW_ACTION,
     ROW_DIM,
@@ -54,9 +56,9 @@ class SessionError(ValueError):
 class SessionConfig(Config):
     """Constants of a supervision session."""
 
-    decision_interval: int = 5
+    decision_interval: int = DECISION_INTERVAL
     """K: a decision after every K-th nominal step."""
-    history_length: int = 20
+    history_length: int = HISTORY_LENGTH
     """L: nominal steps in the actor observation."""
     quality: QualityConfig = Field(default_factory=QualityConfig)
     """Quality metrics; c / alpha None: the reference library's calibrated values."""

@@ -13,6 +13,7 @@ from typing import Any
 
 from pydantic import Field, SecretStr, model_validator
 
+from agentic_exec.contract import ALWAYS_EXECUTE, DECISION_INTERVAL, HISTORY_LENGTH
 from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, Host, TlsServerSettings, is_loopback
 
 ENV_PREFIX = "AGENTIC_EXEC_SUPERVISOR_"
@@ -29,15 +30,15 @@ class SupervisorSettings(TlsServerSettings):
     """Interface to bind; the default keeps the supervisor private to this machine."""
     port: int = Field(default=DEFAULT_PORT, ge=0, le=65535)
     """gRPC port; 0 binds a free one (RunningSupervisor.port says which)."""
-    policy: str = Field(default="always-execute", min_length=1)
+    policy: str = Field(default=ALWAYS_EXECUTE, min_length=1)
     """Agentic policy: "always-execute" (supervision that never intervenes), "threshold" (a hand-tuned rule on
     q_agg), the path of a learned policy checkpoint (.safetensors), or "oracle" (a diagnostic on privileged
     simulator facts that no deployment has, docs/oracle.md)."""
     references_dir: Path | None = None
     """Directory of reference libraries; None: q_global stays 1 for every task."""
-    decision_interval: int = Field(default=5, ge=1, le=1000)
+    decision_interval: int = Field(default=DECISION_INTERVAL, ge=1, le=1000)
     """K: a decision after every K-th nominal step."""
-    history_length: int = Field(default=20, ge=1, le=1000)
+    history_length: int = Field(default=HISTORY_LENGTH, ge=1, le=1000)
     """L: nominal steps in the actor observation."""
     quality: dict[str, Any] = Field(default_factory=dict)
     """QualityConfig fields to override (agentic_exec/method/features.py, docs/quality.md)."""

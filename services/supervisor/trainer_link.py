@@ -6,7 +6,9 @@ the final actor observation the trainer bootstraps a truncated episode from, and
 fewer supervisors than workers, so the trainer keeps few connections. A worker that dies
 mid-episode leaves a cancelled session, which is never sent: an episode reaches the trainer
 whole or not at all. Each episode carries (worker id, sequence number) from EpisodeStart so the
-trainer counts it once even when a submission is retried.
+trainer counts it once even when a submission is retried. An episode says what happened (the
+modes chosen, why it ended, whether it succeeded) and no rewards: the trainer computes those with
+its own settings (trainer/intake.py), which alone decide, for instance, how a timeout counts.
 
 New versions arrive by a `WatchPolicy` stream (pull), reconnected with backoff when the trainer
 restarts; the holder swaps only to a strictly newer (generation, version).
@@ -24,8 +26,8 @@ from pathlib import Path
 import grpc
 import numpy as np
 
+from agentic_exec.contract import EndReason
 from agentic_exec.method.policies import LearnedPolicy, PolicyHolder
-from agentic_exec.method.rewards import RewardConfig, episode_rewards
 from agentic_exec.tensor import encode_tensor
 from agentic_exec.v1 import trainer_pb2, trainer_pb2_grpc
 from services.grpc_serving import channel_options, open_channel
@@ -33,28 +35,18 @@ from services.supervisor.session import SupervisionSession
 
 log = logging.getLogger(__name__)
 
-#: EpisodeEnd.reason -> the outcome the reward function knows. A budget that ran out is sent as
-#: truncation ("cut"): nothing terminal happened in the environment; the trainer decides whether to
-#: bootstrap it or count it as a failure (TrainerSettings.timeout) and recomputes the rewards.
-OUTCOMES = {"success": "success", "reset": "reset", "budget": "cut"}
 
-
-def training_episode(session: SupervisionSession, rewards: RewardConfig) -> trainer_pb2.TrainingEpisode | None:
+def training_episode(session: SupervisionSession) -> trainer_pb2.TrainingEpisode | None:
     """The TrainingEpisode message of a finished explore session; None when it has no decision
-    or ended for a reason training cannot use ("error")."""
-    outcome = OUTCOMES.get(session.reason)
+    or did not end as an episode does (`EndReason`: a broken stream, say)."""
     decisions = list(session.training_decisions)
-    if outcome is None or not decisions:
+    if session.reason not in tuple(EndReason) or not decisions:
         return None
-    result = episode_rewards([int(d.mode) for d in decisions], outcome, rewards)
-    per_decision, terminated, truncated = result.rewards, bool(result.terminated[-1]), bool(result.truncated[-1])
     message = trainer_pb2.TrainingEpisode(
         worker_id=session.info.worker_id,
         sequence=session.info.sequence,
         episode_id=session.episode_id,
         task_id=session.info.task_id,
-        terminated=terminated,
-        truncated=truncated,
         success=bool(session.success),
         reason=session.reason,
         final_observation=encode_tensor(session.observation().astype(np.float32)),
@@ -63,7 +55,7 @@ def training_episode(session: SupervisionSession, rewards: RewardConfig) -> trai
     )
     if session.last_privileged is not None:
         message.final_privileged.CopyFrom(encode_tensor(np.asarray(session.last_privileged, dtype=np.float32)))
-    for d, reward in zip(decisions, per_decision, strict=True):
+    for d in decisions:
         row = message.decisions.add(
             nominal_step=d.nominal_step,
             actor_observation=encode_tensor(d.actor_obs.astype(np.float32)),
@@ -72,7 +64,6 @@ def training_episode(session: SupervisionSession, rewards: RewardConfig) -> trai
             value=d.value,
             policy_version=d.policy_version,
             generation=d.generation,
-            reward=float(reward),
         )
         if d.privileged is not None:
             row.privileged.CopyFrom(encode_tensor(np.asarray(d.privileged, dtype=np.float32)))
@@ -88,14 +79,13 @@ class TrainerLink:
         self,
         target: str,
         holder: PolicyHolder,
-        rewards: RewardConfig | None = None,
         *,
         timeout_s: float = 10.0,
         retry_s: float = 60.0,
         max_queue: int = 10_000,
         expect: dict | None = None,
     ):
-        self.target, self.holder, self.rewards = target, holder, rewards or RewardConfig()
+        self.target, self.holder = target, holder
         self.timeout_s, self.retry_s, self.expect = timeout_s, retry_s, expect or {}
         self._channel = open_channel(target, channel_options())
         self._stub = trainer_pb2_grpc.TrainerStub(self._channel)
@@ -113,7 +103,7 @@ class TrainerLink:
         self._watcher.start()
 
     def submit(self, session: SupervisionSession) -> None:
-        message = training_episode(session, self.rewards)
+        message = training_episode(session)
         if message is None:
             return
         try:

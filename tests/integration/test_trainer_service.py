@@ -74,7 +74,7 @@ def test_episodes_flow_into_updates_and_new_versions_reach_the_supervisor(traine
             # a retried submission of a consumed episode is counted once
             session = supervisor.registry.snapshots()[0]
             assert session.episode_id
-            dup = trainer_pb2.TrainingEpisode(worker_id="worker-a", sequence=0, episode_id="again", terminated=True)
+            dup = trainer_pb2.TrainingEpisode(worker_id="worker-a", sequence=0, episode_id="again", reason="budget")
             dup.decisions.add(
                 actor_observation=encode_tensor(np.zeros(500, np.float32)),
                 generation=1,
@@ -135,7 +135,7 @@ def test_a_killed_trainer_resumes_with_a_new_generation_and_counts_no_episode_tw
         assert supervisor.holder.version == saved["version"]
         # an episode consumed before the kill, submitted again, is a duplicate
         consumed = saved["consumed"]["worker-k"]
-        dup = trainer_pb2.TrainingEpisode(worker_id="worker-k", sequence=consumed, episode_id="again", terminated=True)
+        dup = trainer_pb2.TrainingEpisode(worker_id="worker-k", sequence=consumed, episode_id="again", reason="budget")
         assert client.submit(dup).reason == "duplicate"
         # episodes go on under the new generation
         _train_until(link, client, saved["version"] + 2, first=1000)

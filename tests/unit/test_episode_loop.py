@@ -125,7 +125,7 @@ def test_recorded_episodes_keep_every_steps_demo_observation_and_sim_state(tmp_p
     assert run_episode(PointEnv(max_steps=3), ChunkPolicy(), SPEC, DisturbanceConfig()).observations is None
 
 
-def test_the_oracle_facts_count_a_push_once_it_has_ended():
+def test_the_trackers_oracle_facts_reach_the_supervisor_unchanged_through_a_push():
     from agentic_exec.contract import OracleFacts
 
     class Tracker:
@@ -142,6 +142,5 @@ def test_the_oracle_facts_count_a_push_once_it_has_ended():
     push = DisturbanceConfig(enabled=True, window=(0.25, 0.25))  # steps 10-14 of 40
     run_episode(env, ChunkPolicy(), SPEC, push, supervisor=link)
     stream = link.streams[0]
-    steps = [r[0] for r in stream.records]
-    assert [f.pushes for f in stream.facts] == [int(s >= 14) for s in steps]
-    assert all(f.misses == 2 for f in stream.facts)  # the tracker's facts pass through unchanged
+    assert len(stream.facts) == len(stream.records) > 14  # every nominal step, the push included
+    assert all(f == OracleFacts(misses=2) for f in stream.facts)  # the tracker's facts, nothing added

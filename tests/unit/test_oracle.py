@@ -41,13 +41,6 @@ def test_a_missed_grasp_retries_once_per_miss():
     assert decide(policy, state, misses=2, misplaced=1) is RETRY  # let go off the target
 
 
-def test_a_push_alone_is_left_to_the_frozen_policy():
-    policy = OraclePolicy()
-    state = policy.new_state()
-    assert decide(policy, state, pushes=1) is E
-    assert decide(policy, state, pushes=1, misses=1) is RETRY  # what the push spoils is acted on
-
-
 def test_a_drop_or_a_collision_repairs():
     policy = OraclePolicy()
     state = policy.new_state()

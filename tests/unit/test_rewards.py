@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agentic_exec.contract import ExecutionMode
+from agentic_exec.contract import EndReason, ExecutionMode
 from agentic_exec.method.ppo import compute_gae
-from agentic_exec.method.rewards import Outcome, RewardConfig, episode_return, episode_rewards
+from agentic_exec.method.rewards import Outcome, RewardConfig, episode_outcome, episode_return, episode_rewards
 
 E, R, P, X = (int(m) for m in ExecutionMode)  # EXECUTE, RETRY, REPAIR, RESET
 
@@ -91,3 +91,11 @@ def test_the_config_is_validated():
         RewardConfig(retry_cost=0.1)
     with pytest.raises(ValueError, match="must exceed failure"):
         RewardConfig(success=-1.0)
+
+
+def test_how_an_episode_ended_is_its_outcome_and_the_trainer_says_what_a_timeout_is():
+    for timeout, budget in (("bootstrap", Outcome.CUT), ("failure", Outcome.TIMEOUT)):
+        assert episode_outcome(EndReason.BUDGET, False, E, timeout) is budget
+        assert episode_outcome(EndReason.SUCCESS, True, E, timeout) is Outcome.SUCCESS
+        assert episode_outcome(EndReason.RESET, False, X, timeout) is Outcome.RESET
+        assert episode_outcome(EndReason.RESET, False, E, timeout) is Outcome.FAILURE  # no RESET: a failure

@@ -340,6 +340,12 @@ def test_bad_checkpoints_are_refused_clearly(tmp_path):
         make_policy("always_execute")
 
 
+def test_every_policy_name_makes_the_policy_of_that_name():
+    from agentic_exec.contract import POLICY_NAMES
+
+    assert [make_policy(name).kind for name in POLICY_NAMES] == list(POLICY_NAMES)
+
+
 def test_hot_swap_takes_effect_at_the_next_decision_of_a_live_session(tmp_path):
     executor = _biased([0.97, 0.01, 0.01, 0.01], version=1)
     retrier = _biased([0.01, 0.97, 0.01, 0.01], version=2).save_checkpoint(tmp_path / "v2.safetensors")

@@ -1,11 +1,14 @@
 """Episode intake: accepted whole or not at all, counted once per (worker, sequence), stale and
-foreign-generation episodes dropped and counted."""
+foreign-generation episodes dropped and counted; the rewards are the trainer's own."""
 
 from __future__ import annotations
+
+import struct
 
 import numpy as np
 import pytest
 
+from agentic_exec.method.rewards import Outcome, RewardConfig, episode_rewards
 from agentic_exec.tensor import encode_tensor
 from agentic_exec.v1 import trainer_pb2
 from trainer.intake import EpisodeIntake, EpisodeRefused
@@ -13,16 +16,19 @@ from trainer.intake import EpisodeIntake, EpisodeRefused
 D, P = 500, 3
 
 
-def episode(worker="w", seq=0, n=4, version=0, generation=1, obs_dim=D, priv_dim=P, **fields):
+def make_intake(rewards: RewardConfig | None = None, timeout: str = "bootstrap", **kw) -> EpisodeIntake:
+    return EpisodeIntake(D, P, rewards or RewardConfig(), timeout, **kw)
+
+
+def episode(worker="w", seq=0, n=4, version=0, generation=1, obs_dim=D, priv_dim=P, reason="success", **fields):
+    n = len(fields["modes"]) if "modes" in fields else n
     message = trainer_pb2.TrainingEpisode(
         worker_id=worker,
         sequence=seq,
         episode_id=f"{worker}-{seq}",
         task_id="t/0",
-        terminated=fields.pop("terminated", True),
-        truncated=fields.pop("truncated", False),
-        success=True,
-        reason="success",
+        success=reason == "success",
+        reason=reason,
         final_observation=encode_tensor(np.zeros(obs_dim, np.float32)),
         final_privileged=encode_tensor(np.zeros(priv_dim, np.float32)),
         steps=n * 5,
@@ -37,20 +43,22 @@ def episode(worker="w", seq=0, n=4, version=0, generation=1, obs_dim=D, priv_dim
             value=0.1,
             policy_version=version,
             generation=generation,
-            reward=-0.02,
         )
+    if "modes" in fields:
+        for d, mode in zip(message.decisions, fields["modes"], strict=True):
+            d.mode = mode
     return message
 
 
 def test_an_episode_is_decoded_whole():
-    intake = EpisodeIntake(D, P)
+    intake = make_intake()
     e = intake.submit(episode(n=3), generation=1, version=0)
     assert e.obs.shape == (3, D) and e.privileged.shape == (3, P) and e.modes.tolist() == [0, 0, 0]
     assert e.terminated and not e.truncated and intake.pending_decisions() == 3
 
 
 def test_duplicates_are_counted_once_per_worker_and_sequence():
-    intake = EpisodeIntake(D, P)
+    intake = make_intake()
     intake.submit(episode("a", 0), 1, 0)
     intake.submit(episode("a", 1), 1, 0)
     intake.submit(episode("b", 0), 1, 0)
@@ -62,18 +70,18 @@ def test_duplicates_are_counted_once_per_worker_and_sequence():
 
 
 def test_consumed_sequences_survive_a_restart_but_pending_ones_do_not_count():
-    intake = EpisodeIntake(D, P)
+    intake = make_intake()
     intake.submit(episode("a", 0), 1, 0)
     assert intake.take(4) is not None
     intake.submit(episode("a", 1), 1, 0)  # accepted, not yet consumed by an update
     assert intake.consumed == {"a": 0}
-    restarted = EpisodeIntake(D, P, last_sequence=intake.consumed)
+    restarted = make_intake(last_sequence=intake.consumed)
     with pytest.raises(EpisodeRefused, match="duplicate"):
         restarted.submit(episode("a", 0), 2, 0)
 
 
 def test_other_generations_and_stale_versions_are_dropped():
-    intake = EpisodeIntake(D, P, max_lag=2)
+    intake = make_intake(max_lag=2)
     with pytest.raises(EpisodeRefused) as info:
         intake.submit(episode(generation=1), generation=2, version=5)
     assert info.value.reason == "generation"
@@ -92,21 +100,75 @@ def test_other_generations_and_stale_versions_are_dropped():
         dict(priv_dim=P + 1),
         dict(n=0),
         dict(worker=""),
-        dict(terminated=True, truncated=True),
         dict(mode=7),
+        dict(reason="error"),  # not an EndReason: nothing to score
+        dict(modes=[3, 0, 0, 0], reason="reset"),  # RESET ends an episode: it is always the last
     ],
 )
 def test_malformed_episodes_are_refused_whole(bad):
-    intake = EpisodeIntake(D, P)
+    intake = make_intake()
     with pytest.raises(EpisodeRefused) as info:
         intake.submit(episode(**bad), 1, 0)
     assert info.value.reason == "malformed" and intake.pending_decisions() == 0 and intake.last_sequence == {}
 
 
 def test_take_waits_for_a_full_batch():
-    intake = EpisodeIntake(D, P)
+    intake = make_intake()
     intake.submit(episode(seq=0, n=3), 1, 0)
     assert intake.take(5) is None
     intake.submit(episode(seq=1, n=3), 1, 0)
     batch = intake.take(5)
     assert [len(e) for e in batch] == [3, 3] and intake.pending_decisions() == 0
+
+
+def test_the_trainer_scores_every_episode_with_its_own_settings():
+    rewards = RewardConfig(time_penalty=-0.05, retry_cost=-0.2)
+    for timeout, outcome in (("bootstrap", Outcome.CUT), ("failure", Outcome.TIMEOUT)):
+        intake = make_intake(rewards, timeout)
+        e = intake.submit(episode(modes=[0, 1, 0, 0], reason="budget"), 1, 0)
+        expected = episode_rewards([0, 1, 0, 0], outcome, rewards)
+        assert e.outcome is outcome
+        assert (e.terminated, e.truncated) == (outcome is Outcome.TIMEOUT, outcome is Outcome.CUT)
+        np.testing.assert_array_equal(e.rewards, expected.rewards)
+    success = make_intake(rewards).submit(episode(n=2), 1, 0)
+    reset = make_intake(rewards).submit(episode(modes=[0, 3], reason="reset"), 1, 0)
+    np.testing.assert_allclose(success.rewards, [-0.05, -0.05 + 1.0])
+    np.testing.assert_allclose(reset.rewards, [-0.05, -0.05 - 0.5 - 1.0])
+    assert (success.outcome, reset.outcome) == (Outcome.SUCCESS, Outcome.RESET) and reset.terminated
+
+
+def test_what_an_older_supervisor_still_sends_is_ignored():
+    """Supervisors once sent their own reward per decision (field 9) and terminated / truncated
+    (fields 6, 7); the numbers are reserved now, and a trainer scores the episode itself."""
+    message = episode(modes=[0, 0], reason="budget")
+    message.MergeFromString(bytes([6 << 3, 1]))  # terminated = true: the old supervisor's reading
+    for d in message.decisions:
+        d.MergeFromString(bytes([9 << 3 | 5]) + struct.pack("<f", 7.0))  # reward = 7.0
+    e = make_intake().submit(message, 1, 0)
+    assert e.truncated and not e.terminated and e.outcome is Outcome.CUT
+    np.testing.assert_array_equal(e.rewards, episode_rewards([0, 0], Outcome.CUT).rewards)
+
+
+def test_the_return_chart_is_the_return_the_trainer_trains_on(tmp_path):
+    from trainer.learner import Learner
+    from trainer.settings import TrainerSettings
+
+    settings = TrainerSettings(
+        checkpoint_dir=tmp_path,
+        hidden=(8, 8),
+        privileged_dim=P,
+        rewards={"time_penalty": -0.05},
+        timeout="failure",
+        ppo={"batch_decisions": 8, "update_epochs": 1},
+    )
+    learner = Learner(settings)
+    intake = EpisodeIntake(D, P, learner.rewards, settings.timeout)
+    episodes = [
+        intake.submit(episode(seq=0, modes=[0, 0, 1, 0], reason="budget"), 1, 0),
+        intake.submit(episode(seq=1, n=4), 1, 0),
+    ]
+    metrics = learner.update(episodes, [0])
+    timeout = episode_rewards([0, 0, 1, 0], Outcome.TIMEOUT, learner.rewards).rewards.sum()
+    success = episode_rewards([0, 0, 0, 0], Outcome.SUCCESS, learner.rewards).rewards.sum()
+    assert metrics["charts/episode_return"] == pytest.approx((timeout + success) / 2)
+    assert timeout == pytest.approx(4 * -0.05 - 0.1 - 1.0)  # the trainer's penalty, and its timeout counts as a failure
