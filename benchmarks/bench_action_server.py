@@ -32,7 +32,7 @@ import numpy as np
 from agentic_exec.observation import STATE_DIM, Observation, observation_from_proto, observation_to_proto
 from agentic_exec.processes import server_process
 from agentic_exec.v1 import observation_pb2
-from services.action_server.client import ActionClient
+from services.action_server.client import ActionClient, RemoteBackend
 from services.action_server.server import ServerConfig, start_server
 from services.backends.constant import ConstantBackend, parse_cameras
 
@@ -121,8 +121,12 @@ def measure_case(
         # The cheapest rpc there is (a cached reply): the transport's own floor on this machine.
         rows.append((case, "gRPC GetMetadata (floor)", _time(client.metadata, n, warmup)))
         rows.append((case, "gRPC unary Infer", _time(lambda: client.infer(obs), n, warmup)))
-        with client.stream() as stream:
-            rows.append((case, "gRPC InferStream", _time(lambda: stream.infer(obs), n, warmup)))
+        # As workers call it: RemoteBackend over one reused InferStream.
+        streamed = RemoteBackend(address, timeout_s=10.0)
+        try:
+            rows.append((case, "gRPC InferStream", _time(lambda: streamed.infer(obs), n, warmup)))
+        finally:
+            streamed.close()
     return rows
 
 

@@ -3,8 +3,8 @@
 gRPC's Python API takes the requests as an iterator and gives the replies as a blocking
 iterator. `BidiStream` turns both into queues: `send` never blocks, `receive(timeout)` waits at
 most `timeout` for the next reply, and a reader thread forwards replies, the server's error and
-the end of the stream. Both the action server's `InferStream` client and the worker's
-`Supervise` stream use it.
+the end of the stream. The worker's `Supervise` stream uses it; the action server's `InferStream`
+is read in the caller's thread instead (`services.action_server.client.ReusedInferStream`).
 """
 
 from __future__ import annotations

@@ -1,13 +1,13 @@
-"""Client for the ActionServer: unary calls with deadlines and retries, a streaming helper, and
-`RemoteBackend`, the client as a `PolicyBackend` (a remote server used wherever a local backend is).
+"""Client for the ActionServer: unary calls with deadlines and retries (`ActionClient`), and
+`RemoteBackend`, the client as a `PolicyBackend` (a remote server used wherever a local backend
+is), whose Infer calls go over one InferStream (`ReusedInferStream`, the only streaming client).
 
 Retry policy (see ActionClient): every call carries a deadline of `timeout_s`. UNAVAILABLE
 (server not up yet, connection dropped) is retried with exponential backoff for every rpc.
 DEADLINE_EXCEEDED is retried only for GetMetadata and Reset: both are idempotent (Reset of
 the same episode with the same seed restarts it to the same state). Infer is not, because a
 backend may have consumed per-episode state (a queued action, a noise draw) for a call whose
-reply was lost, so a timed-out Infer raises. Every other status raises at once. Streams
-(InferStreamClient) are never retried: a failed stream raises and a new one must be opened.
+reply was lost, so a timed-out Infer raises. Every other status raises at once.
 
 RemoteBackend sends its Infer calls over one InferStream it keeps open across calls and
 episodes (`ReusedInferStream`), read in the caller's own thread: a closed-loop policy makes one
@@ -36,7 +36,6 @@ from agentic_exec.tensor import TensorError, decode_tensor
 from agentic_exec.v1 import action_server_pb2, action_server_pb2_grpc, observation_pb2
 from services.action_server.metadata import metadata_from_proto
 from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, channel_options, open_channel
-from services.grpc_streams import BidiStream, StreamEnded
 
 log = logging.getLogger(__name__)
 
@@ -136,10 +135,6 @@ class ActionClient:
         response = self._call("Infer", self._stub.Infer, request, idempotent=False)
         return _actions_of("Infer", response, request_id, request.observation)
 
-    def stream(self, timeout_s: float | None = None) -> InferStreamClient:
-        """Open an InferStream (see InferStreamClient)."""
-        return InferStreamClient(self, timeout_s=timeout_s)
-
     def wait_ready(self, timeout_s: float = 10.0, service: str = SERVICE_NAME) -> None:
         """Block until the health service reports `service` SERVING; ActionServerError after `timeout_s`."""
         deadline = time.monotonic() + timeout_s
@@ -186,79 +181,6 @@ class ActionClient:
                 log.debug("%s: %s, retry %d in %.2f s", method, code.name, attempt + 1, delay)
                 time.sleep(delay)
         raise AssertionError("unreachable")
-
-
-class InferStreamClient:
-    """One InferStream: `infer(obs)` sends a request with the next request_id (1, 2, ...) and
-    returns the reply that carries that id.
-
-    Each `infer` waits at most `timeout_s`; on timeout it raises DEADLINE_EXCEEDED and the
-    request is abandoned: its late reply, when it comes, is discarded, never returned for a
-    later step. A reply for an id never sent (or a mismatched episode/step) breaks the stream:
-    it is cancelled and every later call raises. A server error (e.g. INVALID_ARGUMENT) ends
-    the stream likewise; open a new one. Not thread-safe: one caller at a time.
-    """
-
-    def __init__(self, client: ActionClient, timeout_s: float | None = None) -> None:
-        self.timeout_s = client.timeout_s if timeout_s is None else timeout_s
-        self._stream = BidiStream(client._stub.InferStream, name="infer-stream-reader")
-        self._ids = itertools.count(1)
-        self._abandoned: set[int] = set()
-        self._error: ActionServerError | None = None
-        self._closed = False
-
-    def _fail(self, error: ActionServerError) -> ActionServerError:
-        self._error = error
-        self._stream.cancel()
-        return error
-
-    def infer(self, obs: ObservationLike) -> np.ndarray:
-        """Actions for `obs`, as ActionClient.infer; raises ActionServerError on failure."""
-        if self._error is not None:
-            raise self._error
-        if self._closed:
-            raise ActionServerError("InferStream", grpc.StatusCode.CANCELLED, "stream is closed")
-        request_id = next(self._ids)
-        request = infer_request(request_id, obs)
-        self._stream.send(request)
-        deadline = time.monotonic() + self.timeout_s
-        while True:
-            try:
-                reply = self._stream.receive(timeout=max(deadline - time.monotonic(), 0.0))
-            except queue.Empty:
-                self._abandoned.add(request_id)
-                raise ActionServerError(
-                    "InferStream",
-                    grpc.StatusCode.DEADLINE_EXCEEDED,
-                    f"no reply to request_id {request_id} within {self.timeout_s} s; its late reply will be discarded",
-                ) from None
-            except StreamEnded:
-                raise self._fail(
-                    ActionServerError("InferStream", grpc.StatusCode.UNAVAILABLE, "stream ended")
-                ) from None
-            except grpc.RpcError as exc:
-                raise self._fail(ActionServerError("InferStream", exc.code(), exc.details())) from None
-            if reply.request_id in self._abandoned:
-                self._abandoned.discard(reply.request_id)
-                log.info("discarded late reply to abandoned request_id %d", reply.request_id)
-                continue
-            try:
-                return _actions_of("InferStream", reply, request_id, request.observation)
-            except ActionServerError as exc:
-                raise self._fail(exc) from None
-
-    def close(self) -> None:
-        """Half-close the stream and wait briefly for the server to finish; then cancel."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stream.close(wait_s=1.0)
-
-    def __enter__(self) -> InferStreamClient:
-        return self
-
-    def __exit__(self, *exc_info) -> None:
-        self.close()
 
 
 _END = object()

@@ -151,11 +151,15 @@ def test_infer_stream_raw_in_order(client: ActionClient, stub) -> None:
     assert [(r.request_id, r.episode_id, r.step) for r in replies] == [(100 + i, "ep-s", i) for i in range(6)]
 
 
-def test_stream_client(client: ActionClient) -> None:
-    client.reset("ep-sc", "libero_spatial/0")
-    with client.stream() as stream:
+def test_remote_backend_streams_images_and_chunks(server: RunningServer) -> None:
+    backend = RemoteBackend(server.address, timeout_s=5.0, retries=0)
+    try:
+        backend.reset("ep-sc", "libero_spatial/0")
         for step in range(5):
-            assert stream.infer(_obs("ep-sc", step=step)).shape == (4, 7)
+            np.testing.assert_array_equal(backend.infer(_obs("ep-sc", step=step)), np.full((4, 7), 0.25))
+        assert backend.stream.opened == 1
+    finally:
+        backend.close()
 
 
 # --- validation: every bad request fails alone, the server keeps serving ------------------------
@@ -232,17 +236,18 @@ def test_bad_reset(client: ActionClient, episode_id: str, task_id: str, match: s
     _assert_still_serving(client)
 
 
-def test_bad_request_ends_stream_and_a_new_stream_works(client: ActionClient) -> None:
-    client.reset("ep-bs", "libero_spatial/0")
-    with client.stream() as stream:
-        stream.infer(_obs("ep-bs", step=0))
+def test_bad_request_ends_stream_and_a_new_stream_works(server: RunningServer) -> None:
+    backend = RemoteBackend(server.address, timeout_s=5.0, retries=0)
+    try:
+        backend.reset("ep-bs", "libero_spatial/0")
+        backend.infer(_obs("ep-bs", step=0))
         with pytest.raises(ActionServerError) as info:
-            stream.infer(_obs("ep-bs", step=1, cameras={"agentview": (32, 32)}))
+            backend.infer(_obs("ep-bs", step=1, cameras={"agentview": (32, 32)}))
         assert info.value.code == INVALID and "lacks camera 'wrist'" in info.value.details
-        with pytest.raises(ActionServerError):  # the stream stays ended
-            stream.infer(_obs("ep-bs", step=2))
-    with client.stream() as stream:
-        assert stream.infer(_obs("ep-bs", step=2)).shape == (4, 7)
+        assert backend.infer(_obs("ep-bs", step=2)).shape == (4, 7)
+        assert backend.stream.opened == 2  # the refused request ended its stream; the next call opened one
+    finally:
+        backend.close()
 
 
 class _started:
@@ -324,20 +329,22 @@ def test_infer_is_not_retried_after_deadline(probe_server: RunningServer) -> Non
         assert info.value.code == grpc.StatusCode.DEADLINE_EXCEEDED and info.value.attempts == 1
 
 
-# --- stream client: replies matched by request id -------------------------------------------
+# --- the stream: replies matched by request id ----------------------------------------------
 
 
-def test_stream_discards_late_reply_of_timed_out_request(probe_server: RunningServer) -> None:
-    with ActionClient(probe_server.address, retries=0) as c:
-        c.reset("ep-late", "libero_spatial/0")
-        with c.stream(timeout_s=0.2) as stream:
-            with pytest.raises(ActionServerError) as info:
-                stream.infer(_obs("ep-late", step=0, cameras={}, instruction="slow"))
-            assert info.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
-            stream.timeout_s = 5.0
-            # The reply to step 0 arrives first and must not be taken for step 1's.
-            np.testing.assert_array_equal(stream.infer(_obs("ep-late", step=1, cameras={})), np.full((1, 7), 1.0))
-            np.testing.assert_array_equal(stream.infer(_obs("ep-late", step=2, cameras={})), np.full((1, 7), 2.0))
+def test_stream_never_takes_the_late_reply_of_a_timed_out_request(probe_server: RunningServer) -> None:
+    backend = RemoteBackend(probe_server.address, timeout_s=0.2, retries=0)
+    try:
+        backend.reset("ep-late", "libero_spatial/0")
+        with pytest.raises(ActionServerError) as info:
+            backend.infer(_obs("ep-late", step=0, cameras={}, instruction="slow"))
+        assert info.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
+        backend.stream.timeout_s = 5.0
+        # The reply to step 0 comes while step 1 waits, and must not be taken for step 1's.
+        np.testing.assert_array_equal(backend.infer(_obs("ep-late", step=1, cameras={})), np.full((1, 7), 1.0))
+        np.testing.assert_array_equal(backend.infer(_obs("ep-late", step=2, cameras={})), np.full((1, 7), 2.0))
+    finally:
+        backend.close()
 
 
 class _LyingServicer(ActionServerServicer):
@@ -356,21 +363,32 @@ class _LyingServicer(ActionServerServicer):
             yield reply
 
 
-@pytest.mark.parametrize(("lie", "match"), [("id", "reply for request_id 2, expected 1"), ("step", "step 1, expected")])
-def test_stream_raises_on_mismatched_reply(lie: str, match: str) -> None:
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
+@pytest.mark.parametrize(
+    ("lie", "first", "then"),
+    [
+        ("id", "reply for request_id 2, expected 1", "reply for request_id 3, expected 2"),
+        ("step", "step 1, expected 'ep-lie' step 0", "step 2, expected 'ep-lie' step 1"),
+    ],
+)
+def test_stream_raises_on_mismatched_reply(lie: str, first: str, then: str) -> None:
+    from services.grpc_serving import add_standard_services
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
     servicer = _LyingServicer(ConstantBackend(), lie)
     action_server_pb2_grpc.add_ActionServerServicer_to_server(servicer, server)
+    add_standard_services(server, SERVICE_NAME)
     port = server.add_insecure_port("127.0.0.1:0")
     server.start()
+    backend = RemoteBackend(f"127.0.0.1:{port}", timeout_s=5.0, retries=0)
     try:
-        with ActionClient(f"127.0.0.1:{port}", retries=0) as c, c.stream() as stream:
-            c.reset("ep-lie", "libero_spatial/0")
-            with pytest.raises(ActionServerError, match=match):
-                stream.infer(_obs("ep-lie", cameras={}))
-            with pytest.raises(ActionServerError, match=match):  # the stream is broken from then on
-                stream.infer(_obs("ep-lie", step=1, cameras={}))
+        backend.reset("ep-lie", "libero_spatial/0")
+        with pytest.raises(ActionServerError, match=first) as info:
+            backend.infer(_obs("ep-lie", cameras={}))
+        assert info.value.code == grpc.StatusCode.INTERNAL
+        with pytest.raises(ActionServerError, match=then):  # never taken as an answer, call after call
+            backend.infer(_obs("ep-lie", step=1, cameras={}))
     finally:
+        backend.close()
         server.stop(0)
 
 
