@@ -113,6 +113,9 @@ class EpisodeRecord:
     #: step, stacked [T, ...] per key, and the flattened MuJoCo state before each step [T, n].
     observations: dict[str, np.ndarray] | None = None
     sim_states: np.ndarray | None = None
+    #: With `explore`: the critic's privileged vector sent with each step's record [T, P]
+    #: (a teacher's episodes become imitation data from it, `sim_worker.teacher`).
+    critic: np.ndarray | None = None
 
     def summary(self) -> dict:
         """JSON-able one-line description (no arrays)."""
@@ -151,6 +154,7 @@ class EpisodeRecord:
             summary=np.array(json.dumps(self.summary())),
             **({f"obs.{k}": v for k, v in self.observations.items()} if self.observations is not None else {}),
             **({"sim_states": self.sim_states} if self.sim_states is not None else {}),
+            **({"critic": self.critic} if self.critic is not None else {}),
         )
         return path
 
@@ -201,6 +205,7 @@ def run_episode(
     reason = EndReason.BUDGET
     recorded: list[dict[str, np.ndarray]] = []
     sim_states: list[np.ndarray] = []
+    critics: list[np.ndarray] = []
     if record:
         from agentic_exec.demos import demo_observation
     try:
@@ -235,6 +240,8 @@ def run_episode(
             if stream is None:
                 continue
             critic = env.critic_state() if explore else None
+            if critic is not None:
+                critics.append(critic)
             facts = tracker.facts() if send_facts and not in_recovery else None
             directive = stream.step(
                 env.step_count - 1, obs.state, action, info["contact"], in_recovery, critic, oracle=facts
@@ -288,6 +295,7 @@ def run_episode(
         timings=timings,
         observations={k: np.stack([row[k] for row in recorded]) for k in recorded[0]} if recorded else None,
         sim_states=np.asarray(sim_states) if record and sim_states else None,
+        critic=np.asarray(critics, dtype=np.float32) if critics else None,
     )
 
 

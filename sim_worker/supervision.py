@@ -125,6 +125,12 @@ class SupervisorLink:
 _RETRIABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
 
 
+def reported_action(action) -> np.ndarray:
+    """The action of a step as the supervisor sees it: float32, clipped to the action space
+    [-1, 1] (a disturbance's U(-3, 3) is clipped there by the controller too)."""
+    return np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+
+
 def default_worker_id() -> str:
     """host-pid-random: unique per worker process, also among identical scaled containers."""
     return f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(3)}"
@@ -179,7 +185,7 @@ class EpisodeStream:
         record = supervisor_pb2.StepRecord(
             step=step,
             proprio=encode_tensor(np.asarray(proprio, dtype=np.float32)),
-            action=encode_tensor(np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)),
+            action=encode_tensor(reported_action(action)),
             contact=bool(contact),
             recovery=bool(recovery),
         )

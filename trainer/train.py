@@ -49,6 +49,10 @@ class TrainConfig(Config):
     learns both when to recover and when to leave a healthy episode alone."""
     eval_episodes: int = Field(default=10, ge=1)
     """Evaluation episodes per setting and policy (initial states 0, 1, ...)."""
+    eval_settings: list[Literal["standard", "disturbance"]] = Field(
+        default_factory=lambda: list(SETTINGS), min_length=1
+    )
+    """Settings the learned policy is evaluated in, each against the baselines on the same episodes."""
     workers: int = Field(default=2, ge=0)
     """Simulation worker processes (0: every episode in this process, for debugging and tests)."""
     backend: str = "scripted"
@@ -66,6 +70,12 @@ class TrainConfig(Config):
     timeout: TimeoutRule = "bootstrap"
     """How the trainer counts a training episode whose step budget ran out: truncation bootstrapped
     from the critic's value of its last state, or a terminal failure as evaluation counts it."""
+    warm_start: Literal["none", "oracle"] = "none"
+    """oracle: before PPO, the oracle supervises `warm_start_episodes` training episodes and the actor
+    imitates its decisions from its own inputs (docs/training.md, Warm start); their decisions count
+    toward `decisions`."""
+    warm_start_episodes: int = Field(default=40, ge=1)
+    """Teacher episodes of the warm start."""
     hidden: tuple[int, ...] = HIDDEN_SIZES
     """Hidden sizes of actor and critic."""
     seed: int = 0
@@ -135,11 +145,36 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         "disturbance": DisturbanceConfig(enabled=True),
         "mix": DisturbanceConfig(enabled=True, probability=0.5),
     }[cfg.train_setting]
+    warm = None
+    if cfg.warm_start == "oracle":
+        if cfg.trainer is not None:
+            raise ValueError("--warm-start starts the trainer's first checkpoint; it cannot join a running --trainer")
+        from trainer.warm_start import warm_start
+
+        teacher_cfg = RolloutConfig(
+            **common,
+            episodes=cfg.warm_start_episodes,
+            seed=cfg.seed + 3,
+            explore=True,
+            supervisor="oracle",
+            references_dir=cfg.references,
+            disturbance=train_disturbance,
+            run_dir=run.path / "warm_start",
+            save_episodes=True,
+        )
+        warm = warm_start(
+            teacher_cfg,
+            run.path / "checkpoints",
+            low_level_policy=backend_name,
+            trainer_settings=_trainer_settings(cfg, privileged_dim),
+            progress=progress,
+        )
     with _trainer(cfg, run, privileged_dim) as trainer:
         from trainer.client import TrainerClient
 
         client = TrainerClient(trainer)
-        start = client.status().decisions  # a joined trainer may have trained before
+        # a joined trainer may have trained before; the warm start's decisions count
+        start = client.status().decisions - (warm["decisions"] if warm else 0)
         bar = tqdm(total=cfg.decisions, desc="training", unit="decision", disable=not progress, dynamic_ncols=True)
 
         def budget_reached() -> bool:
@@ -177,7 +212,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     # 3. paired evaluation
     t0 = time.perf_counter()
     results: dict[str, dict[str, list[dict]]] = {}
-    for setting in SETTINGS:
+    for setting in dict.fromkeys(cfg.eval_settings):
         disturbance = DisturbanceConfig(enabled=setting == "disturbance")
         results[setting] = {}
         for policy_name, policy in (("learned", learned), *((b, b) for b in BASELINES)):
@@ -206,6 +241,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         "training_episodes": status.episodes,
         "policy_version": status.policy_version,
         "dropped": dict(status.dropped),
+        "warm_start": warm,
         "checkpoint": learned,
         "rows": rows,
         "timings": timings,
@@ -254,6 +290,21 @@ def _trainer(cfg: TrainConfig, run, privileged_dim: int):
     ]
     with started_process(*args, log_file=run.path / "trainer.log") as (_, address):
         yield address
+
+
+def _trainer_settings(cfg: TrainConfig, privileged_dim: int):
+    """The settings the trainer process gets from `_trainer`'s arguments (for the warm start's
+    network, which the trainer must accept as its own)."""
+    from trainer.settings import TrainerSettings
+
+    return TrainerSettings(
+        privileged_dim=privileged_dim,
+        ppo={**cfg.ppo, "batch_decisions": cfg.batch_decisions},
+        hidden=cfg.hidden,
+        timeout=cfg.timeout,
+        task_id=f"{cfg.suite}/{cfg.task}",
+        seed=cfg.seed,
+    )
 
 
 def _check_trainer(cfg: TrainConfig, privileged_dim: int) -> None:

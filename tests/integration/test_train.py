@@ -62,3 +62,37 @@ def test_joining_a_trainer_with_another_critic_size_is_refused(tmp_path):
             run_train(cfg, progress=False)
     finally:
         trainer.stop(0)
+
+
+def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path):
+    """The oracle supervises the teacher episodes of the expert without self-recovery, their
+    decisions are replayed into the actor's own observations (the replay checks its q scores
+    against the live session's), the imitating network becomes the trainer's first checkpoint,
+    and PPO goes on from it (generation 2) within the same decision budget."""
+    cfg = TrainConfig(
+        decisions=150,
+        batch_decisions=20,
+        max_steps=150,
+        eval_episodes=1,
+        eval_settings=["disturbance"],
+        reference_successes=2,
+        workers=0,
+        hidden=(16, 16),
+        backend_options={"recover": False},
+        train_setting="disturbance",
+        warm_start="oracle",
+        warm_start_episodes=3,
+        timeout="failure",
+        references=tmp_path / "references",
+        run_dir=tmp_path / "run",
+    )
+    summary = run_train(cfg, progress=False)
+    warm = summary["warm_start"]
+    assert warm["teacher_episodes"] == 3 and warm["decisions"] == sum(warm["teacher_modes"].values())
+    assert warm["decisions"] > 3 and 0.0 <= warm["metrics"]["imitation/accuracy"] <= 1.0
+    assert warm["decisions"] < 150 <= summary["decisions"]  # the teacher's decisions are part of the budget
+    teacher = (tmp_path / "run" / "warm_start" / "episodes.jsonl").read_text().splitlines()
+    assert len(teacher) == 3
+    policy_meta = json.loads((tmp_path / "run" / "checkpoints" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert policy_meta["generation"] == 2  # resumed from the warm start's checkpoint
+    assert {r["setting"] for r in summary["rows"]} == {"disturbance"}

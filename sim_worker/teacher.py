@@ -1,0 +1,113 @@
+"""A teacher's episodes as imitation data: what the deployable actor saw at each decision, and
+what the teacher chose there.
+
+The teacher (the oracle supervisor, which decides on privileged simulator facts) runs ordinary
+supervised training episodes (`explore`, so each record carries the critic's vector and the
+episode keeps it). Its decisions are in the episode's summary; the actor observation it never
+looked at is rebuilt by replaying the saved steps through a supervision session exactly as the
+supervisor fed them (the same quality monitor, reference library and history rows), so the
+student learns from the inputs it will have when deployed and nothing else. The replay checks
+itself: at every decision the teacher made, the replayed q_local and q_global equal the ones the
+live session reported.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agentic_exec.contract import ExecutionMode
+from agentic_exec.method.policies import AlwaysExecutePolicy, PolicyHolder
+from services.supervisor.session import EpisodeInfo, ReferenceCache, SessionConfig, StepRecord, SupervisionSession
+from sim_worker.run_dir import RunDir
+from sim_worker.supervision import reported_action
+
+#: Rounding of the q scores in an episode's decision rows (`episode._decision_row`).
+_Q_TOLERANCE = 6e-5
+
+
+class ReplayMismatch(ValueError):
+    """The replayed session does not see what the live one saw (another library or settings)."""
+
+
+@dataclass(frozen=True)
+class TeacherEpisode:
+    """One teacher episode, per decision: actor observations [T, D], critic vectors [T, P] and the
+    teacher's modes [T]; `end_reason` is the episode's ("success", "budget" or "reset")."""
+
+    episode_id: str
+    obs: np.ndarray
+    privileged: np.ndarray
+    modes: np.ndarray
+    end_reason: str
+    success: bool
+
+
+def replay(
+    row: dict, arrays, low_level_policy: str, config: SessionConfig, references: ReferenceCache
+) -> TeacherEpisode | None:
+    """Rebuild one episode's decisions (`row`: its episodes.jsonl line, `arrays`: its .npz). None
+    when it has no decision. Raises ReplayMismatch when the replay disagrees with the live session."""
+    if "critic" not in arrays:
+        raise ValueError(f"episode {row['episode_id']} has no critic vectors: record the teacher with explore")
+    info = EpisodeInfo(row["episode_id"], row["task_id"], low_level_policy)
+    library = references.get(low_level_policy, row["task_id"])
+    session = SupervisionSession(info, config, PolicyHolder(AlwaysExecutePolicy()), library)
+    proprio, actions, contact, recovery = arrays["proprio"], arrays["actions"], arrays["contact"], arrays["recovery"]
+    critic = arrays["critic"]
+    # The worker sends no record for the step that ends the episode (success or budget); a RESET
+    # ends it at a decision, after its record.
+    sent = int(row["steps"]) - (0 if row["end_reason"] == "reset" else 1)
+    if critic.shape[0] != sent:
+        raise ReplayMismatch(f"episode {row['episode_id']}: {critic.shape[0]} critic vectors for {sent} records")
+    taught = {d["nominal_step"]: d for d in row["decisions"]}
+    obs, privileged, modes = [], [], []
+    for t in range(sent):
+        action = reported_action(actions[t])
+        record = StepRecord(t, proprio[t + 1], action, bool(contact[t]), bool(recovery[t]), critic[t])
+        decision = session.step(record)
+        if decision is None:
+            continue
+        live = taught.pop(decision.nominal_step, None)
+        mode = ExecutionMode.EXECUTE
+        if live is not None:
+            mode = ExecutionMode[live["mode"]]
+            seen = (decision.q_local, decision.q_global)
+            if max(abs(seen[0] - live["q_local"]), abs(seen[1] - live["q_global"])) > _Q_TOLERANCE:
+                raise ReplayMismatch(
+                    f"episode {row['episode_id']} nominal step {decision.nominal_step}: replayed q {seen}, "
+                    f"live ({live['q_local']}, {live['q_global']})"
+                )
+        obs.append(decision.actor_obs)
+        privileged.append(critic[t])
+        modes.append(int(mode))
+    if taught:
+        raise ReplayMismatch(f"episode {row['episode_id']}: decisions at nominal steps {sorted(taught)} not replayed")
+    if not modes:
+        return None
+    return TeacherEpisode(
+        episode_id=row["episode_id"],
+        obs=np.stack(obs).astype(np.float32),
+        privileged=np.stack(privileged).astype(np.float32),
+        modes=np.asarray(modes, dtype=np.int64),
+        end_reason=row["end_reason"],
+        success=bool(row["success"]),
+    )
+
+
+def teacher_episodes(
+    run_dir: Path, low_level_policy: str, references_dir: Path | None, config: SessionConfig | None = None
+) -> list[TeacherEpisode]:
+    """Every episode a teacher rollout saved under `run_dir` (episodes.jsonl + episodes/*.npz)."""
+    config = config or SessionConfig(references_dir=references_dir)
+    run = RunDir(run_dir)
+    references = ReferenceCache(references_dir, config.quality)
+    episodes = []
+    for row in run.read_episodes():
+        with np.load(run.episode_file(row)) as arrays:
+            episode = replay(row, arrays, low_level_policy, config, references)
+        if episode is not None:
+            episodes.append(episode)
+    return episodes
