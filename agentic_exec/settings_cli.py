@@ -4,7 +4,8 @@ one check and one help text: the model's field, its default and its docstring.
 `add_model_options(parser, Model)` adds `--field-name` for every field (help from the field's
 docstring, default from the model, shown but not applied: unset options stay None so that
 environment variables still apply); `model_overrides(args, Model)` collects the options given.
-Dict and tuple fields take JSON (`--ppo '{"batch_decisions": 512}'`, `--hidden '[64, 64]'`).
+Dict and tuple fields take JSON (`--ppo '{"batch_decisions": 512}'`, `--hidden '[64, 64]'`),
+unless a command gives a field a text form of its own (`TextOption`: `--tasks libero_object:0-2`).
 The model's own fields come first in `--help`; fields it inherits from a base settings model (the
 TLS options every server carries) follow, in a group titled by the base's `cli_group`.
 """
@@ -15,6 +16,8 @@ import argparse
 import json
 import types
 import typing
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,13 +48,43 @@ def _kind(annotation) -> tuple[type | None, tuple | None]:
     return str, None
 
 
+@dataclass(frozen=True)
+class TextOption:
+    """A field set on the command line in a text form of its own instead of JSON: `parse` turns
+    the option's text into the field's value (its ValueError is the option's error), `show`
+    writes a value in that form (the default in --help). `repeated`: the field is a list given
+    one option per item, each parsed alone."""
+
+    parse: Callable[[str], Any]
+    show: Callable[[Any], str] = str
+    metavar: str | None = None
+    repeated: bool = False
+
+
+def comma_separated(text: str) -> list[str]:
+    """ "standard, disturbance" -> ["standard", "disturbance"] (empty items dropped)."""
+    return [item.strip() for item in text.split(",") if item.strip()]
+
+
+def _parsed_by(parse: Callable[[str], Any]) -> Callable[[str], Any]:
+    def convert(text: str) -> Any:
+        try:
+            return parse(text)
+        except ValueError as exc:  # argparse prints an ArgumentTypeError's message, not a ValueError's
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    return convert
+
+
 def add_model_options(
     parser: argparse.ArgumentParser,
     model: type[BaseModel],
     skip: tuple[str, ...] = (),
     flags: dict[str, str] | None = None,
+    text: dict[str, TextOption] | None = None,
 ) -> None:
-    """`flags` renames options (field -> flag, e.g. {"grace_s": "--grace"}); `skip` leaves fields out."""
+    """`flags` renames options (field -> flag, e.g. {"grace_s": "--grace"}); `skip` leaves fields
+    out; `text` gives fields a text form of their own (`TextOption`)."""
     for name, info, group in _ordered_fields(parser, model):
         if name in skip:
             continue
@@ -59,8 +92,21 @@ def add_model_options(
         kind, choices = _kind(info.annotation)
         default = None if info.is_required() else info.get_default(call_default_factory=True)
         shown = default.get_secret_value() if hasattr(default, "get_secret_value") else default
+        form = (text or {}).get(name)
+        if form is not None and default is not None:
+            shown = form.show(default)
         help_text = (info.description or "").replace("%", "%%") + f" (default: {shown})"
-        if info.is_required():
+        if form is not None:
+            group.add_argument(
+                flag,
+                dest=name,
+                type=_parsed_by(form.parse),
+                action="append" if form.repeated else "store",
+                default=None,
+                help=help_text,
+                metavar=form.metavar or name.upper(),
+            )
+        elif info.is_required():
             help_text = (info.description or "").replace("%", "%%") + " (required)"
             group.add_argument(flag, dest=name, type=kind, choices=choices, required=True, help=help_text)
         elif kind is bool:
@@ -114,10 +160,11 @@ def describe_validation_error(exc: ValidationError) -> str:
 
 def name_flags(message: str, model: type[BaseModel], flags: dict[str, str] | None = None) -> str:
     """`message` with the model's field names, where a sentence states their problem ("episodes
-    must be > 0"), replaced by the command-line flags that set them ("--episodes must be > 0")."""
+    must be > 0", or pydantic's "call_timeout_s: Input should be ..."), replaced by the
+    command-line flags that set them ("--episodes must be > 0")."""
     import re
 
     for name in model.model_fields:
         flag = (flags or {}).get(name, "--" + name.replace("_", "-"))
-        message = re.sub(rf"(?<![\w.-]){re.escape(name)}(?=( must|=| \())", flag, message)
+        message = re.sub(rf"(?<![\w.-]){re.escape(name)}(?=( must|=| \(|: ))", flag, message)
     return message

@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import re
-import sys
 from pathlib import Path
 
-from agentic_exec.suites import SUITES, TaskSelectionError, parse_task_range
+from agentic_exec.suites import SUITES, parse_task_range
 from sim_worker.disturbance import DisturbanceConfig
 
 
@@ -108,16 +106,8 @@ def rollout_config_from_args(args, default_name: str = "rollout"):
     )
 
 
-def cli_message(exc: Exception) -> str:
-    """A settings error as one line naming the command-line flags."""
-    from pydantic import ValidationError
-
-    from agentic_exec.settings_cli import describe_validation_error, name_flags
-    from sim_worker.rollout import RolloutConfig
-
-    text = describe_validation_error(exc) if isinstance(exc, ValidationError) else str(exc)
-    text = re.sub(r"^invalid \w+Config: ", "", text)
-    return name_flags(text, RolloutConfig, {"call_timeout_s": "--call-timeout"})
+#: RolloutConfig fields whose flag is not --field-name (the config errors name the flags).
+ROLLOUT_FLAGS = {"call_timeout_s": "--call-timeout"}
 
 
 def _references_dir(args) -> Path | None:
@@ -131,34 +121,25 @@ def _references_dir(args) -> Path | None:
 
 
 def run(args) -> int:
-    from rich.console import Console
-
-    from agentic_exec.logs import configure_job_logging
+    from agentic_exec.job_cli import report_console, run_job
     from agentic_exec.policy import BackendError
     from sim_worker.report import plot_success, print_report
-    from sim_worker.rollout import RolloutError, run_rollout
+    from sim_worker.rollout import RolloutConfig, RolloutError, run_rollout
     from sim_worker.run_dir import RunDir
 
-    configure_job_logging()
-    console = Console(stderr=True)
-    try:
-        cfg = rollout_config_from_args(args)
-    except (ValueError, TaskSelectionError) as exc:
-        console.print(f"[red]error:[/red] {cli_message(exc)}")
-        return 2
-    try:
-        summary = run_rollout(cfg, progress=not args.no_progress)
-    except BackendError as exc:  # the action server started here refused its backend options
-        console.print(f"[red]error:[/red] {exc}")
-        return 2
-    except RolloutError as exc:
-        console.print(f"[red]rollout failed:[/red] {exc}")
-        return 1
-    except KeyboardInterrupt:
-        console.print("[yellow]interrupted[/yellow]; partial results are in " + str(cfg.run_dir))
-        return 130
-    plot_success(summary, cfg.run_dir / "success.png")
-    # Off a terminal rich assumes 80 columns; the instructions read better on one line.
-    episodes = RunDir(cfg.run_dir).read_episodes()
-    print_report(summary, Console() if sys.stdout.isatty() else Console(width=160), episodes)
-    return 0 if summary["episodes"] else 1
+    def report(cfg, summary) -> int:
+        plot_success(summary, cfg.run_dir / "success.png")
+        print_report(summary, report_console(), RunDir(cfg.run_dir).read_episodes())
+        return 0 if summary["episodes"] else 1
+
+    return run_job(
+        "rollout",
+        lambda: rollout_config_from_args(args),
+        lambda cfg: run_rollout(cfg, progress=not args.no_progress),
+        report,
+        models=(RolloutConfig,),
+        flags=ROLLOUT_FLAGS,
+        refused=(BackendError,),  # the action server started here refused its backend options
+        failures=(RolloutError,),
+        interrupted=lambda cfg: f"partial results are in {cfg.run_dir}",
+    )

@@ -12,7 +12,6 @@ import argparse
 import logging
 import math
 import os
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -140,26 +139,33 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from rich.console import Console
+    from agentic_exec.job_cli import run_job
+    from sim_worker.cli import ROLLOUT_FLAGS, rollout_config_from_args
+
+    def config() -> CollectConfig:
+        rollout = rollout_config_from_args(args, default_name="collect")
+        return CollectConfig(
+            rollout=rollout, successes=args.successes, max_episodes=args.max_episodes, out_dir=args.out
+        )
+
+    return run_job(
+        "collect-references",
+        config,
+        lambda cfg: collect_references(cfg, progress=not args.no_progress),
+        _report,
+        models=(RolloutConfig, CollectConfig),
+        flags=ROLLOUT_FLAGS,
+        failures=(RolloutError, ValueError),
+        interrupted=lambda cfg: f"the episodes so far are in {cfg.rollout.run_dir}",
+    )
+
+
+def _report(cfg: CollectConfig, report: list[dict]) -> int:
     from rich.table import Table
 
-    from agentic_exec.logs import configure_job_logging
-    from agentic_exec.settings_cli import name_flags
-    from sim_worker.cli import cli_message, rollout_config_from_args
+    from agentic_exec.job_cli import report_console
 
-    configure_job_logging()
-    console = Console(stderr=True)
-    try:
-        rollout = rollout_config_from_args(args, default_name="collect")
-        cfg = CollectConfig(rollout=rollout, successes=args.successes, max_episodes=args.max_episodes, out_dir=args.out)
-    except ValueError as exc:
-        console.print(f"[red]error:[/red] {name_flags(cli_message(exc), CollectConfig)}")
-        return 2
-    try:
-        report = collect_references(cfg, progress=not args.no_progress)
-    except (RolloutError, ValueError) as exc:
-        console.print(f"[red]collect-references failed:[/red] {exc}")
-        return 1
+    rollout = cfg.rollout
     table = Table(title=f"reference libraries, {rollout.suite}")
     for name in ("task", "tried", "successes", "mean length", "c", "alpha", "file"):
         table.add_column(name)
@@ -174,7 +180,7 @@ def run(args) -> int:
             f"{row['alpha']:.3f}" if lib else "-",
             os.path.basename(lib) if lib else f"[red]too few successes (< {cfg.successes})[/red]",
         )
-    out = Console() if sys.stdout.isatty() else Console(width=160)
+    out = report_console()
     out.print(table)
     out.print(f"libraries in {cfg.out_dir}; episodes in {rollout.run_dir}")
     missing = [r["task"] for r in report if not r["library"]]

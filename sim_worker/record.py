@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -155,28 +154,34 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from rich.console import Console
-    from rich.table import Table
+    from agentic_exec.job_cli import run_job
+    from sim_worker.cli import ROLLOUT_FLAGS, rollout_config_from_args
 
-    from agentic_exec.logs import configure_job_logging
-    from agentic_exec.settings_cli import name_flags
-    from sim_worker.cli import cli_message, rollout_config_from_args
-
-    configure_job_logging()
-    console = Console(stderr=True)
     if args.backend == "scripted" and not any(o.strip().startswith("noise=") for o in args.option):
         args.option = [*args.option, "noise=0"]
-    try:
+
+    def config() -> RecordConfig:
         rollout = rollout_config_from_args(args, default_name="record")
-        cfg = RecordConfig(rollout=rollout, out_dir=args.out, image_size=args.images)
-    except ValueError as exc:
-        console.print(f"[red]error:[/red] {name_flags(cli_message(exc), RecordConfig)}")
-        return 2
-    try:
-        report = record_demos(cfg, progress=not args.no_progress)
-    except (RolloutError, ValueError) as exc:
-        console.print(f"[red]record-demos failed:[/red] {exc}")
-        return 1
+        return RecordConfig(rollout=rollout, out_dir=args.out, image_size=args.images)
+
+    return run_job(
+        "record-demos",
+        config,
+        lambda cfg: record_demos(cfg, progress=not args.no_progress),
+        _report,
+        models=(RolloutConfig, RecordConfig),
+        flags=ROLLOUT_FLAGS,
+        failures=(RolloutError, ValueError),
+        interrupted=lambda cfg: f"the episodes so far are in {cfg.rollout.run_dir}",
+    )
+
+
+def _report(cfg: RecordConfig, report: list[dict]) -> int:
+    from rich.table import Table
+
+    from agentic_exec.job_cli import report_console
+
+    rollout = cfg.rollout
     table = Table(title=f"demonstrations, {rollout.suite}")
     for name in ("task", "episodes", "kept", "steps", "file"):
         table.add_column(name)
@@ -188,7 +193,7 @@ def run(args) -> int:
             str(row.get("steps", "-")),
             row["file"] or "[red]no successful episode[/red]",
         )
-    out = Console() if sys.stdout.isatty() else Console(width=160)
+    out = report_console()
     out.print(table)
     out.print(f"episodes in {rollout.run_dir}; " + json.dumps({"policy": rollout.backend, **rollout.backend_options}))
     return 0 if all(r["file"] for r in report) else 1

@@ -65,15 +65,16 @@ class HeadroomConfig(Config):
     """A headroom measurement."""
 
     frozen: list[FrozenPolicy] = Field(default_factory=lambda: [FrozenPolicy.parse(s) for s in DEFAULT_FROZEN])
-    """Frozen policies, measured one after the other."""
+    """Frozen policies, measured one after the other: NAME=BACKEND[,KEY=VALUE...] each, the option
+    repeated for several (they replace the defaults)."""
     tasks: dict[str, list[int]] = Field(default_factory=lambda: parse_tasks(DEFAULT_TASKS))
-    """Suite -> task indices."""
+    """Suite -> task indices: SUITE:TASKS[,SUITE:TASKS...], e.g. libero_object:0-2."""
     episodes: int = Field(default=20, ge=1)
     """Episodes per task (initial states 0 .. episodes-1), the same for every supervisor."""
     settings: list[str] = Field(default_factory=lambda: list(SETTINGS))
-    """"standard" and/or "disturbance" (one 5-step action disturbance per episode)."""
+    """"standard" and/or "disturbance" (one 5-step action disturbance per episode), comma-separated."""
     supervisors: list[str] = Field(default_factory=lambda: list(POLICY_NAMES))
-    """Agentic policies compared; the first is the baseline of the paired differences."""
+    """Agentic policies compared, comma-separated; the first is the baseline of the paired differences."""
     seed: int = 0
     """Base seed: initial states, disturbances and the frozen policies' noise follow from it."""
     workers: int = Field(default=1, ge=0)
@@ -81,7 +82,8 @@ class HeadroomConfig(Config):
     max_steps: int | None = Field(default=None, gt=0)
     """Step budget override (smoke tests); None: the suites' budgets."""
     references_dir: Path | None = None
-    """Reference libraries for the threshold rule's q_global; None: q_global stays 1."""
+    """Reference libraries for the threshold rule's q_global; None: q_global stays 1 (the command
+    takes ./references when there is one)."""
     run_dir: Path = Field(default_factory=lambda: Path("runs") / time.strftime("%Y%m%d-%H%M%S-headroom"))
     """Where every rollout's run directory goes; give the same one again to resume."""
     output: Path = Path("docs/results/headroom.md")
@@ -106,6 +108,11 @@ class HeadroomConfig(Config):
         if unknown:
             problems.append(f"unknown supervisors {unknown}: use {', '.join(POLICY_NAMES)} or a checkpoint file")
         return problems
+
+
+def format_tasks(tasks: dict[str, list[int]]) -> str:
+    """The text `parse_tasks` reads for `tasks`."""
+    return ",".join(f"{suite}:{','.join(map(str, indices))}" for suite, indices in tasks.items())
 
 
 def parse_tasks(text: str) -> dict[str, list[int]]:
@@ -291,7 +298,7 @@ def command_line(cfg: HeadroomConfig) -> str:
     else:  # --frozen replaces the defaults
         parts += [f"--frozen {f.spec()}" for f in cfg.frozen]
     if cfg.tasks != defaults.tasks:
-        parts.append("--tasks " + ",".join(f"{s}:{','.join(map(str, t))}" for s, t in cfg.tasks.items()))
+        parts.append(f"--tasks {format_tasks(cfg.tasks)}")
     for name, flag in (("episodes", "--episodes"), ("seed", "--seed"), ("workers", "--workers")):
         if getattr(cfg, name) != getattr(defaults, name):
             parts.append(f"{flag} {getattr(cfg, name)}")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -25,35 +24,26 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pydantic import ValidationError
-    from rich.console import Console
-
-    from agentic_exec.logs import configure_job_logging
-    from agentic_exec.settings_cli import describe_validation_error, model_overrides
+    from agentic_exec.job_cli import report_console, run_job
+    from agentic_exec.settings_cli import model_overrides
     from trainer.evaluation import comparison_table
     from trainer.train import TrainConfig, run_train
 
-    configure_job_logging()
-    console = Console(stderr=True)
-    try:
-        cfg = TrainConfig(**model_overrides(args, TrainConfig))
-    except ValidationError as exc:
-        console.print(f"[red]error:[/red] {describe_validation_error(exc)}")
-        return 2
-    try:
-        summary = run_train(cfg, progress=not args.no_progress)
-    except KeyboardInterrupt:
-        console.print("[yellow]interrupted[/yellow]; checkpoints so far are in the run directory")
-        return 130
-    except (RuntimeError, ValueError) as exc:
-        console.print(f"[red]train failed:[/red] {exc}")
-        return 1
-    out = Console() if sys.stdout.isatty() else Console(width=160)
-    title = f"{summary['suite']} task {summary['task']}: learned vs. baselines ({summary['decisions']} decisions)"
-    out.print(comparison_table(summary["rows"], title))
-    t = summary["timings"]
-    out.print(
-        f"wall {t['wall_s']:.0f} s (references {t['references_s']:.0f}, training {t['training_s']:.0f}, "
-        f"evaluation {t['evaluation_s']:.0f}); run directory {summary['run_dir']}"
+    def report(cfg, summary) -> None:
+        out = report_console()
+        title = f"{summary['suite']} task {summary['task']}: learned vs. baselines ({summary['decisions']} decisions)"
+        out.print(comparison_table(summary["rows"], title))
+        t = summary["timings"]
+        out.print(
+            f"wall {t['wall_s']:.0f} s (references {t['references_s']:.0f}, training {t['training_s']:.0f}, "
+            f"evaluation {t['evaluation_s']:.0f}); run directory {summary['run_dir']}"
+        )
+
+    return run_job(
+        "train",
+        lambda: TrainConfig(**model_overrides(args, TrainConfig)),
+        lambda cfg: run_train(cfg, progress=not args.no_progress),
+        report,
+        models=(TrainConfig,),
+        interrupted=lambda cfg: "checkpoints so far are in the run directory",
     )
-    return 0

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 #: Policy kinds `train-policy` can train.
 KINDS = ("diffusion",)
@@ -29,40 +28,30 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pydantic import ValidationError
-    from rich.console import Console
-
-    from agentic_exec.demos import DemoError
-    from agentic_exec.logs import configure_job_logging
-    from agentic_exec.settings_cli import describe_validation_error, model_overrides, name_flags
+    from agentic_exec.job_cli import run_job
+    from agentic_exec.settings_cli import model_overrides
     from services.backends.diffusion.settings import TrainPolicyConfig
 
-    configure_job_logging()
-    console = Console(stderr=True)
-    try:
-        cfg = TrainPolicyConfig(**model_overrides(args, TrainPolicyConfig))
-    except ValidationError as exc:
-        console.print(f"[red]error:[/red] {name_flags(describe_validation_error(exc), TrainPolicyConfig)}")
-        return 2
-    from services.backends.diffusion.train import train_policy
+    def train(cfg: TrainPolicyConfig) -> dict:
+        from services.backends.diffusion.train import train_policy  # torch and diffusers: only now
 
-    try:
-        summary = train_policy(cfg, progress=not args.no_progress)
-    except KeyboardInterrupt:
-        console.print(f"[yellow]interrupted[/yellow]; the last checkpoint written is in {cfg.out}")
-        return 130
-    except (DemoError, KeyError, ValueError) as exc:
-        console.print(f"[red]train-policy failed:[/red] {exc}")
-        return 1
-    out = sys.stdout
-    print(
-        f"trained {summary['steps']} steps in {summary['train_s']:.0f} s ({summary['s_per_step']:.3f} s/step) on "
-        f"{summary['demonstrations']} demonstrations ({summary['samples']} windows, obs_dim {summary['obs_dim']}, "
-        f"{summary['parameters'] / 1e6:.2f}M parameters); loss {summary['first_loss']:.4f} -> "
-        f"{summary['final_loss']:.4f}",
-        file=out,
+        return train_policy(cfg, progress=not args.no_progress)
+
+    def report(cfg, summary) -> None:
+        print(
+            f"trained {summary['steps']} steps in {summary['train_s']:.0f} s ({summary['s_per_step']:.3f} s/step) on "
+            f"{summary['demonstrations']} demonstrations ({summary['samples']} windows, obs_dim {summary['obs_dim']}, "
+            f"{summary['parameters'] / 1e6:.2f}M parameters); loss {summary['first_loss']:.4f} -> "
+            f"{summary['final_loss']:.4f}"
+        )
+        print(f"checkpoint {cfg.out} (serve: agentic-exec serve --backend diffusion --option checkpoint={cfg.out})")
+
+    return run_job(
+        "train-policy",
+        lambda: TrainPolicyConfig(**model_overrides(args, TrainPolicyConfig)),
+        train,
+        report,
+        models=(TrainPolicyConfig,),
+        failures=(KeyError, ValueError),  # DemoError is a ValueError
+        interrupted=lambda cfg: f"the last checkpoint written is in {cfg.out}",
     )
-    print(
-        f"checkpoint {cfg.out} (serve: agentic-exec serve --backend diffusion --option checkpoint={cfg.out})", file=out
-    )
-    return 0
