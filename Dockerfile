@@ -27,6 +27,8 @@ COPY agentic_exec ./agentic_exec
 COPY services ./services
 COPY sim_worker ./sim_worker
 COPY trainer ./trainer
+COPY experiments ./experiments
+COPY deploy ./deploy
 RUN pip install ".[sim]" && python -m sim_worker.warmup
 
 # The named volumes of docker-compose.yml mount here.

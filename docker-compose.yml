@@ -1,4 +1,4 @@
-# Generated from agentic_exec/topology.py by `agentic-exec up --write-compose docker-compose.yml`;
+# Generated from deploy/topology.py by `agentic-exec up --write-compose docker-compose.yml`;
 # do not edit by hand (tests/unit/test_topology.py checks this file against the topology).
 #   API_TOKEN=... WORKERS=8 docker compose up --build
 # A CUDA image: BASE_IMAGE=<CUDA image with Python 3.11> TORCH_INDEX=https://download.pytorch.org/whl/cu126

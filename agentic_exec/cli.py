@@ -21,11 +21,11 @@ COMMANDS = {
     "record-demos": "sim_worker.record",
     "train-policy": "services.backends.diffusion.cli",
     "trainer": "trainer.cli",
-    "train": "trainer.train_cli",
-    "headroom": "trainer.headroom_cli",
+    "train": "experiments.train_cli",
+    "headroom": "experiments.headroom_cli",
     "worker": "sim_worker.worker_cli",
     "health": "services.health_probe",
-    "up": "agentic_exec.up",
+    "up": "deploy.up",
 }
 
 

@@ -25,12 +25,12 @@ import numpy as np
 from agentic_exec.observation import Observation
 from agentic_exec.policy import PolicyBackend
 from agentic_exec.suites import init_state_of
+from experiments.evaluation import paired_difference
 from services.action_server.backend import create_backend
 from services.action_server.cli import parse_options
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.env import LiberoEnv, LiberoEnvConfig
 from sim_worker.episode import EpisodeSpec, attempt_seed, episode_seed, run_episode
-from trainer.evaluation import paired_difference
 
 
 class RestartOnce(PolicyBackend):

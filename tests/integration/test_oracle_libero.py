@@ -98,7 +98,7 @@ def test_the_oracle_rolls_back_where_always_execute_lets_the_miss_stand(tmp_path
 
 
 def test_headroom_end_to_end_on_a_tiny_configuration(tmp_path):
-    from trainer.headroom import FrozenPolicy, HeadroomConfig, run_headroom
+    from experiments.headroom import FrozenPolicy, HeadroomConfig, run_headroom
 
     cfg = HeadroomConfig(
         frozen=[FrozenPolicy.parse("scripted-no-recovery=scripted,recover=false")],

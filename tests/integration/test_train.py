@@ -8,9 +8,9 @@ import json
 
 import pytest
 
+from experiments.train import TrainConfig, run_train
 from trainer.server import start_trainer
 from trainer.settings import TrainerSettings
-from trainer.train import TrainConfig, run_train
 
 pytestmark = pytest.mark.slow
 

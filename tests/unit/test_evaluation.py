@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from trainer.evaluation import compare, paired_difference, wilson_interval
+from experiments.evaluation import compare, paired_difference, wilson_interval
 
 
 def test_wilson_interval_matches_the_textbook_values_and_stays_inside_0_1():

@@ -55,13 +55,13 @@ def test_interrupt_failure_refusal_and_report_have_their_exit_statuses(capsys):
 
 def _headroom(*argv: str):
     from agentic_exec.cli import build_parser
-    from trainer.headroom_cli import config_from_args
+    from experiments.headroom_cli import config_from_args
 
     return config_from_args(build_parser().parse_args(["headroom", *argv]))
 
 
 def test_headroom_options_are_its_config_fields_in_their_text_forms(tmp_path):
-    from trainer.headroom import HeadroomConfig, command_line, diffusion_policy
+    from experiments.headroom import HeadroomConfig, command_line, diffusion_policy
 
     cfg = _headroom(
         "--tasks",

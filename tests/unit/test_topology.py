@@ -1,4 +1,4 @@
-"""The committed docker-compose.yml is the topology's (agentic_exec/topology.py), and every
+"""The committed docker-compose.yml is the topology's (deploy/topology.py), and every
 command in it is a real `agentic-exec` invocation."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from agentic_exec.cli import build_parser, main
-from agentic_exec.topology import COMPOSE, Placement, TopologyConfig, compose_dict, services
+from deploy.topology import COMPOSE, Placement, TopologyConfig, compose_dict, services
 
 ROOT = Path(__file__).resolve().parents[2]
 

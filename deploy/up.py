@@ -1,4 +1,4 @@
-"""`agentic-exec up`: the deployment topology (agentic_exec.topology) as local processes, no Docker.
+"""`agentic-exec up`: the deployment topology (deploy.topology) as local processes, no Docker.
 
 Services start in the topology's order; each one with a probe must answer SERVING before the
 services that depend on it start (compose's depends_on: service_healthy). A status line is
@@ -29,12 +29,12 @@ MAX_RESTARTS = 5
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     from agentic_exec.settings_cli import add_model_options
-    from agentic_exec.topology import TopologyConfig
+    from deploy.topology import TopologyConfig
 
     p = subparsers.add_parser(
         "up",
         help="run the whole deployment (action server, supervisor, trainer, workers) as local processes",
-        description="Start the services of agentic_exec/topology.py as local processes in dependency order, each "
+        description="Start the services of deploy/topology.py as local processes in dependency order, each "
         "after its dependencies answer their health probe; print a status line per service; restart a service "
         "that exits; Ctrl-C stops everything and exits 0. docker-compose.yml is generated from the same topology.",
     )
@@ -133,7 +133,7 @@ def _stop_all(units: list[_Running]) -> None:
 
 
 def run_up(cfg, placement, logs: Path, ready_timeout_s: float) -> int:
-    from agentic_exec.topology import services
+    from deploy.topology import services
 
     logs.mkdir(parents=True, exist_ok=True)
     units: list[_Running] = []
@@ -189,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from agentic_exec.settings_cli import describe_validation_error, model_overrides
-    from agentic_exec.topology import Placement, TopologyConfig, compose_dict, compose_yaml
+    from deploy.topology import Placement, TopologyConfig, compose_dict, compose_yaml
 
     try:
         cfg = TopologyConfig(**model_overrides(args, TopologyConfig))
@@ -218,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"agentic-exec up: error: cannot read {args.check_compose}: {exc}", file=sys.stderr)
             return 2
         if found != compose_dict(cfg):
-            print(f"{args.check_compose} differs from agentic_exec/topology.py; regenerate it with --write-compose")
+            print(f"{args.check_compose} differs from deploy/topology.py; regenerate it with --write-compose")
             return 1
         print(f"{args.check_compose} matches the topology")
         return 0

@@ -95,11 +95,11 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     import sim_worker.env  # noqa: F401 - quiets robosuite's import-time warnings before anything loads LIBERO
     from agentic_exec.method.references import library_filename
+    from experiments.evaluation import compare, plot_comparison, plot_training_curve
     from sim_worker.collect import CollectConfig, collect_references
     from sim_worker.disturbance import DisturbanceConfig
     from sim_worker.rollout import RolloutConfig, run_rollout
     from sim_worker.run_dir import RunDir, default_run_dir
-    from trainer.evaluation import compare, plot_comparison, plot_training_curve
     from trainer.learner import METRICS_FILE
 
     t_start = time.perf_counter()
@@ -149,7 +149,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     if cfg.warm_start == "oracle":
         if cfg.trainer is not None:
             raise ValueError("--warm-start starts the trainer's first checkpoint; it cannot join a running --trainer")
-        from trainer.warm_start import warm_start
+        from experiments.warm_start import warm_start
 
         teacher_cfg = RolloutConfig(
             **common,

@@ -1,4 +1,4 @@
-"""`agentic-exec train`: command-line front end of trainer.train (options from TrainConfig)."""
+"""`agentic-exec train`: command-line front end of experiments.train (options from TrainConfig)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import argparse
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     from agentic_exec.settings_cli import add_model_options
-    from trainer.train import TrainConfig
+    from experiments.train import TrainConfig
 
     parser = subparsers.add_parser(
         "train",
@@ -26,8 +26,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from agentic_exec.job_cli import report_console, run_job
     from agentic_exec.settings_cli import model_overrides
-    from trainer.evaluation import comparison_table
-    from trainer.train import TrainConfig, run_train
+    from experiments.evaluation import comparison_table
+    from experiments.train import TrainConfig, run_train
 
     def report(cfg, summary) -> None:
         out = report_console()

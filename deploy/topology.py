@@ -267,7 +267,7 @@ def stack_dict(cfg: TopologyConfig | None = None) -> dict:
 
 
 HEADER = """\
-# Generated from agentic_exec/topology.py by `agentic-exec up --write-compose docker-compose.yml`;
+# Generated from deploy/topology.py by `agentic-exec up --write-compose docker-compose.yml`;
 # do not edit by hand (tests/unit/test_topology.py checks this file against the topology).
 #   API_TOKEN=... WORKERS=8 docker compose up --build
 # A CUDA image: BASE_IMAGE=<CUDA image with Python 3.11> TORCH_INDEX=https://download.pytorch.org/whl/cu126
@@ -279,6 +279,6 @@ def compose_yaml(cfg: TopologyConfig | None = None, stack: bool = False) -> str:
     import yaml
 
     if stack:
-        header = "# Generated from agentic_exec/topology.py by `agentic-exec up --write-stack`; do not edit by hand.\n"
+        header = "# Generated from deploy/topology.py by `agentic-exec up --write-stack`; do not edit by hand.\n"
         return header + yaml.safe_dump(stack_dict(cfg), sort_keys=False, width=120)
     return HEADER + yaml.safe_dump(compose_dict(cfg), sort_keys=False, width=120)

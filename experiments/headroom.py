@@ -4,7 +4,7 @@ For each frozen policy (a backend with options) and each setting (standard, dist
 the same paired episodes of the chosen tasks under always-execute, the threshold rule and the
 oracle (a diagnostic on privileged facts, docs/oracle.md), then writes `docs/results/headroom.md`:
 success with 95% Wilson intervals, the paired difference against always-execute
-(`trainer/evaluation.py`), the recoveries and how the failures ended (`EpisodeRecord.failure`),
+(`experiments/evaluation.py`), the recoveries and how the failures ended (`EpisodeRecord.failure`),
 plus a per-task table and a bar plot.
 
 Every rollout has its own run directory under the headroom run directory
@@ -190,7 +190,7 @@ def run_headroom(cfg: HeadroomConfig, progress: bool = True) -> dict:
 def summarize(cfg: HeadroomConfig, episodes: dict[tuple[str, str, str], list[dict]], wall_s: float) -> dict:
     """Rows per (frozen policy, setting, supervisor): `evaluation.compare`'s figures on the
     episodes every supervisor finished, plus failure counts and per-task successes."""
-    from trainer.evaluation import compare
+    from experiments.evaluation import compare
 
     rows = []
     for frozen in cfg.frozen:
@@ -325,7 +325,7 @@ def _is_diffusion(policy: FrozenPolicy) -> bool:
 
 
 def write_report(cfg: HeadroomConfig, summary: dict) -> None:
-    from trainer.evaluation import plot_comparison
+    from experiments.evaluation import plot_comparison
 
     cfg.output.parent.mkdir(parents=True, exist_ok=True)
     cfg.output.write_text(markdown(cfg, summary, command_line(cfg)))

@@ -1,4 +1,4 @@
-"""`agentic-exec headroom`: command-line front end of trainer.headroom (options from HeadroomConfig)."""
+"""`agentic-exec headroom`: command-line front end of experiments.headroom (options from HeadroomConfig)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ FLAGS = {"references_dir": "--references"}
 def _text_options() -> dict:
     """The fields set in a text form of their own rather than JSON (`--tasks libero_object:0-2`)."""
     from agentic_exec.settings_cli import TextOption, comma_separated
-    from trainer.headroom import FrozenPolicy, format_tasks, parse_tasks
+    from experiments.headroom import FrozenPolicy, format_tasks, parse_tasks
 
     listed = TextOption(comma_separated, ",".join)
     return {
@@ -31,7 +31,7 @@ def _text_options() -> dict:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     from agentic_exec.settings_cli import add_model_options
-    from trainer.headroom import HeadroomConfig
+    from experiments.headroom import HeadroomConfig
 
     parser = subparsers.add_parser(
         "headroom",
@@ -57,7 +57,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace):
     from agentic_exec.settings_cli import model_overrides
-    from trainer.headroom import HeadroomConfig, diffusion_policy
+    from experiments.headroom import HeadroomConfig, diffusion_policy
 
     values = model_overrides(args, HeadroomConfig)
     if args.diffusion_checkpoint is not None:
@@ -70,7 +70,7 @@ def config_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from agentic_exec.job_cli import report_console, run_job
-    from trainer.headroom import HeadroomConfig, run_headroom
+    from experiments.headroom import HeadroomConfig, run_headroom
 
     def report(cfg, summary) -> None:
         print(cfg.output.read_text())
