@@ -25,7 +25,7 @@ from typing import Any, Literal
 from pydantic import Field
 
 from agentic_exec.config import Config
-from agentic_exec.contract import ALWAYS_EXECUTE, HIDDEN_SIZES, THRESHOLD
+from agentic_exec.contract import ALWAYS_EXECUTE, HIDDEN_SIZES, ORACLE, THRESHOLD
 from agentic_exec.logs import NOTICE
 from agentic_exec.method.rewards import TimeoutRule
 
@@ -156,7 +156,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             episodes=cfg.warm_start_episodes,
             seed=cfg.seed + 3,
             explore=True,
-            supervisor="oracle",
+            supervisor=ORACLE,
             references_dir=cfg.references,
             disturbance=train_disturbance,
             run_dir=run.path / "warm_start",
