@@ -110,6 +110,26 @@ def rollout_config_from_args(args, default_name: str = "rollout"):
 ROLLOUT_FLAGS = {"call_timeout_s": "--call-timeout"}
 
 
+def run_rollout_job(name: str, run_name: str, args, build, work, report, model) -> int:
+    """`run_job` for a command that runs episodes to make something of them (collect-references,
+    record-demos): `build(rollout)` is its config (a `model`) around the RolloutConfig of the
+    options (its run directory runs/<time>-`run_name`-<suite> unless --run-dir), `work(cfg)` the
+    job, `report(cfg, result)` its table and exit status."""
+    from agentic_exec.job_cli import run_job
+    from sim_worker.rollout import RolloutConfig, RolloutError
+
+    return run_job(
+        name,
+        lambda: build(rollout_config_from_args(args, default_name=run_name)),
+        work,
+        report,
+        models=(RolloutConfig, model),
+        flags=ROLLOUT_FLAGS,
+        failures=(RolloutError, ValueError),
+        interrupted=lambda cfg: f"the episodes so far are in {cfg.rollout.run_dir}",
+    )
+
+
 def _references_dir(args) -> Path | None:
     given = getattr(args, "references", None)
     if given is not None:

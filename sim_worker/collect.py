@@ -18,7 +18,7 @@ from typing import Any
 from pydantic import Field
 
 from agentic_exec.config import Config
-from sim_worker.rollout import RolloutConfig, RolloutError, run_rollout
+from sim_worker.rollout import RolloutConfig, run_rollout
 from sim_worker.run_dir import RunDir
 
 log = logging.getLogger(__name__)
@@ -139,24 +139,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from agentic_exec.job_cli import run_job
-    from sim_worker.cli import ROLLOUT_FLAGS, rollout_config_from_args
+    from sim_worker.cli import run_rollout_job
 
-    def config() -> CollectConfig:
-        rollout = rollout_config_from_args(args, default_name="collect")
-        return CollectConfig(
-            rollout=rollout, successes=args.successes, max_episodes=args.max_episodes, out_dir=args.out
-        )
-
-    return run_job(
+    return run_rollout_job(
         "collect-references",
-        config,
+        "collect",
+        args,
+        lambda rollout: CollectConfig(
+            rollout=rollout, successes=args.successes, max_episodes=args.max_episodes, out_dir=args.out
+        ),
         lambda cfg: collect_references(cfg, progress=not args.no_progress),
         _report,
-        models=(RolloutConfig, CollectConfig),
-        flags=ROLLOUT_FLAGS,
-        failures=(RolloutError, ValueError),
-        interrupted=lambda cfg: f"the episodes so far are in {cfg.rollout.run_dir}",
+        CollectConfig,
     )
 
 

@@ -154,25 +154,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from agentic_exec.job_cli import run_job
-    from sim_worker.cli import ROLLOUT_FLAGS, rollout_config_from_args
+    from sim_worker.cli import run_rollout_job
 
     if args.backend == "scripted" and not any(o.strip().startswith("noise=") for o in args.option):
         args.option = [*args.option, "noise=0"]
-
-    def config() -> RecordConfig:
-        rollout = rollout_config_from_args(args, default_name="record")
-        return RecordConfig(rollout=rollout, out_dir=args.out, image_size=args.images)
-
-    return run_job(
+    return run_rollout_job(
         "record-demos",
-        config,
+        "record",
+        args,
+        lambda rollout: RecordConfig(rollout=rollout, out_dir=args.out, image_size=args.images),
         lambda cfg: record_demos(cfg, progress=not args.no_progress),
         _report,
-        models=(RolloutConfig, RecordConfig),
-        flags=ROLLOUT_FLAGS,
-        failures=(RolloutError, ValueError),
-        interrupted=lambda cfg: f"the episodes so far are in {cfg.rollout.run_dir}",
+        RecordConfig,
     )
 
 
