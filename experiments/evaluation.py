@@ -145,8 +145,24 @@ def plot_comparison(rows: list[dict], path: Path, title: str, figsize: tuple[flo
     plt.close(fig)
 
 
-def plot_training_curve(metrics_file: Path, path: Path, title: str) -> None:
-    """Success rate and mean episode return of the training episodes per update, against decisions."""
+def running_mean(y: np.ndarray, k: int) -> np.ndarray:
+    """Mean of the last k finite values at each point (fewer at the start), NaN where none is."""
+    out = np.full(len(y), np.nan)
+    for i in range(len(y)):
+        window = y[max(0, i - k + 1) : i + 1]
+        window = window[np.isfinite(window)]
+        if window.size:
+            out[i] = window.mean()
+    return out
+
+
+def plot_training_curve(
+    metrics_file: Path, path: Path, title: str, references: dict[str, float] | None = None, window: int | None = None
+) -> None:
+    """Per update of the training episodes: success rate (with `references`, e.g. always-execute's
+    evaluated success, as dashed lines), episode return and the share of each recovery mode,
+    against decisions; raw points faint, a running mean over `window` updates (default a tenth of
+    them) drawn over them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -157,21 +173,30 @@ def plot_training_curve(metrics_file: Path, path: Path, title: str) -> None:
         if metrics_file.exists()
         else []
     )
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     if rows:
-        x = [r["decisions"] for r in rows]
-        for ax, key, label in (
-            (axes[0], "charts/episode_return", "episode return"),
-            (axes[1], "charts/success_rate", "success rate"),
-        ):
-            y = np.array([r.get(key, np.nan) for r in rows], dtype=float)
-            ax.plot(x, y, alpha=0.35, label="per update")
-            k = max(1, len(y) // 10)
-            smooth = np.convolve(np.nan_to_num(y), np.ones(k) / k, mode="valid")
-            ax.plot(x[k - 1 :], smooth, label=f"mean of {k}")
+        x = np.array([r["decisions"] for r in rows])
+        k = window or max(1, len(rows) // 10)
+        panels = (
+            (axes[0], "success rate", [("charts/success_rate", "training episodes", "C0")]),
+            (axes[1], "episode return", [("charts/episode_return", "training episodes", "C0")]),
+            (
+                axes[2],
+                "share of decisions",
+                [(f"charts/decisions_{m}", m.upper(), f"C{i + 1}") for i, m in enumerate(("retry", "repair", "reset"))],
+            ),
+        )
+        for ax, label, series in panels:
+            for key, name, color in series:
+                y = np.array([r.get(key, np.nan) for r in rows], dtype=float)
+                ax.plot(x, y, ".", color=color, alpha=0.25, markersize=4)
+                ax.plot(x, running_mean(y, k), color=color, label=f"{name} (mean of {k})")
             ax.set_xlabel("training decisions")
             ax.set_ylabel(label)
-            ax.legend(fontsize=8)
+        for i, (name, value) in enumerate((references or {}).items()):
+            axes[0].axhline(value, color=f"C{i + 4}", linestyle="--", label=name)
+        for ax in axes:
+            ax.legend(fontsize=7)
     else:
         axes[0].text(0.5, 0.5, "no update ran", ha="center")
     fig.suptitle(title)

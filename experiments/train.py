@@ -232,7 +232,13 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     rows = compare(results)
     title = f"{cfg.suite} task {cfg.task}, {status.decisions} training decisions"
     plot_comparison(rows, run.success_plot, title)
-    plot_training_curve(run.path / "checkpoints" / METRICS_FILE, run.path / "training_curve.png", title)
+    train_setting = "standard" if cfg.train_setting == "standard" else "disturbance"
+    references = {
+        f"{r['policy']}, evaluated ({r['setting']})": r["rate"]
+        for r in rows
+        if r["policy"] == ALWAYS_EXECUTE and r["setting"] == train_setting
+    }
+    plot_training_curve(run.path / "checkpoints" / METRICS_FILE, run.path / "training_curve.png", title, references)
     timings["wall_s"] = time.perf_counter() - t_start
     summary = {
         "suite": cfg.suite,
