@@ -110,6 +110,27 @@ def comparison_table(rows: list[dict], title: str):
     return table
 
 
+def verdicts(rows: list[dict], policy: str = "learned") -> list[str]:
+    """One plain sentence per setting: is `policy`'s paired difference to the baseline outside its
+    95% interval, and which modes did it choose."""
+    lines = []
+    for r in rows:
+        if r["policy"] != policy or "delta" not in r:
+            continue
+        lo, hi = r["delta_ci"]
+        gain = f"{r['delta'] * 100:+.1f} pts [{lo * 100:+.1f}, {hi * 100:+.1f}] over {r['episodes']} paired episodes"
+        if lo > 0:
+            verdict = f"a gain ({gain}): the interval excludes zero"
+        elif hi < 0:
+            verdict = f"a loss ({gain}): the interval excludes zero"
+        else:
+            verdict = f"no difference shown ({gain}): the interval includes zero"
+        rec = r["recoveries"]
+        modes = ", ".join(f"{n} {m}" for m, n in rec.items() if n) or "EXECUTE only"
+        lines.append(f"{r['setting']}: {policy} vs. always-execute: {verdict}; it chose {modes}.")
+    return lines
+
+
 def plot_comparison(rows: list[dict], path: Path, title: str, figsize: tuple[float, float] = (7, 4)) -> None:
     """Grouped bars: success rate per policy in each setting, with 95% intervals. A setting's
     label may span several lines ("policy\nsetting"); the legend goes below them."""

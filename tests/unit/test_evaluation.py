@@ -47,3 +47,31 @@ def test_compare_pairs_episodes_by_id_and_keeps_only_common_ones():
     assert rows["learned"]["episodes"] == 9 and rows["learned"]["successes"] == 8
     assert rows["learned"]["delta"] == pytest.approx(3 / 9) and "delta" not in rows["always-execute"]
     assert rows["learned"]["recoveries"]["RETRY"] == 9
+
+
+def test_verdicts_say_plainly_whether_the_gain_is_outside_its_interval():
+    from experiments.evaluation import verdicts
+
+    rows = [
+        {"setting": "disturbance", "policy": "always-execute", "recoveries": {"RETRY": 0, "REPAIR": 0, "RESET": 0}},
+        {
+            "setting": "disturbance",
+            "policy": "learned",
+            "episodes": 50,
+            "delta": 0.2,
+            "delta_ci": [0.05, 0.34],
+            "recoveries": {"RETRY": 12, "REPAIR": 3, "RESET": 0},
+        },
+        {
+            "setting": "standard",
+            "policy": "learned",
+            "episodes": 50,
+            "delta": 0.02,
+            "delta_ci": [-0.06, 0.1],
+            "recoveries": {"RETRY": 0, "REPAIR": 0, "RESET": 0},
+        },
+    ]
+    first, second = verdicts(rows)
+    assert first.startswith("disturbance: learned vs. always-execute: a gain (+20.0 pts [+5.0, +34.0]")
+    assert "the interval excludes zero" in first and "12 RETRY, 3 REPAIR" in first
+    assert "no difference shown" in second and "EXECUTE only" in second
