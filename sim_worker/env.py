@@ -2,8 +2,9 @@
 
 `reset()` restores one of the benchmark's fixed initial states with a soft reset
 (`hard_reset=False` + `set_init_state`, tens of milliseconds instead of seconds) that leaves
-nothing of earlier episodes behind (`sim_worker.soft_reset`) and runs the settle steps; `step()` returns `(obs, reward, terminated, truncated, info)`. Cameras are
-rendered only when asked for, so the CPU default path is state based.
+nothing of earlier episodes behind (`sim_worker.soft_reset`) and runs the settle steps; `step()`
+returns `(obs, reward, terminated, truncated, info)`. Cameras are rendered only when asked for,
+so the CPU default path is state based.
 """
 
 from __future__ import annotations

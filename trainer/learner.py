@@ -89,27 +89,17 @@ class Learner:
         path.unlink()
         return data
 
-    def _outcome(self, e: Episode) -> str:
-        """The reward function's outcome: a budget timeout is truncation (bootstrapped from the
-        critic's value of the final state) or, with settings.timeout "failure", a terminal failure."""
-        if e.reason == "budget" or e.truncated:
-            return "cut" if self.settings.timeout == "bootstrap" else "timeout"
-        if e.success:
-            return "success"
-        return "reset" if e.modes[-1] == ExecutionMode.RESET else "failure"
-
     def update(self, episodes: list[Episode], lag: list[int]) -> dict[str, float]:
         """One PPO update on `episodes`; bumps the version and writes a checkpoint. Returns metrics."""
         t0 = time.perf_counter()
         batch_episodes = []
-        for e in episodes:
-            outcome = self._outcome(e)
+        for e in episodes:  # the intake gave each episode its outcome (rewards.episode_outcome)
             batch_episodes.append(
                 ppo.Episode(
                     obs=e.obs,
                     modes=e.modes,
                     log_probs=e.log_probs,
-                    outcome=outcome,
+                    outcome=e.outcome,
                     privileged=e.privileged if self.network.config.privileged_dim else None,
                     final_obs=e.final_obs,
                     final_privileged=e.final_privileged if self.network.config.privileged_dim else None,

@@ -69,8 +69,9 @@ def test_a_disturbance_triggers_retry_and_the_rollback_reaches_its_target(loop):
 def test_always_execute_never_intervenes(loop):
     record, stats = _supervised(loop, "always-execute", DisturbanceConfig())
     assert record.success and record.decisions == [] and not record.recovery.any()
-    nominal = record.steps
-    assert stats["decisions"]["EXECUTE"] == nominal // 5  # one decision every K=5 nominal steps
+    # one decision every K=5 nominal steps; the step that ends the episode sends no record
+    sent_nominal = record.steps - 1
+    assert stats["decisions"]["EXECUTE"] == sent_nominal // 5
     assert np.all(np.abs(record.actions) <= 1.0)
 
 
@@ -106,4 +107,5 @@ def test_the_worker_sends_its_records_once_per_decision_interval(loop):
     assert sent[-1] == ("end", 0) and all(kind in ("step", "steps") for kind, _ in sent[:-1])
     assert sum(n for _, n in sent) == record.steps == snapshot.steps  # every record arrived, once
     assert len(sent) - 1 <= nominal // link.decision_interval + 1  # one message per interval
-    assert snapshot.decisions_made == nominal // link.decision_interval
+    sent_nominal = nominal - (record.end_reason != "reset")  # the step that ends it sends no record
+    assert snapshot.decisions_made == sent_nominal // link.decision_interval
