@@ -70,6 +70,9 @@ class TrainConfig(Config):
     timeout: TimeoutRule = "bootstrap"
     """How the trainer counts a training episode whose step budget ran out: truncation bootstrapped
     from the critic's value of its last state, or a terminal failure as evaluation counts it."""
+    baselines: list[Literal["always-execute", "threshold", "oracle"]] = Field(default_factory=lambda: list(BASELINES))
+    """Supervisors evaluated beside the learned policy on the same episodes; always-execute, the
+    paired baseline, is always among them (oracle: the diagnostic bound, docs/oracle.md)."""
     warm_start: Literal["none", "oracle"] = "none"
     """oracle: before PPO, the oracle supervises `warm_start_episodes` training episodes and the actor
     imitates its decisions from its own inputs (docs/training.md, Warm start); their decisions count
@@ -215,7 +218,8 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     for setting in dict.fromkeys(cfg.eval_settings):
         disturbance = DisturbanceConfig(enabled=setting == "disturbance")
         results[setting] = {}
-        for policy_name, policy in (("learned", learned), *((b, b) for b in BASELINES)):
+        baselines = dict.fromkeys([ALWAYS_EXECUTE, *cfg.baselines])
+        for policy_name, policy in (("learned", learned), *((b, b) for b in baselines)):
             out = run.sub(f"eval/{setting}/{policy_name}")
             eval_cfg = RolloutConfig(
                 **common,
