@@ -79,6 +79,14 @@ def compare(results: dict[str, dict[str, list[dict]]], baseline: str = ALWAYS_EX
     return rows
 
 
+def format_delta(row: dict, decimals: int) -> str:
+    """A row's paired difference as "+d pts [lo, hi]" (percentage points), "-" for the baseline."""
+    if "delta" not in row:
+        return "-"
+    lo, hi = row["delta_ci"]
+    return f"{row['delta'] * 100:+.{decimals}f} pts [{lo * 100:+.{decimals}f}, {hi * 100:+.{decimals}f}]"
+
+
 def comparison_table(rows: list[dict], title: str):
     from rich.table import Table
 
@@ -94,9 +102,7 @@ def comparison_table(rows: list[dict], title: str):
     ):
         table.add_column(name, justify="left" if name in ("setting", "policy") else "right")
     for r in rows:
-        delta = "-"
-        if "delta" in r:
-            delta = f"{r['delta'] * 100:+.1f} pts [{r['delta_ci'][0] * 100:+.1f}, {r['delta_ci'][1] * 100:+.1f}]"
+        delta = format_delta(r, 1)
         rec = r["recoveries"]
         table.add_row(
             r["setting"],

@@ -233,6 +233,8 @@ def _failures(counts: dict[str, int]) -> str:
 
 def markdown(cfg: HeadroomConfig, summary: dict, command: str) -> str:
     """The report: the headroom table, the per-task table, what the columns mean."""
+    from experiments.evaluation import format_delta
+
     rows = summary["rows"]
     tasks = ", ".join(f"{suite} {','.join(map(str, t))}" for suite, t in cfg.tasks.items())
     frozen = "; ".join(f"**{f.name}**: {f.describe()}" for f in cfg.frozen)
@@ -264,9 +266,7 @@ def markdown(cfg: HeadroomConfig, summary: dict, command: str) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        delta = "-"
-        if "delta" in r:
-            delta = f"{r['delta'] * 100:+.0f} pts [{r['delta_ci'][0] * 100:+.0f}, {r['delta_ci'][1] * 100:+.0f}]"
+        delta = format_delta(r, 0)
         rec = r["recoveries"]
         lines.append(
             f"| {r['frozen']} | {r['setting']} | {r['supervisor']} | {r['successes']}/{r['episodes']} "

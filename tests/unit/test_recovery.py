@@ -5,7 +5,7 @@ import pytest
 
 from agentic_exec.contract import ExecutionMode, Pose
 from agentic_exec.method.recovery import NominalHistory, RecoveryConfig, select_target
-from agentic_exec.rotations import rotation_error
+from agentic_exec.rotations import quat_mul, rotation_error
 from sim_worker.rollback import Rollback, RollbackConfig, reached, servo_action
 
 HOME = np.array([1.0, 0.0, 0.0, 0.0])  # gripper down, (x, y, z, w)
@@ -18,19 +18,6 @@ def axis_angle_quat(vector) -> np.ndarray:
     if angle == 0:
         return np.array([0.0, 0.0, 0.0, 1.0])
     return np.concatenate([np.sin(angle / 2) * vector / angle, [np.cos(angle / 2)]])
-
-
-def quat_mul(a, b) -> np.ndarray:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ]
-    )
 
 
 def history_from(q_aggs, contacts=None) -> NominalHistory:
