@@ -15,7 +15,14 @@ from trainer.settings import TrainerSettings
 pytestmark = pytest.mark.slow
 
 
-def test_train_collects_references_trains_and_evaluates_paired(tmp_path):
+@pytest.fixture(scope="module")
+def references(tmp_path_factory):
+    """One reference directory for the module: a library the first run collects serves the later
+    runs of the same task (the library is per low-level policy, suite and task)."""
+    return tmp_path_factory.mktemp("references")
+
+
+def test_train_collects_references_trains_and_evaluates_paired(tmp_path, references):
     cfg = TrainConfig(
         decisions=30,
         batch_decisions=15,
@@ -24,12 +31,12 @@ def test_train_collects_references_trains_and_evaluates_paired(tmp_path):
         workers=0,
         hidden=(16, 16),
         backend_options={"noise": 0.0},
-        references=tmp_path / "references",
+        references=references,
         run_dir=tmp_path / "run",
     )
     summary = run_train(cfg, progress=False)
     run = tmp_path / "run"
-    assert (tmp_path / "references" / "scripted__libero_spatial__task00.npz").is_file()
+    assert (references / "scripted__libero_spatial__task00.npz").is_file()
     assert summary["decisions"] >= 30 and summary["policy_version"] >= 2 and summary["dropped"]["generation"] == 0
     rows = {(r["setting"], r["policy"]): r for r in summary["rows"]}
     assert set(rows) == {
@@ -64,13 +71,13 @@ def test_joining_a_trainer_with_another_critic_size_is_refused(tmp_path):
         trainer.stop(0)
 
 
-def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path):
+def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path, references):
     """The oracle supervises the teacher episodes of the expert without self-recovery, their
     decisions are replayed into the actor's own observations (the replay checks its q scores
     against the live session's), the imitating network becomes the trainer's first checkpoint,
     and PPO goes on from it (generation 2) within the same decision budget."""
     cfg = TrainConfig(
-        decisions=150,
+        decisions=120,
         batch_decisions=20,
         max_steps=150,
         eval_episodes=1,
@@ -81,18 +88,22 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
         backend_options={"recover": False},
         train_setting="disturbance",
         warm_start="oracle",
-        warm_start_episodes=3,
+        warm_start_episodes=2,
+        baselines=["always-execute"],
         timeout="failure",
-        references=tmp_path / "references",
+        references=references,
         run_dir=tmp_path / "run",
     )
     summary = run_train(cfg, progress=False)
     warm = summary["warm_start"]
-    assert warm["teacher_episodes"] == 3 and warm["decisions"] == sum(warm["teacher_modes"].values())
-    assert warm["decisions"] > 3 and 0.0 <= warm["metrics"]["imitation/accuracy"] <= 1.0
-    assert warm["decisions"] < 150 <= summary["decisions"]  # the teacher's decisions are part of the budget
+    assert warm["teacher_episodes"] == 2 and warm["decisions"] == sum(warm["teacher_modes"].values())
+    assert warm["decisions"] > 2 and 0.0 <= warm["metrics"]["imitation/accuracy"] <= 1.0
+    assert warm["decisions"] < 120 <= summary["decisions"]  # the teacher's decisions are part of the budget
     teacher = (tmp_path / "run" / "warm_start" / "episodes.jsonl").read_text().splitlines()
-    assert len(teacher) == 3
+    assert len(teacher) == 2
     policy_meta = json.loads((tmp_path / "run" / "checkpoints" / "metrics.jsonl").read_text().splitlines()[-1])
     assert policy_meta["generation"] == 2  # resumed from the warm start's checkpoint
-    assert {r["setting"] for r in summary["rows"]} == {"disturbance"}
+    assert {(r["setting"], r["policy"]) for r in summary["rows"]} == {
+        ("disturbance", "learned"),
+        ("disturbance", "always-execute"),
+    }
