@@ -18,7 +18,7 @@ See docs/method.md for how these are used.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from enum import IntEnum, StrEnum
 
 import numpy as np
@@ -164,3 +164,13 @@ class OracleFacts:
     """Pick-and-place subgoals of the task."""
     misplaced: int = 0
     """Times the fingers opened and let a held goal object go where its subgoal does not hold."""
+
+    def to_row(self) -> np.ndarray:
+        """The facts as one int32 row in field order (an episode file's `oracle_facts`)."""
+        return np.array([int(getattr(self, f.name)) for f in fields(self)], dtype=np.int32)
+
+    @classmethod
+    def from_row(cls, row) -> OracleFacts:
+        """Inverse of `to_row`."""
+        # annotations are strings here (postponed evaluation)
+        return cls(*(bool(v) if f.type == "bool" else int(v) for f, v in zip(fields(cls), row, strict=True)))

@@ -78,7 +78,12 @@ class TrainConfig(Config):
     imitates its decisions from its own inputs (docs/training.md, Warm start); their decisions count
     toward `decisions`."""
     warm_start_episodes: int = Field(default=40, ge=1)
-    """Teacher episodes of the warm start."""
+    """Teacher episodes of the warm start (and of each later round)."""
+    warm_start_rounds: int = Field(default=1, ge=1)
+    """Rounds of the warm start: 1 imitates the oracle's own episodes; each further round (DAgger)
+    lets the newest student supervise `warm_start_episodes` episodes, which the oracle labels."""
+    imitation: dict[str, Any] = Field(default_factory=dict)
+    """ImitationConfig overrides for the warm start, e.g. {"class_weight_power": 0.0} (docs/training.md)."""
     hidden: tuple[int, ...] = HIDDEN_SIZES
     """Hidden sizes of actor and critic."""
     seed: int = 0
@@ -91,6 +96,15 @@ class TrainConfig(Config):
     """HOST:PORT of a running trainer to join (its own checkpoints and settings); None starts one."""
     policy_server: str | None = None
     """HOST:PORT (or openpi://, openvla://, lerobot://) of a running frozen policy; None starts an action server."""
+
+    def check(self) -> list[str]:
+        from agentic_exec.method.imitation import ImitationConfig
+
+        try:  # before minutes of reference collection, not after
+            ImitationConfig(**self.imitation)
+        except ValueError as error:
+            return [f"imitation: {error}"]
+        return []
 
 
 def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
@@ -152,6 +166,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     if cfg.warm_start == "oracle":
         if cfg.trainer is not None:
             raise ValueError("--warm-start starts the trainer's first checkpoint; it cannot join a running --trainer")
+        from agentic_exec.method.imitation import ImitationConfig
         from experiments.warm_start import warm_start
 
         teacher_cfg = RolloutConfig(
@@ -170,6 +185,8 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             run.path / "checkpoints",
             low_level_policy=backend_name,
             trainer_settings=_trainer_settings(cfg, privileged_dim),
+            imitation=ImitationConfig(**cfg.imitation),
+            rounds=cfg.warm_start_rounds,
             progress=progress,
         )
     with _trainer(cfg, run, privileged_dim) as trainer:

@@ -2,6 +2,12 @@
 actor imitates its decisions from the deployable inputs and the critic learns the returns they
 earned (agentic_exec/method/imitation.py); the result is the trainer's first checkpoint, which
 PPO then improves. The teacher's decisions count toward the training budget.
+
+With `rounds` > 1 the warm start is DAgger (Ross et al., 2011): each later round lets the newest
+student supervise as many training episodes (modes sampled), the oracle labels every decision the
+student met from the simulator facts those episodes saved, and a fresh student is fitted to all
+rounds' decisions. The student thus learns what to do in the states its own mistakes lead to,
+which the teacher's episodes never show.
 """
 
 from __future__ import annotations
@@ -23,52 +29,103 @@ def warm_start(
     low_level_policy: str,
     trainer_settings,
     imitation=None,
+    rounds: int = 1,
     progress: bool = True,
 ) -> dict:
     """Run the teacher's episodes (`rollout_cfg`: supervisor "oracle", explore, saved episodes),
-    replay them into imitation data, fit a fresh actor-critic and write it as checkpoint v000000
-    in `checkpoint_dir` (the trainer resumes from it). Returns what happened (JSON-able)."""
+    replay them into imitation data, fit a fresh actor-critic, then `rounds` - 1 DAgger rounds
+    (module docstring); write the last student as checkpoint v000000 in `checkpoint_dir` (the
+    trainer resumes from it). Returns what happened (JSON-able)."""
     from agentic_exec.contract import ExecutionMode
     from agentic_exec.method.imitation import ImitationConfig, episode_returns, imitate
     from agentic_exec.method.network import ActorCritic, CheckpointMeta
+    from agentic_exec.method.policies import LearnedPolicy
     from agentic_exec.method.rewards import episode_outcome
     from services.supervisor.settings import SupervisorSettings
     from sim_worker.rollout import run_rollout
     from sim_worker.teacher import teacher_episodes
     from trainer import checkpoint
 
+    if rounds < 1:
+        raise ValueError(f"rounds={rounds} must be >= 1")
     imitation = imitation or ImitationConfig()
-    run_rollout(rollout_cfg, progress=progress)
     session = SupervisorSettings(references_dir=rollout_cfg.references_dir, rest_port=None).session_config()
-    episodes = teacher_episodes(rollout_cfg.run_dir, low_level_policy, rollout_cfg.references_dir, session)
-    if not episodes:
-        raise RuntimeError(f"the teacher's rollout in {rollout_cfg.run_dir} left no decisions to imitate")
     rewards, ppo = trainer_settings.reward_config(), trainer_settings.ppo_config()
-    obs, modes, privileged, returns = episode_returns(
-        episodes,
-        lambda e: episode_outcome(e.end_reason, e.success, int(e.modes[-1]), trainer_settings.timeout),
-        rewards,
-        ppo.gamma,
-    )
-    network = ActorCritic(trainer_settings.network_config(), seed=trainer_settings.seed)
-    metrics = imitate(
-        network,
-        obs,
-        privileged if network.config.privileged_dim else None,
-        modes,
-        returns,
-        imitation,
-        torch.Generator().manual_seed(trainer_settings.seed),
-    )
+    base_dir = Path(rollout_cfg.run_dir)
+    episodes, history = [], []
+    network = meta = metrics = None
+    for r in range(rounds):
+        cfg = rollout_cfg
+        if r > 0:  # the newest student supervises; the oracle labels afterwards
+            student = base_dir / f"student_round{r - 1:02d}.safetensors"
+            LearnedPolicy(network, meta).save_checkpoint(student)
+            cfg = rollout_cfg.model_copy(
+                update={
+                    "supervisor": str(student),
+                    "seed": rollout_cfg.seed + 1000 * r,
+                    "run_dir": base_dir / f"round{r:02d}",
+                }
+            )
+        run_rollout(cfg, progress=progress)
+        new = teacher_episodes(
+            cfg.run_dir, low_level_policy, cfg.references_dir, session, "live" if r == 0 else "oracle"
+        )
+        if not new and r == 0:
+            raise RuntimeError(f"the teacher's rollout in {cfg.run_dir} left no decisions to imitate")
+        episodes += new
+        obs, modes, privileged, returns = episode_returns(
+            episodes,
+            lambda e: episode_outcome(e.end_reason, e.success, int(_executed(e)[-1]), trainer_settings.timeout),
+            rewards,
+            ppo.gamma,
+        )
+        network = ActorCritic(trainer_settings.network_config(), seed=trainer_settings.seed)
+        metrics = imitate(
+            network,
+            obs,
+            privileged if network.config.privileged_dim else None,
+            modes,
+            returns,
+            imitation,
+            torch.Generator().manual_seed(trainer_settings.seed),
+        )
+        meta = CheckpointMeta(
+            network=network.config,
+            policy_version=0,
+            generation=1,
+            decision_interval=trainer_settings.decision_interval,
+            history_length=trainer_settings.history_length,
+            notes={
+                "task_id": trainer_settings.task_id,
+                "warm_start": "oracle",
+                "rounds": r + 1,
+                "decisions": len(modes),
+            },
+        )
+        new_modes = np.concatenate([e.modes for e in new]) if new else np.zeros(0, dtype=np.int64)
+        new_executed = np.concatenate([_executed(e) for e in new]) if new else np.zeros(0, dtype=np.int64)
+        history.append(
+            {
+                "round": r,
+                "supervisor": "oracle" if r == 0 else "student",
+                "episodes": len(new),
+                "successes": int(sum(e.success for e in new)),
+                "decisions": int(len(new_modes)),
+                "labels": {m.name: int(np.sum(new_modes == m)) for m in ExecutionMode},
+                "executed": {m.name: int(np.sum(new_executed == m)) for m in ExecutionMode},
+                "agreement": float(np.mean(new_modes == new_executed)) if len(new_modes) else None,
+                "accuracy": metrics["imitation/accuracy"],
+            }
+        )
+        log.info(
+            "warm start round %d: %d episodes (%d successes), %d decisions, training accuracy %.3f",
+            r,
+            len(new),
+            history[-1]["successes"],
+            len(new_modes),
+            metrics["imitation/accuracy"],
+        )
     state = checkpoint.TrainerState(generation=1, decisions=int(len(modes)), episodes=len(episodes))
-    meta = CheckpointMeta(
-        network=network.config,
-        policy_version=0,
-        generation=1,
-        decision_interval=trainer_settings.decision_interval,
-        history_length=trainer_settings.history_length,
-        notes={"task_id": trainer_settings.task_id, "warm_start": "oracle", "decisions": int(len(modes))},
-    )
     path = checkpoint.save(
         checkpoint_dir,
         network,
@@ -78,13 +135,19 @@ def warm_start(
         torch.Generator().manual_seed(trainer_settings.seed),
     )
     summary = {
-        "teacher_episodes": len(episodes),
-        "teacher_successes": int(sum(e.success for e in episodes)),
+        "teacher_episodes": history[0]["episodes"],
+        "teacher_successes": history[0]["successes"],
+        "episodes": len(episodes),
         "decisions": int(len(modes)),
         "teacher_modes": {mode.name: int(np.sum(modes == mode)) for mode in ExecutionMode},
+        "rounds": history,
         "metrics": metrics,
         "checkpoint": str(path),
     }
     (checkpoint_dir.parent / "warm_start.json").write_text(json.dumps(summary, indent=2))
-    log.info("warm start: %d teacher decisions imitated, accuracy %.3f", len(modes), metrics["imitation/accuracy"])
+    log.info("warm start: %d decisions imitated, accuracy %.3f", len(modes), metrics["imitation/accuracy"])
     return summary
+
+
+def _executed(episode) -> np.ndarray:
+    return episode.modes if episode.executed is None else episode.executed

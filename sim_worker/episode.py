@@ -17,13 +17,16 @@ from typing import Protocol
 
 import numpy as np
 
-from agentic_exec.contract import RECOVERY_MODE_NAMES, EndReason, ExecutionMode, Pose
+from agentic_exec.contract import RECOVERY_MODE_NAMES, EndReason, ExecutionMode, OracleFacts, Pose
 from agentic_exec.observation import Observation
 from agentic_exec.policy import PolicyBackend
 from sim_worker.action_queue import ActionQueue
 from sim_worker.disturbance import DisturbanceConfig, DisturbanceSchedule
 from sim_worker.rollback import Rollback, RollbackConfig
 from sim_worker.supervision import SupervisorLink
+
+#: `EpisodeRecord.oracle_facts` of a rollback step (the oracle decides on nominal steps only).
+_NO_FACTS = OracleFacts().to_row() * 0
 
 
 class EpisodeEnv(Protocol):
@@ -116,6 +119,10 @@ class EpisodeRecord:
     #: With `explore`: the critic's privileged vector sent with each step's record [T, P]
     #: (a teacher's episodes become imitation data from it, `sim_worker.teacher`).
     critic: np.ndarray | None = None
+    #: With `explore` and a FactTracker: the simulator's `OracleFacts.to_row` with each step's
+    #: record [T, F] (zeros on rollback steps), so the oracle can label any supervisor's decisions
+    #: afterwards (`sim_worker.teacher`, the warm start's later rounds).
+    oracle_facts: np.ndarray | None = None
 
     def summary(self) -> dict:
         """JSON-able one-line description (no arrays)."""
@@ -155,6 +162,7 @@ class EpisodeRecord:
             **({f"obs.{k}": v for k, v in self.observations.items()} if self.observations is not None else {}),
             **({"sim_states": self.sim_states} if self.sim_states is not None else {}),
             **({"critic": self.critic} if self.critic is not None else {}),
+            **({"oracle_facts": self.oracle_facts} if self.oracle_facts is not None else {}),
         )
         return path
 
@@ -206,6 +214,8 @@ def run_episode(
     recorded: list[dict[str, np.ndarray]] = []
     sim_states: list[np.ndarray] = []
     critics: list[np.ndarray] = []
+    fact_rows: list[np.ndarray] = []
+    keep_facts = explore and tracker is not None
     if record:
         from agentic_exec.demos import demo_observation
     try:
@@ -242,7 +252,11 @@ def run_episode(
             critic = env.critic_state() if explore else None
             if critic is not None:
                 critics.append(critic)
-            facts = tracker.facts() if send_facts and not in_recovery else None
+            facts = tracker.facts() if (send_facts or keep_facts) and not in_recovery else None
+            if keep_facts:
+                fact_rows.append(facts.to_row() if facts is not None else _NO_FACTS)
+            if not send_facts:
+                facts = None
             directive = stream.step(
                 env.step_count - 1, obs.state, action, info["contact"], in_recovery, critic, oracle=facts
             )
@@ -296,6 +310,7 @@ def run_episode(
         observations={k: np.stack([row[k] for row in recorded]) for k in recorded[0]} if recorded else None,
         sim_states=np.asarray(sim_states) if record and sim_states else None,
         critic=np.asarray(critics, dtype=np.float32) if critics else None,
+        oracle_facts=np.stack(fact_rows) if fact_rows else None,
     )
 
 

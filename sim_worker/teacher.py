@@ -15,10 +15,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from agentic_exec.contract import ExecutionMode
+from agentic_exec.contract import ExecutionMode, OracleFacts
+from agentic_exec.method.oracle import OraclePolicy
 from agentic_exec.method.policies import AlwaysExecutePolicy, PolicyHolder
 from services.supervisor.session import EpisodeInfo, ReferenceCache, SessionConfig, StepRecord, SupervisionSession
 from sim_worker.run_dir import RunDir
@@ -43,15 +45,32 @@ class TeacherEpisode:
     modes: np.ndarray
     end_reason: str
     success: bool
+    executed: np.ndarray | None = None
+    """The modes the live supervisor carried out [T] (what the episode's rewards follow); None:
+    the same as `modes`."""
 
 
 def replay(
-    row: dict, arrays, low_level_policy: str, config: SessionConfig, references: ReferenceCache
+    row: dict,
+    arrays,
+    low_level_policy: str,
+    config: SessionConfig,
+    references: ReferenceCache,
+    labels: Literal["live", "oracle"] = "live",
 ) -> TeacherEpisode | None:
     """Rebuild one episode's decisions (`row`: its episodes.jsonl line, `arrays`: its .npz). None
-    when it has no decision. Raises ReplayMismatch when the replay disagrees with the live session."""
+    when it has no decision. Raises ReplayMismatch when the replay disagrees with the live session.
+
+    labels "live": the modes the live supervisor chose (the teacher ran the episode); "oracle":
+    the modes the oracle would have chosen at each of these decisions, from the simulator facts
+    the episode saved (`oracle_facts`), whoever ran it. The oracle keeps its own memory as if it
+    had decided (its counters of misses, drops and misplacements at its previous decision)."""
     if "critic" not in arrays:
         raise ValueError(f"episode {row['episode_id']} has no critic vectors: record the teacher with explore")
+    if labels == "oracle" and "oracle_facts" not in arrays:
+        raise ValueError(f"episode {row['episode_id']} saved no oracle facts: it was recorded without explore")
+    teacher = OraclePolicy() if labels == "oracle" else None
+    teacher_state = teacher.new_state() if teacher is not None else None
     info = EpisodeInfo(row["episode_id"], row["task_id"], low_level_policy)
     library = references.get(low_level_policy, row["task_id"])
     session = SupervisionSession(info, config, PolicyHolder(AlwaysExecutePolicy()), library)
@@ -63,7 +82,7 @@ def replay(
     if critic.shape[0] != sent:
         raise ReplayMismatch(f"episode {row['episode_id']}: {critic.shape[0]} critic vectors for {sent} records")
     taught = {d["nominal_step"]: d for d in row["decisions"]}
-    obs, privileged, modes = [], [], []
+    obs, privileged, modes, executed = [], [], [], []
     for t in range(sent):
         action = reported_action(actions[t])
         record = StepRecord(t, proprio[t + 1], action, bool(contact[t]), bool(recovery[t]), critic[t])
@@ -80,6 +99,10 @@ def replay(
                     f"episode {row['episode_id']} nominal step {decision.nominal_step}: replayed q {seen}, "
                     f"live ({live['q_local']}, {live['q_global']})"
                 )
+        executed.append(int(mode))
+        if teacher is not None:
+            facts = OracleFacts.from_row(arrays["oracle_facts"][t])
+            mode, _, _ = teacher.act(decision.actor_obs, False, None, teacher_state, oracle=facts)
         obs.append(decision.actor_obs)
         privileged.append(critic[t])
         modes.append(int(mode))
@@ -94,20 +117,26 @@ def replay(
         modes=np.asarray(modes, dtype=np.int64),
         end_reason=row["end_reason"],
         success=bool(row["success"]),
+        executed=np.asarray(executed, dtype=np.int64),
     )
 
 
 def teacher_episodes(
-    run_dir: Path, low_level_policy: str, references_dir: Path | None, config: SessionConfig | None = None
+    run_dir: Path,
+    low_level_policy: str,
+    references_dir: Path | None,
+    config: SessionConfig | None = None,
+    labels: Literal["live", "oracle"] = "live",
 ) -> list[TeacherEpisode]:
-    """Every episode a teacher rollout saved under `run_dir` (episodes.jsonl + episodes/*.npz)."""
+    """Every episode a rollout saved under `run_dir` (episodes.jsonl + episodes/*.npz), labelled
+    as `replay` says."""
     config = config or SessionConfig(references_dir=references_dir)
     run = RunDir(run_dir)
     references = ReferenceCache(references_dir, config.quality)
     episodes = []
     for row in run.read_episodes():
         with np.load(run.episode_file(row)) as arrays:
-            episode = replay(row, arrays, low_level_policy, config, references)
+            episode = replay(row, arrays, low_level_policy, config, references, labels)
         if episode is not None:
             episodes.append(episode)
     return episodes

@@ -40,13 +40,18 @@ class ImitationConfig(Config):
     """Mode weights freq^-power (module docstring)."""
     value_coef: float = 0.5
     """Weight of the critic's squared error beside the actor's cross-entropy."""
+    weight_decay: float = 0.0
+    """AdamW's decoupled weight decay (0: plain Adam)."""
 
     def check(self) -> list[str]:
         problems = []
         if self.epochs < 1 or self.minibatch < 1:
             problems.append(f"epochs={self.epochs} and minibatch={self.minibatch} must be >= 1")
-        if not self.learning_rate > 0 or self.value_coef < 0:
-            problems.append(f"learning_rate={self.learning_rate} must be > 0 and value_coef >= 0")
+        if not self.learning_rate > 0 or self.value_coef < 0 or self.weight_decay < 0:
+            problems.append(
+                f"learning_rate={self.learning_rate} must be > 0, value_coef={self.value_coef} and "
+                f"weight_decay={self.weight_decay} >= 0"
+            )
         if not 0.0 <= self.class_weight_power <= 1.0:
             problems.append(f"class_weight_power={self.class_weight_power} must be in [0, 1]")
         return problems
@@ -95,7 +100,7 @@ def imitate(
         raise ValueError(f"imitate needs N > 0 observations with N modes and returns (got {n}, {tuple(modes_t.shape)})")
     network.update_normalizer(obs_t.numpy(), priv_t.numpy() if p else None)
     weight = torch.as_tensor(class_weights(modes_t.numpy(), cfg.class_weight_power), dtype=torch.float32)
-    optimizer = torch.optim.Adam(network.parameters(), lr=cfg.learning_rate)
+    optimizer = torch.optim.AdamW(network.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     network.train()
     loss = value_loss = torch.zeros(())
     for _ in range(cfg.epochs):
@@ -115,7 +120,11 @@ def imitate(
     with torch.no_grad():
         chosen = network.logits(obs_t).argmax(-1).numpy()
     truth = modes_t.numpy()
-    metrics = {"imitation/loss": float(loss), "imitation/value_loss": float(value_loss), "imitation/decisions": n}
+    metrics = {
+        "imitation/loss": float(loss.detach()),
+        "imitation/value_loss": float(value_loss.detach()),
+        "imitation/decisions": n,
+    }
     for mode in ExecutionMode:
         name = mode.name.lower()
         taught, picked = truth == mode, chosen == mode
@@ -136,5 +145,11 @@ def episode_returns(
     obs = np.concatenate([e.obs for e in episodes])
     modes = np.concatenate([e.modes for e in episodes])
     privileged = np.concatenate([e.privileged for e in episodes]) if episodes[0].privileged is not None else None
-    returns = np.concatenate([discounted_returns(e.modes, outcome_of(e), rewards, gamma) for e in episodes])
+    # the critic learns what the episode earned: the modes carried out, not the labels
+    returns = np.concatenate([discounted_returns(_executed(e), outcome_of(e), rewards, gamma) for e in episodes])
     return obs, modes, privileged, returns
+
+
+def _executed(episode) -> np.ndarray:
+    executed = getattr(episode, "executed", None)
+    return episode.modes if executed is None else executed

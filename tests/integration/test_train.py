@@ -9,6 +9,8 @@ import json
 import pytest
 
 from experiments.train import TrainConfig, run_train
+from services.supervisor.settings import SupervisorSettings
+from sim_worker.teacher import teacher_episodes
 from trainer.server import start_trainer
 from trainer.settings import TrainerSettings
 
@@ -74,8 +76,9 @@ def test_joining_a_trainer_with_another_critic_size_is_refused(tmp_path):
 def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path, references):
     """The oracle supervises the teacher episodes of the expert without self-recovery, their
     decisions are replayed into the actor's own observations (the replay checks its q scores
-    against the live session's), the imitating network becomes the trainer's first checkpoint,
-    and PPO goes on from it (generation 2) within the same decision budget."""
+    against the live session's); a DAgger round lets the student supervise and the oracle label
+    its decisions from the saved simulator facts; the last student becomes the trainer's first
+    checkpoint, and PPO goes on from it (generation 2) within the same decision budget."""
     cfg = TrainConfig(
         decisions=120,
         batch_decisions=20,
@@ -89,6 +92,8 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
         train_setting="disturbance",
         warm_start="oracle",
         warm_start_episodes=2,
+        warm_start_rounds=2,
+        imitation={"epochs": 20},
         baselines=["always-execute"],
         timeout="failure",
         references=references,
@@ -96,11 +101,22 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
     )
     summary = run_train(cfg, progress=False)
     warm = summary["warm_start"]
-    assert warm["teacher_episodes"] == 2 and warm["decisions"] == sum(warm["teacher_modes"].values())
+    assert warm["teacher_episodes"] == 2 and warm["episodes"] == 4
+    assert warm["decisions"] == sum(warm["teacher_modes"].values()) == sum(r["decisions"] for r in warm["rounds"])
+    assert [r["supervisor"] for r in warm["rounds"]] == ["oracle", "student"]
+    assert warm["rounds"][0]["agreement"] == 1.0  # the teacher's labels are what it carried out
     assert warm["decisions"] > 2 and 0.0 <= warm["metrics"]["imitation/accuracy"] <= 1.0
     assert warm["decisions"] < 120 <= summary["decisions"]  # the teacher's decisions are part of the budget
     teacher = (tmp_path / "run" / "warm_start" / "episodes.jsonl").read_text().splitlines()
     assert len(teacher) == 2
+    student_run = tmp_path / "run" / "warm_start" / "round01"
+    assert len((student_run / "episodes.jsonl").read_text().splitlines()) == 2
+    assert (tmp_path / "run" / "warm_start" / "student_round00.safetensors").is_file()
+    # The oracle's labels rebuilt from the saved facts are the decisions it took live.
+    session = SupervisorSettings(references_dir=references, rest_port=None).session_config()
+    live = teacher_episodes(tmp_path / "run" / "warm_start", "scripted", references, session, "live")
+    relabelled = teacher_episodes(tmp_path / "run" / "warm_start", "scripted", references, session, "oracle")
+    assert [e.modes.tolist() for e in live] == [e.modes.tolist() for e in relabelled]
     policy_meta = json.loads((tmp_path / "run" / "checkpoints" / "metrics.jsonl").read_text().splitlines()[-1])
     assert policy_meta["generation"] == 2  # resumed from the warm start's checkpoint
     assert {(r["setting"], r["policy"]) for r in summary["rows"]} == {
