@@ -54,6 +54,7 @@ def warm_start(
     base_dir = Path(rollout_cfg.run_dir)
     episodes, history = [], []
     network = meta = metrics = None
+    trained_on = 0
     for r in range(rounds):
         cfg = rollout_cfg
         if r > 0:  # the newest student supervises; the oracle labels afterwards
@@ -117,6 +118,9 @@ def warm_start(
                 "accuracy": metrics["imitation/accuracy"],
             }
         )
+        if r > 0:
+            _log_student_round(checkpoint_dir, r, trained_on, new)
+        trained_on = int(len(modes))
         log.info(
             "warm start round %d: %d episodes (%d successes), %d decisions, training accuracy %.3f",
             r,
@@ -147,6 +151,29 @@ def warm_start(
     (checkpoint_dir.parent / "warm_start.json").write_text(json.dumps(summary, indent=2))
     log.info("warm start: %d decisions imitated, accuracy %.3f", len(modes), metrics["imitation/accuracy"])
     return summary
+
+
+def _log_student_round(checkpoint_dir: Path, r: int, trained_on: int, episodes) -> None:
+    """One metrics.jsonl row for a DAgger round: how the student fitted on `trained_on` decisions
+    did in the training episodes it supervised (modes sampled), at x = those decisions; the
+    training curve and `experiments.learning_curves` read it like a PPO update's row."""
+    from agentic_exec.contract import ExecutionMode
+    from trainer.learner import METRICS_FILE
+
+    executed = np.concatenate([_executed(e) for e in episodes]) if episodes else np.zeros(0, dtype=np.int64)
+    row = {
+        "decisions": trained_on,
+        "generation": 1,
+        "phase": "dagger",
+        "round": r,
+        "charts/success_rate": float(np.mean([e.success for e in episodes])) if episodes else float("nan"),
+        "charts/episodes": len(episodes),
+    }
+    for mode in ExecutionMode:
+        row[f"charts/decisions_{mode.name.lower()}"] = float(np.mean(executed == mode)) if len(executed) else 0.0
+    checkpoint_dir.mkdir(parents=True, exist_ok=True)
+    with (checkpoint_dir / METRICS_FILE).open("a") as f:
+        f.write(json.dumps(row) + "\n")
 
 
 def _executed(episode) -> np.ndarray:

@@ -117,8 +117,13 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
     live = teacher_episodes(tmp_path / "run" / "warm_start", "scripted", references, session, "live")
     relabelled = teacher_episodes(tmp_path / "run" / "warm_start", "scripted", references, session, "oracle")
     assert [e.modes.tolist() for e in live] == [e.modes.tolist() for e in relabelled]
-    policy_meta = json.loads((tmp_path / "run" / "checkpoints" / "metrics.jsonl").read_text().splitlines()[-1])
-    assert policy_meta["generation"] == 2  # resumed from the warm start's checkpoint
+    metrics = [
+        json.loads(line) for line in (tmp_path / "run" / "checkpoints" / "metrics.jsonl").read_text().splitlines()
+    ]
+    dagger = metrics[0]  # the round the student supervised, at the decisions it was fitted on
+    assert dagger["phase"] == "dagger" and dagger["decisions"] == warm["rounds"][0]["decisions"]
+    assert dagger["charts/success_rate"] == warm["rounds"][1]["successes"] / 2
+    assert metrics[-1]["generation"] == 2  # resumed from the warm start's checkpoint
     assert {(r["setting"], r["policy"]) for r in summary["rows"]} == {
         ("disturbance", "learned"),
         ("disturbance", "always-execute"),

@@ -182,3 +182,42 @@ def test_headroom_settings_are_checked_up_front():
     assert "--diffusion-checkpoint ckpt/policy.safetensors" in command_line(
         cfg.model_copy(update={"frozen": with_diffusion})
     )
+
+
+def test_facts_pack_into_a_row_and_back():
+    facts = OracleFacts(holding=True, closed_empty=False, misses=2, drops=1, fallen=True, contact_steps=7,
+                        still_steps=31, progress=1, subgoals=2, misplaced=3)  # fmt: skip
+    row = facts.to_row()
+    assert row.dtype == np.int32 and row.shape == (len(OracleFacts.__dataclass_fields__),)
+    assert OracleFacts.from_row(row) == facts
+    assert OracleFacts.from_row(OracleFacts().to_row()) == OracleFacts()
+
+
+def test_training_episodes_keep_the_facts_of_every_record_for_labelling_later():
+    """explore saves one facts row per step record (what the oracle would have read there),
+    whether or not the supervisor asked for facts; without explore nothing is kept."""
+    from sim_worker.disturbance import DisturbanceConfig
+    from sim_worker.episode import EpisodeSpec, run_episode
+    from tests.fakes import ChunkPolicy, PointEnv
+    from tests.unit.test_episode_loop import ScriptedLink
+
+    class FactEnv(PointEnv):
+        def __init__(self):
+            super().__init__(max_steps=20)
+            self.facts = FactTracker("libero_spatial/0")
+
+        def step(self, action):
+            out = super().step(action)
+            self.facts.update(self.pos, 0.0, False)  # fingers shut on nothing: a miss
+            return out
+
+        def critic_state(self):
+            return np.zeros(3, np.float32)
+
+    spec = EpisodeSpec("fake", 0, 0, seed=1)
+    record = run_episode(FactEnv(), ChunkPolicy(), spec, DisturbanceConfig(), supervisor=ScriptedLink([]), explore=True)
+    assert record.oracle_facts.shape == (record.critic.shape[0], len(OracleFacts.__dataclass_fields__))
+    rows = [OracleFacts.from_row(r) for r in record.oracle_facts]
+    assert rows[0].misses == 0 and rows[-1].misses == 1 and rows[-1].closed_empty
+    plain = run_episode(FactEnv(), ChunkPolicy(), spec, DisturbanceConfig(), supervisor=ScriptedLink([]))
+    assert plain.oracle_facts is None
