@@ -87,7 +87,11 @@ class TrainConfig(Config):
     hidden: tuple[int, ...] = HIDDEN_SIZES
     """Hidden sizes of actor and critic."""
     seed: int = 0
-    """Seed of evaluation episodes (training episodes use seed + 1)."""
+    """Seed of evaluation episodes (and of training, unless `train_seed` is given)."""
+    train_seed: int | None = None
+    """Seed of training: its episodes (train_seed + 1, the warm start's + 3), the network's
+    initialisation and the trainer's sampling; None: `seed`. Vary it alone to repeat a training
+    over seeds that are all evaluated on the same episodes."""
     run_dir: Path | None = None
     """Output directory (default runs/<time>-train-<suite>)."""
     max_steps: int | None = Field(default=None, ge=1)
@@ -172,7 +176,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         teacher_cfg = RolloutConfig(
             **common,
             episodes=cfg.warm_start_episodes,
-            seed=cfg.seed + 3,
+            seed=_train_seed(cfg) + 3,
             explore=True,
             supervisor=ORACLE,
             references_dir=cfg.references,
@@ -209,7 +213,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         train_cfg = RolloutConfig(
             **common,
             episodes=episodes,
-            seed=cfg.seed + 1,
+            seed=_train_seed(cfg) + 1,
             explore=True,
             supervisor=ALWAYS_EXECUTE,
             trainer=trainer,
@@ -278,6 +282,10 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     return summary
 
 
+def _train_seed(cfg: TrainConfig) -> int:
+    return cfg.seed if cfg.train_seed is None else cfg.train_seed
+
+
 def _next_round(cfg, episodes: int):
     """The next training round: later initial states and seeds, its own directory."""
     index = int(cfg.run_dir.name.removeprefix("round")) + 1
@@ -313,7 +321,7 @@ def _trainer(cfg: TrainConfig, run, privileged_dim: int):
         "--task-id",
         f"{cfg.suite}/{cfg.task}",
         "--seed",
-        str(cfg.seed),
+        str(_train_seed(cfg)),
     ]
     with started_process(*args, log_file=run.path / "trainer.log") as (_, address):
         yield address
@@ -330,7 +338,7 @@ def _trainer_settings(cfg: TrainConfig, privileged_dim: int):
         hidden=cfg.hidden,
         timeout=cfg.timeout,
         task_id=f"{cfg.suite}/{cfg.task}",
-        seed=cfg.seed,
+        seed=_train_seed(cfg),
     )
 
 

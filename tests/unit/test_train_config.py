@@ -1,0 +1,24 @@
+"""`train`'s configuration: what is refused before anything runs, and which seed goes where."""
+
+from __future__ import annotations
+
+import pytest
+from pydantic import ValidationError
+
+from experiments.train import TrainConfig, _train_seed, _trainer_settings
+
+
+def test_a_misspelt_imitation_override_is_refused_up_front():
+    with pytest.raises(ValidationError, match="imitation.*epoch"):
+        TrainConfig(imitation={"epoch": 3})
+    with pytest.raises(ValidationError, match="class_weight_power"):
+        TrainConfig(imitation={"class_weight_power": 2.0})
+    assert TrainConfig(imitation={"epochs": 3, "weight_decay": 1e-4}).imitation["epochs"] == 3
+
+
+def test_the_training_seed_moves_training_only():
+    same = TrainConfig(seed=4)
+    assert _train_seed(same) == 4 and _trainer_settings(same, 10).seed == 4
+    other = TrainConfig(seed=4, train_seed=7)
+    assert _train_seed(other) == 7 and _trainer_settings(other, 10).seed == 7
+    assert other.seed == 4  # evaluation episodes stay those of --seed
