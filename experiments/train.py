@@ -42,8 +42,10 @@ class TrainConfig(Config):
     """LIBERO suite."""
     task: int = Field(default=0, ge=0, le=9)
     """Task index within the suite (one agentic policy per task)."""
-    decisions: int = Field(default=3000, ge=1)
-    """Training budget: decisions consumed by PPO updates (the paper trains up to 1,000,000)."""
+    decisions: int = Field(default=3000, ge=0)
+    """Training budget: decisions consumed by the warm start and PPO updates together (the paper
+    trains up to 1,000,000); PPO runs only while the warm start has left some of it, so 0 keeps
+    the warm start's student as it is."""
     train_setting: Literal["standard", "disturbance", "mix"] = "mix"
     """Setting of the training episodes; mix disturbs half of them (drawn per episode), so the policy
     learns both when to recover and when to leave a healthy episode alone."""
@@ -104,11 +106,14 @@ class TrainConfig(Config):
     def check(self) -> list[str]:
         from agentic_exec.method.imitation import ImitationConfig
 
+        problems = []
+        if self.decisions == 0 and self.warm_start == "none":
+            problems.append("decisions=0 trains nothing: give a budget, or a --warm-start whose student is kept")
         try:  # before minutes of reference collection, not after
             ImitationConfig(**self.imitation)
         except ValueError as error:
-            return [f"imitation: {error}"]
-        return []
+            problems.append(f"imitation: {error}")
+        return problems
 
 
 def run_train(cfg: TrainConfig, progress: bool = True) -> dict:

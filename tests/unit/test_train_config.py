@@ -22,3 +22,9 @@ def test_the_training_seed_moves_training_only():
     other = TrainConfig(seed=4, train_seed=7)
     assert _train_seed(other) == 7 and _trainer_settings(other, 10).seed == 7
     assert other.seed == 4  # evaluation episodes stay those of --seed
+
+
+def test_a_zero_budget_needs_a_warm_start_to_keep():
+    with pytest.raises(ValidationError, match="decisions=0 trains nothing"):
+        TrainConfig(decisions=0)
+    assert TrainConfig(decisions=0, warm_start="oracle").decisions == 0
