@@ -137,6 +137,61 @@ def verdicts(rows: list[dict], policy: str = "learned") -> list[str]:
     return lines
 
 
+def modes_by_outcome(results: dict[str, dict[str, list[dict]]], baseline: str = ALWAYS_EXECUTE) -> list[dict]:
+    """Where each supervisor intervened, by how the baseline's paired episode ended: per setting
+    and kind ("success" or the baseline's failure kind, `sim_worker.oracle.FAILURES`) the number
+    of episodes and, per other policy, its RETRY / REPAIR / RESET there, the episodes it won (the
+    baseline failed, it succeeded) and lost (the reverse). Episodes every policy finished only."""
+    from sim_worker.oracle import FAILURES
+
+    order = {kind: i for i, kind in enumerate(("success", *FAILURES))}
+    rows = []
+    for setting, by_policy in results.items():
+        if baseline not in by_policy:
+            continue
+        by_id = {p: {r["episode_id"]: r for r in eps} for p, eps in by_policy.items()}
+        common = set.intersection(*(set(e) for e in by_id.values()))
+        kinds: dict[str, dict] = {}
+        for episode_id in sorted(common):
+            base = by_id[baseline][episode_id]
+            kind = "success" if base["success"] else (base.get("failure") or "budget")
+            row = kinds.setdefault(kind, {"setting": setting, "kind": kind, "episodes": 0, "policies": {}})
+            row["episodes"] += 1
+            for policy, episodes in by_id.items():
+                if policy == baseline:
+                    continue
+                r = episodes[episode_id]
+                counts = row["policies"].setdefault(
+                    policy, {**dict.fromkeys(RECOVERY_MODE_NAMES, 0), "won": 0, "lost": 0}
+                )
+                for mode in RECOVERY_MODE_NAMES:
+                    counts[mode] += r["recoveries"][mode]
+                counts["won"] += int(r["success"] and not base["success"])
+                counts["lost"] += int(base["success"] and not r["success"])
+        rows += sorted(kinds.values(), key=lambda row: order.get(row["kind"], len(order)))
+    return rows
+
+
+def modes_table(rows: list[dict], title: str, baseline: str = ALWAYS_EXECUTE):
+    """`modes_by_outcome` as a rich table: one line per setting and kind, a column per policy."""
+    from rich.table import Table
+
+    policies = list(dict.fromkeys(p for r in rows for p in r["policies"]))
+    table = Table(title=title)
+    table.add_column("setting")
+    table.add_column(f"{baseline}'s episode")
+    table.add_column("n", justify="right")
+    for policy in policies:
+        table.add_column(f"{policy}: retry/repair/reset (won, lost)", justify="right")
+    for r in rows:
+        cells = []
+        for policy in policies:
+            c = r["policies"].get(policy)
+            cells.append("-" if c is None else f"{c['RETRY']}/{c['REPAIR']}/{c['RESET']} ({c['won']}, {c['lost']})")
+        table.add_row(r["setting"], r["kind"].replace("_", " "), str(r["episodes"]), *cells)
+    return table
+
+
 def plot_comparison(rows: list[dict], path: Path, title: str, figsize: tuple[float, float] = (7, 4)) -> None:
     """Grouped bars: success rate per policy in each setting, with 95% intervals. A setting's
     label may span several lines ("policy\nsetting"); the legend goes below them."""

@@ -121,7 +121,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     import sim_worker.env  # noqa: F401 - quiets robosuite's import-time warnings before anything loads LIBERO
     from agentic_exec.method.references import library_filename
-    from experiments.evaluation import compare, plot_comparison, plot_training_curve
+    from experiments.evaluation import compare, modes_by_outcome, plot_comparison, plot_training_curve
     from sim_worker.collect import CollectConfig, collect_references
     from sim_worker.disturbance import DisturbanceConfig
     from sim_worker.rollout import RolloutConfig, run_rollout
@@ -260,6 +260,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             results[setting][policy_name] = out.read_episodes()
     timings["evaluation_s"] = time.perf_counter() - t0
     rows = compare(results)
+    by_outcome = modes_by_outcome(results)
     title = f"{cfg.suite} task {cfg.task}, {status.decisions} training decisions"
     plot_comparison(rows, run.success_plot, title)
     train_setting = "standard" if cfg.train_setting == "standard" else "disturbance"
@@ -280,6 +281,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         "warm_start": warm,
         "checkpoint": learned,
         "rows": rows,
+        "modes_by_outcome": by_outcome,
         "timings": timings,
         "run_dir": str(run.path),
     }

@@ -26,13 +26,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from agentic_exec.job_cli import report_console, run_job
     from agentic_exec.settings_cli import model_overrides
-    from experiments.evaluation import comparison_table, verdicts
+    from experiments.evaluation import comparison_table, modes_table, verdicts
     from experiments.train import TrainConfig, run_train
 
     def report(cfg, summary) -> None:
         out = report_console()
         title = f"{summary['suite']} task {summary['task']}: learned vs. baselines ({summary['decisions']} decisions)"
         out.print(comparison_table(summary["rows"], title))
+        if summary.get("modes_by_outcome"):
+            out.print(modes_table(summary["modes_by_outcome"], "where each supervisor intervened"))
         for line in verdicts(summary["rows"]):
             out.print(line)
         t = summary["timings"]

@@ -75,3 +75,29 @@ def test_verdicts_say_plainly_whether_the_gain_is_outside_its_interval():
     assert first.startswith("disturbance: learned vs. always-execute: a gain (+20.0 pts [+5.0, +34.0]")
     assert "the interval excludes zero" in first and "12 RETRY, 3 REPAIR" in first
     assert "no difference shown" in second and "EXECUTE only" in second
+
+
+def _episode(i: int, success: bool, failure: str = "", retry: int = 0, repair: int = 0) -> dict:
+    return {
+        "episode_id": f"e{i}",
+        "success": success,
+        "failure": "" if success else failure,
+        "steps": 100,
+        "recoveries": {"RETRY": retry, "REPAIR": repair, "RESET": 0},
+    }
+
+
+def test_modes_by_outcome_counts_interventions_and_wins_by_the_baselines_ending():
+    from experiments.evaluation import modes_by_outcome, modes_table
+
+    baseline = [_episode(0, True), _episode(1, False, "misplaced"), _episode(2, False, "misplaced"),
+                _episode(3, False, "dropped"), _episode(4, False, "budget")]  # fmt: skip
+    learned = [_episode(0, False, "budget", retry=1), _episode(1, True, retry=2),
+               _episode(2, False, "misplaced", repair=1), _episode(3, False, "dropped"),
+               _episode(9, True, retry=5)]  # fmt: skip
+    rows = modes_by_outcome({"disturbance": {"always-execute": baseline, "learned": learned}})
+    assert [(r["kind"], r["episodes"]) for r in rows] == [("success", 1), ("dropped", 1), ("misplaced", 2)]
+    misplaced = rows[2]["policies"]["learned"]
+    assert misplaced == {"RETRY": 2, "REPAIR": 1, "RESET": 0, "won": 1, "lost": 0}
+    assert rows[0]["policies"]["learned"] == {"RETRY": 1, "REPAIR": 0, "RESET": 0, "won": 0, "lost": 1}
+    assert modes_table(rows, "t").row_count == 3
