@@ -40,7 +40,7 @@ def warm_start(
     from agentic_exec.method.imitation import ImitationConfig, episode_returns, imitate
     from agentic_exec.method.network import ActorCritic, CheckpointMeta
     from agentic_exec.method.policies import LearnedPolicy
-    from agentic_exec.method.rewards import episode_outcome
+    from agentic_exec.method.rewards import episode_outcome, episode_rewards
     from services.supervisor.settings import SupervisorSettings
     from sim_worker.rollout import run_rollout
     from sim_worker.teacher import teacher_episodes
@@ -52,6 +52,10 @@ def warm_start(
     session = SupervisorSettings(references_dir=rollout_cfg.references_dir, rest_port=None).session_config()
     rewards, ppo = trainer_settings.reward_config(), trainer_settings.ppo_config()
     base_dir = Path(rollout_cfg.run_dir)
+
+    def outcome_of(e):
+        return episode_outcome(e.end_reason, e.success, int(_executed(e)[-1]), trainer_settings.timeout)
+
     episodes, history = [], []
     network = meta = metrics = None
     trained_on = 0
@@ -74,12 +78,7 @@ def warm_start(
         if not new and r == 0:
             raise RuntimeError(f"the teacher's rollout in {cfg.run_dir} left no decisions to imitate")
         episodes += new
-        obs, modes, privileged, returns = episode_returns(
-            episodes,
-            lambda e: episode_outcome(e.end_reason, e.success, int(_executed(e)[-1]), trainer_settings.timeout),
-            rewards,
-            ppo.gamma,
-        )
+        obs, modes, privileged, returns = episode_returns(episodes, outcome_of, rewards, ppo.gamma)
         network = ActorCritic(trainer_settings.network_config(), seed=trainer_settings.seed)
         metrics = imitate(
             network,
@@ -119,7 +118,8 @@ def warm_start(
             }
         )
         if r > 0:
-            _log_student_round(checkpoint_dir, r, trained_on, new)
+            _log_student_round(checkpoint_dir, r, trained_on, new, [float(episode_rewards(
+                _executed(e), outcome_of(e), rewards).rewards.sum()) for e in new])  # fmt: skip
         trained_on = int(len(modes))
         log.info(
             "warm start round %d: %d episodes (%d successes), %d decisions, training accuracy %.3f",
@@ -153,7 +153,7 @@ def warm_start(
     return summary
 
 
-def _log_student_round(checkpoint_dir: Path, r: int, trained_on: int, episodes) -> None:
+def _log_student_round(checkpoint_dir: Path, r: int, trained_on: int, episodes, returns: list[float]) -> None:
     """One metrics.jsonl row for a DAgger round: how the student fitted on `trained_on` decisions
     did in the training episodes it supervised (modes sampled), at x = those decisions; the
     training curve and `experiments.learning_curves` read it like a PPO update's row."""
@@ -168,6 +168,7 @@ def _log_student_round(checkpoint_dir: Path, r: int, trained_on: int, episodes) 
         "round": r,
         "charts/success_rate": float(np.mean([e.success for e in episodes])) if episodes else float("nan"),
         "charts/episodes": len(episodes),
+        "charts/episode_return": float(np.mean(returns)) if returns else float("nan"),
     }
     for mode in ExecutionMode:
         row[f"charts/decisions_{mode.name.lower()}"] = float(np.mean(executed == mode)) if len(executed) else 0.0
