@@ -84,6 +84,10 @@ class TrainConfig(Config):
     warm_start_rounds: int = Field(default=1, ge=1)
     """Rounds of the warm start: 1 imitates the oracle's own episodes; each further round (DAgger)
     lets the newest student supervise `warm_start_episodes` episodes, which the oracle labels."""
+    dagger_labels: Literal["oracle", "oracle-pending"] = "oracle"
+    """How the oracle labels a student's decisions in the DAgger rounds: an event at the first
+    decision after it, or again at every later decision until the student recovers or it leaves
+    the actor's history (sim_worker.teacher.OracleLabeller)."""
     imitation: dict[str, Any] = Field(default_factory=dict)
     """ImitationConfig overrides for the warm start, e.g. {"class_weight_power": 0.0} (docs/training.md)."""
     hidden: tuple[int, ...] = HIDDEN_SIZES
@@ -196,6 +200,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             trainer_settings=_trainer_settings(cfg, privileged_dim),
             imitation=ImitationConfig(**cfg.imitation),
             rounds=cfg.warm_start_rounds,
+            labels=cfg.dagger_labels,
             progress=progress,
         )
     with _trainer(cfg, run, privileged_dim) as trainer:

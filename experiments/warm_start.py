@@ -30,12 +30,14 @@ def warm_start(
     trainer_settings,
     imitation=None,
     rounds: int = 1,
+    labels: str = "oracle",
     progress: bool = True,
 ) -> dict:
     """Run the teacher's episodes (`rollout_cfg`: supervisor "oracle", explore, saved episodes),
     replay them into imitation data, fit a fresh actor-critic, then `rounds` - 1 DAgger rounds
-    (module docstring); write the last student as checkpoint v000000 in `checkpoint_dir` (the
-    trainer resumes from it). Returns what happened (JSON-able)."""
+    (module docstring), the student's decisions labelled as `labels` says ("oracle" or
+    "oracle-pending", `sim_worker.teacher.OracleLabeller`); write the last student as checkpoint
+    v000000 in `checkpoint_dir` (the trainer resumes from it). Returns what happened (JSON-able)."""
     from agentic_exec.contract import ExecutionMode
     from agentic_exec.method.imitation import ImitationConfig, episode_returns, imitate
     from agentic_exec.method.network import ActorCritic, CheckpointMeta
@@ -72,9 +74,7 @@ def warm_start(
                 }
             )
         run_rollout(cfg, progress=progress)
-        new = teacher_episodes(
-            cfg.run_dir, low_level_policy, cfg.references_dir, session, "live" if r == 0 else "oracle"
-        )
+        new = teacher_episodes(cfg.run_dir, low_level_policy, cfg.references_dir, session, "live" if r == 0 else labels)
         if not new and r == 0:
             raise RuntimeError(f"the teacher's rollout in {cfg.run_dir} left no decisions to imitate")
         episodes += new

@@ -13,7 +13,7 @@ live session reported.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -50,27 +50,69 @@ class TeacherEpisode:
     the same as `modes`."""
 
 
+#: Where a replayed decision's label comes from (`replay`).
+Labels = Literal["live", "oracle", "oracle-pending"]
+
+
+class OracleLabeller:
+    """The oracle's mode at each decision of an episode someone else supervised, in order.
+
+    The oracle reacts to events (a miss, a drop, a misplacement) by comparing its counters with
+    those it saw at its previous decision. Which memory it labels with:
+
+    - `pending=False`: its own, as if it had decided (an event is labelled once, at the first
+      decision after it, whatever the student then did);
+    - `pending=True`: what was carried out: while the student goes on EXECUTEing, an event it
+      did not recover from stays pending and is labelled again at the next decisions, until
+      the student recovers or the event is `window` nominal steps old (out of the actor's
+      history, where nothing the student sees could still tell it). The oracle's decision can
+      fall at the step a grasp is judged missed, while the fingers are still closing and its
+      inputs do not yet tell a miss from a grasp; the next decision's do.
+    """
+
+    def __init__(self, pending: bool, window: int):
+        self.policy = OraclePolicy()
+        self.state = self.policy.new_state()
+        self.pending = pending
+        self.window = window
+        self._since: int | None = None
+
+    def label(self, facts: OracleFacts, executed: ExecutionMode, nominal_step: int) -> ExecutionMode:
+        trial = replace(self.state)
+        mode, _, _ = self.policy.act(None, False, None, trial, oracle=facts)
+        if not self.pending or executed is not ExecutionMode.EXECUTE or mode is ExecutionMode.EXECUTE:
+            self.state, self._since = trial, None
+            return mode
+        if self._since is None:
+            self._since = nominal_step
+        if nominal_step - self._since >= self.window:  # forgotten: only what holds now counts
+            self.state.misses, self.state.drops, self.state.misplaced = facts.misses, facts.drops, facts.misplaced
+            self._since = None
+            mode, _, _ = self.policy.act(None, False, None, replace(self.state), oracle=facts)
+        return mode
+
+
 def replay(
     row: dict,
     arrays,
     low_level_policy: str,
     config: SessionConfig,
     references: ReferenceCache,
-    labels: Literal["live", "oracle"] = "live",
+    labels: Labels = "live",
 ) -> TeacherEpisode | None:
     """Rebuild one episode's decisions (`row`: its episodes.jsonl line, `arrays`: its .npz). None
     when it has no decision. Raises ReplayMismatch when the replay disagrees with the live session.
 
-    labels "live": the modes the live supervisor chose (the teacher ran the episode); "oracle":
-    the modes the oracle would have chosen at each of these decisions, from the simulator facts
-    the episode saved (`oracle_facts`), whoever ran it. The oracle keeps its own memory as if it
-    had decided (its counters of misses, drops and misplacements at its previous decision)."""
+    labels "live": the modes the live supervisor chose (the teacher ran the episode); "oracle" or
+    "oracle-pending": the modes the oracle would have chosen at each of these decisions, from the
+    simulator facts the episode saved (`oracle_facts`), whoever ran it (`OracleLabeller`)."""
     if "critic" not in arrays:
         raise ValueError(f"episode {row['episode_id']} has no critic vectors: record the teacher with explore")
-    if labels == "oracle" and "oracle_facts" not in arrays:
+    if labels != "live" and "oracle_facts" not in arrays:
         raise ValueError(f"episode {row['episode_id']} saved no oracle facts: it was recorded without explore")
-    teacher = OraclePolicy() if labels == "oracle" else None
-    teacher_state = teacher.new_state() if teacher is not None else None
+    labeller = (
+        OracleLabeller(pending=labels == "oracle-pending", window=config.history_length) if labels != "live" else None
+    )
     info = EpisodeInfo(row["episode_id"], row["task_id"], low_level_policy)
     library = references.get(low_level_policy, row["task_id"])
     session = SupervisionSession(info, config, PolicyHolder(AlwaysExecutePolicy()), library)
@@ -100,9 +142,8 @@ def replay(
                     f"live ({live['q_local']}, {live['q_global']})"
                 )
         executed.append(int(mode))
-        if teacher is not None:
-            facts = OracleFacts.from_row(arrays["oracle_facts"][t])
-            mode, _, _ = teacher.act(decision.actor_obs, False, None, teacher_state, oracle=facts)
+        if labeller is not None:
+            mode = labeller.label(OracleFacts.from_row(arrays["oracle_facts"][t]), mode, decision.nominal_step)
         obs.append(decision.actor_obs)
         privileged.append(critic[t])
         modes.append(int(mode))
@@ -126,7 +167,7 @@ def teacher_episodes(
     low_level_policy: str,
     references_dir: Path | None,
     config: SessionConfig | None = None,
-    labels: Literal["live", "oracle"] = "live",
+    labels: Labels = "live",
 ) -> list[TeacherEpisode]:
     """Every episode a rollout saved under `run_dir` (episodes.jsonl + episodes/*.npz), labelled
     as `replay` says."""
