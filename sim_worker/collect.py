@@ -18,7 +18,7 @@ from typing import Any
 from pydantic import Field
 
 from agentic_exec.config import Config
-from sim_worker.rollout import RolloutConfig, run_rollout
+from sim_worker.rollout import RolloutConfig, in_plan_order, run_rollout
 from sim_worker.run_dir import RunDir
 
 log = logging.getLogger(__name__)
@@ -54,9 +54,8 @@ def _successful_episodes(run_dir: Path, task: int) -> list[Path]:
     rows = []
     for sub in sorted(run_dir.glob("round*")):
         round_dir = RunDir(sub)
-        rows += [
-            round_dir.episode_file(r) for r in round_dir.read_episodes() if r["task_index"] == task and r["success"]
-        ]
+        planned = in_plan_order(sub, round_dir.read_episodes())
+        rows += [round_dir.episode_file(r) for r in planned if r["task_index"] == task and r["success"]]
     return rows
 
 

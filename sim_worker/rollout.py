@@ -139,6 +139,21 @@ def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
     return jobs
 
 
+def in_plan_order(run_dir: Path, rows: list[dict]) -> list[dict]:
+    """A run's episode rows (its episodes.jsonl, in the order its workers finished them) in the
+    order the run planned them. Whatever takes the first N successes of a run (a reference
+    library) or learns from its episodes in order (imitation data) then gives the same result
+    with any number of workers. Rows the plan does not know keep their order, after the rest."""
+    cfg = json.loads(RunDir(run_dir).config.read_text())
+    first = int(cfg.get("first_episode", 0))
+    order: dict[str, int] = {}
+    for task in cfg["tasks"]:
+        for e in range(first, first + int(cfg["episodes"])):
+            spec = EpisodeSpec(cfg["suite"], task, init_state_of(e), episode_seed(cfg["seed"], cfg["suite"], task, e))
+            order.setdefault(spec.episode_id, len(order))
+    return sorted(rows, key=lambda row: order.get(row["episode_id"], len(order)))
+
+
 def _connect(target: str, timeout_s: float, ready_timeout_s: float):
     """The policy at `target`: our ActionServer (HOST:PORT, waited for up to `ready_timeout_s`) or
     an adapter (openpi://, openvla://, lerobot://)."""

@@ -23,6 +23,7 @@ from agentic_exec.contract import ExecutionMode, OracleFacts
 from agentic_exec.method.oracle import OraclePolicy
 from agentic_exec.method.policies import AlwaysExecutePolicy, PolicyHolder
 from services.supervisor.session import EpisodeInfo, ReferenceCache, SessionConfig, StepRecord, SupervisionSession
+from sim_worker.rollout import in_plan_order
 from sim_worker.run_dir import RunDir
 from sim_worker.supervision import reported_action
 
@@ -175,7 +176,7 @@ def teacher_episodes(
     run = RunDir(run_dir)
     references = ReferenceCache(references_dir, config.quality)
     episodes = []
-    for row in run.read_episodes():
+    for row in in_plan_order(run_dir, run.read_episodes()):
         with np.load(run.episode_file(row)) as arrays:
             episode = replay(row, arrays, low_level_policy, config, references, labels)
         if episode is not None:

@@ -25,6 +25,28 @@ def test_successful_expert_episodes_become_a_loadable_library(tmp_path):
     assert np.isclose(np.exp(-lib.alpha * lib.median_distance), 0.8)
 
 
+def test_the_library_is_the_same_with_one_worker_or_two(tmp_path):
+    """The workers finish episodes in no fixed order; the library takes the first successes in
+    the order the run planned them, so its every array is the same whatever the worker count."""
+    libraries = []
+    for workers in (0, 2):
+        # noise 0: all four succeed in the first round, two per worker, finished interleaved
+        rollout = RolloutConfig(
+            tasks=[0],
+            workers=workers,
+            backend="scripted",
+            backend_options={"noise": 0.0},
+            run_dir=tmp_path / f"run{workers}",
+        )
+        out = tmp_path / f"refs{workers}"
+        (row,) = collect_references(CollectConfig(rollout=rollout, successes=4, out_dir=out), progress=False)
+        assert row["library"], row
+        libraries.append(np.load(row["library"]))
+    one, two = libraries
+    arrays = [k for k in one.files if k != "metadata"]
+    assert arrays and all(np.array_equal(one[k], two[k]) for k in arrays)
+
+
 def test_a_policy_that_never_succeeds_writes_no_library(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "agentic_exec.cli", "collect-references", "--backend", "constant", "--tasks", "1",
