@@ -209,7 +209,17 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         client = TrainerClient(trainer)
         # a joined trainer may have trained before; the warm start's decisions count
         start = client.status().decisions - (warm["decisions"] if warm else 0)
-        bar = tqdm(total=cfg.decisions, desc="training", unit="decision", disable=not progress, dynamic_ncols=True)
+        spent = warm is not None and warm["decisions"] >= cfg.decisions
+        if spent:
+            log.info(
+                "the warm start's %d decisions spend the budget of %d: no PPO update, its student is the policy",
+                warm["decisions"],
+                cfg.decisions,
+                extra=NOTICE,
+            )
+        bar = tqdm(
+            total=cfg.decisions, desc="training", unit="decision", disable=not progress or spent, dynamic_ncols=True
+        )
 
         def budget_reached() -> bool:
             status = client.status()
