@@ -23,12 +23,13 @@ setup: $(STAMP)
 
 # The main job on a frozen policy with headroom: the scripted expert without its own recovery, pushed
 # once per episode; the agentic policy learned by imitating the oracle in 4 DAgger rounds (about
-# 4,200 decisions), then judged on 50 paired disturbance episodes against always-execute and the
-# oracle (the diagnostic bound). About 10 minutes on 2 cores (docs/results/dagger.md).
+# 4,200 decisions), then judged on 50 paired disturbance episodes against always-execute. 10-13
+# minutes on 2 cores (docs/results/dagger.md); add "oracle" to --baselines for the diagnostic bound
+# (about 2 minutes more).
 DEMO_ARGS := --suite libero_spatial --task 1 --backend-options '{"recover": false}' \
 	--train-setting disturbance --timeout failure \
 	--warm-start oracle --warm-start-rounds 4 --warm-start-episodes 30 --decisions 0 \
-	--eval-settings '["disturbance"]' --eval-episodes 50 --baselines '["always-execute", "oracle"]'
+	--eval-settings '["disturbance"]' --eval-episodes 50 --baselines '["always-execute"]'
 
 demo: setup
 	$(VENV)/bin/agentic-exec train $(DEMO_ARGS)
