@@ -39,7 +39,7 @@ def warm_start(
     "oracle-pending", `sim_worker.teacher.OracleLabeller`); write the last student as checkpoint
     v000000 in `checkpoint_dir` (the trainer resumes from it). Returns what happened (JSON-able)."""
     from agentic_exec.contract import ExecutionMode
-    from agentic_exec.method.imitation import ImitationConfig, episode_returns, imitate
+    from agentic_exec.method.imitation import ImitationConfig, episode_returns, executed_modes, imitate
     from agentic_exec.method.network import ActorCritic, CheckpointMeta
     from agentic_exec.method.policies import LearnedPolicy
     from agentic_exec.method.rewards import episode_outcome, episode_rewards
@@ -56,7 +56,7 @@ def warm_start(
     base_dir = Path(rollout_cfg.run_dir)
 
     def outcome_of(e):
-        return episode_outcome(e.end_reason, e.success, int(_executed(e)[-1]), trainer_settings.timeout)
+        return episode_outcome(e.end_reason, e.success, int(executed_modes(e)[-1]), trainer_settings.timeout)
 
     episodes, history = [], []
     network = meta = metrics = None
@@ -103,7 +103,7 @@ def warm_start(
             },
         )
         new_modes = np.concatenate([e.modes for e in new]) if new else np.zeros(0, dtype=np.int64)
-        new_executed = np.concatenate([_executed(e) for e in new]) if new else np.zeros(0, dtype=np.int64)
+        new_executed = np.concatenate([executed_modes(e) for e in new]) if new else np.zeros(0, dtype=np.int64)
         history.append(
             {
                 "round": r,
@@ -118,8 +118,10 @@ def warm_start(
             }
         )
         if r > 0:
-            _log_student_round(checkpoint_dir, r, trained_on, new, [float(episode_rewards(
-                _executed(e), outcome_of(e), rewards).rewards.sum()) for e in new])  # fmt: skip
+            returns_of_new = [
+                float(episode_rewards(executed_modes(e), outcome_of(e), rewards).rewards.sum()) for e in new
+            ]
+            _log_student_round(checkpoint_dir, r, trained_on, new, returns_of_new)
         trained_on = int(len(modes))
         log.info(
             "warm start round %d: %d episodes (%d successes), %d decisions, training accuracy %.3f",
@@ -158,9 +160,10 @@ def _log_student_round(checkpoint_dir: Path, r: int, trained_on: int, episodes, 
     did in the training episodes it supervised (modes sampled), at x = those decisions; the
     training curve and `experiments.learning_curves` read it like a PPO update's row."""
     from agentic_exec.contract import ExecutionMode
+    from agentic_exec.method.imitation import executed_modes
     from trainer.learner import METRICS_FILE
 
-    executed = np.concatenate([_executed(e) for e in episodes]) if episodes else np.zeros(0, dtype=np.int64)
+    executed = np.concatenate([executed_modes(e) for e in episodes]) if episodes else np.zeros(0, dtype=np.int64)
     row = {
         "decisions": trained_on,
         "generation": 1,
@@ -175,7 +178,3 @@ def _log_student_round(checkpoint_dir: Path, r: int, trained_on: int, episodes, 
     checkpoint_dir.mkdir(parents=True, exist_ok=True)
     with (checkpoint_dir / METRICS_FILE).open("a") as f:
         f.write(json.dumps(row) + "\n")
-
-
-def _executed(episode) -> np.ndarray:
-    return episode.modes if episode.executed is None else episode.executed

@@ -146,10 +146,12 @@ def episode_returns(
     modes = np.concatenate([e.modes for e in episodes])
     privileged = np.concatenate([e.privileged for e in episodes]) if episodes[0].privileged is not None else None
     # the critic learns what the episode earned: the modes carried out, not the labels
-    returns = np.concatenate([discounted_returns(_executed(e), outcome_of(e), rewards, gamma) for e in episodes])
+    returns = np.concatenate([discounted_returns(executed_modes(e), outcome_of(e), rewards, gamma) for e in episodes])
     return obs, modes, privileged, returns
 
 
-def _executed(episode) -> np.ndarray:
+def executed_modes(episode) -> np.ndarray:
+    """The modes an episode carried out (its `executed`, when it has one), which its rewards
+    follow; its `modes` are the labels to imitate and may differ (DAgger)."""
     executed = getattr(episode, "executed", None)
     return episode.modes if executed is None else executed
