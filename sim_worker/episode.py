@@ -26,7 +26,7 @@ from sim_worker.rollback import Rollback, RollbackConfig
 from sim_worker.supervision import SupervisorLink
 
 #: `EpisodeRecord.oracle_facts` of a rollback step (the oracle decides on nominal steps only).
-_NO_FACTS = OracleFacts().to_row() * 0
+_NO_FACTS = OracleFacts().to_row()  # every default is zero or False
 
 
 class EpisodeEnv(Protocol):

@@ -130,10 +130,7 @@ def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
     splits = max(1, math.ceil(max(cfg.workers, 1) / len(cfg.tasks)))
     jobs = []
     for task in cfg.tasks:
-        specs = [
-            EpisodeSpec(cfg.suite, task, init_state_of(e), episode_seed(cfg.seed, cfg.suite, task, e))
-            for e in range(cfg.first_episode, cfg.first_episode + cfg.episodes)
-        ]
+        specs = _task_specs(cfg.suite, task, cfg.seed, cfg.first_episode, cfg.episodes)
         size = math.ceil(len(specs) / splits)
         jobs.extend(specs[i : i + size] for i in range(0, len(specs), size))
     return jobs
@@ -145,13 +142,21 @@ def in_plan_order(run_dir: Path, rows: list[dict]) -> list[dict]:
     library) or learns from its episodes in order (imitation data) then gives the same result
     with any number of workers. Rows the plan does not know keep their order, after the rest."""
     cfg = json.loads(RunDir(run_dir).config.read_text())
-    first = int(cfg.get("first_episode", 0))
     order: dict[str, int] = {}
     for task in cfg["tasks"]:
-        for e in range(first, first + int(cfg["episodes"])):
-            spec = EpisodeSpec(cfg["suite"], task, init_state_of(e), episode_seed(cfg["seed"], cfg["suite"], task, e))
+        for spec in _task_specs(
+            cfg["suite"], task, cfg["seed"], int(cfg.get("first_episode", 0)), int(cfg["episodes"])
+        ):
             order.setdefault(spec.episode_id, len(order))
     return sorted(rows, key=lambda row: order.get(row["episode_id"], len(order)))
+
+
+def _task_specs(suite: str, task: int, seed: int, first: int, episodes: int) -> list[EpisodeSpec]:
+    """Episodes first .. first + episodes - 1 of one task, in plan order."""
+    return [
+        EpisodeSpec(suite, task, init_state_of(e), episode_seed(seed, suite, task, e))
+        for e in range(first, first + episodes)
+    ]
 
 
 def _connect(target: str, timeout_s: float, ready_timeout_s: float):
