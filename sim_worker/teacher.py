@@ -87,7 +87,7 @@ class OracleLabeller:
         if self._since is None:
             self._since = nominal_step
         if nominal_step - self._since >= self.window:  # forgotten: only what holds now counts
-            self.state.misses, self.state.drops, self.state.misplaced = facts.misses, facts.drops, facts.misplaced
+            self.state.see(facts)
             self._since = None
             mode, _, _ = self.policy.act(None, False, None, replace(self.state), oracle=facts)
         return mode

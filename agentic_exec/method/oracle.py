@@ -63,6 +63,10 @@ class OracleState:
     last_recovery: str = ""
     progress_at_recovery: int = -1
 
+    def see(self, facts: OracleFacts) -> None:
+        """Remember the event counters of `facts`: events up to now count as handled."""
+        self.misses, self.drops, self.misplaced = facts.misses, facts.drops, facts.misplaced
+
 
 class OraclePolicy(AgenticPolicy):
     """Decides from `OracleFacts` (see the module docstring); deterministic, log_prob 0.
@@ -82,7 +86,7 @@ class OraclePolicy(AgenticPolicy):
             raise ValueError("the oracle policy needs the simulator's OracleFacts with every decision step")
         state = state if state is not None else self.new_state()
         mode, why = self._choose(oracle, state)
-        state.misses, state.drops, state.misplaced = oracle.misses, oracle.drops, oracle.misplaced
+        state.see(oracle)
         if mode in (ExecutionMode.RETRY, ExecutionMode.REPAIR):
             state.recoveries += 1
             state.last_recovery, state.progress_at_recovery = why, oracle.progress
