@@ -142,21 +142,11 @@ def test_the_episode_loop_sends_facts_only_when_asked_and_classifies_failures():
     from tests.fakes import ChunkPolicy, PointEnv
     from tests.unit.test_episode_loop import ScriptedLink
 
-    class FactEnv(PointEnv):
-        def __init__(self):
-            super().__init__(max_steps=20)
-            self.facts = FactTracker("libero_spatial/0")
-
-        def step(self, action):
-            out = super().step(action)
-            self.facts.update(self.pos, 0.078, False)
-            return out
-
     spec = EpisodeSpec("fake", 0, 0, seed=1)
     for asks in (False, True):
         link = ScriptedLink([])
         link.oracle_facts = asks
-        record = run_episode(FactEnv(), ChunkPolicy(), spec, DisturbanceConfig(), supervisor=link)
+        record = run_episode(_fact_env(width=0.078), ChunkPolicy(), spec, DisturbanceConfig(), supervisor=link)
         sent = link.streams[0].facts
         assert all(isinstance(f, OracleFacts) for f in sent) if asks else not any(sent)
         assert record.failure == "budget" and record.summary()["failure"] == "budget"  # moving until the end
@@ -198,8 +188,23 @@ def test_training_episodes_keep_the_facts_of_every_record_for_labelling_later():
     whether or not the supervisor asked for facts; without explore nothing is kept."""
     from sim_worker.disturbance import DisturbanceConfig
     from sim_worker.episode import EpisodeSpec, run_episode
-    from tests.fakes import ChunkPolicy, PointEnv
+    from tests.fakes import ChunkPolicy
     from tests.unit.test_episode_loop import ScriptedLink
+
+    spec = EpisodeSpec("fake", 0, 0, seed=1)
+    shut = _fact_env(width=0.0)  # fingers shut on nothing: a miss
+    record = run_episode(shut, ChunkPolicy(), spec, DisturbanceConfig(), supervisor=ScriptedLink([]), explore=True)
+    assert record.oracle_facts.shape == (record.critic.shape[0], len(OracleFacts.__dataclass_fields__))
+    rows = [OracleFacts.from_row(r) for r in record.oracle_facts]
+    assert rows[0].misses == 0 and rows[-1].misses == 1 and rows[-1].closed_empty
+    plain = run_episode(_fact_env(width=0.0), ChunkPolicy(), spec, DisturbanceConfig(), supervisor=ScriptedLink([]))
+    assert plain.oracle_facts is None
+
+
+def _fact_env(width: float):
+    """A 20-step point env with a FactTracker fed the finger `width` at every step, and a
+    3-entry critic vector (for explore)."""
+    from tests.fakes import PointEnv
 
     class FactEnv(PointEnv):
         def __init__(self):
@@ -208,16 +213,10 @@ def test_training_episodes_keep_the_facts_of_every_record_for_labelling_later():
 
         def step(self, action):
             out = super().step(action)
-            self.facts.update(self.pos, 0.0, False)  # fingers shut on nothing: a miss
+            self.facts.update(self.pos, width, False)
             return out
 
         def critic_state(self):
             return np.zeros(3, np.float32)
 
-    spec = EpisodeSpec("fake", 0, 0, seed=1)
-    record = run_episode(FactEnv(), ChunkPolicy(), spec, DisturbanceConfig(), supervisor=ScriptedLink([]), explore=True)
-    assert record.oracle_facts.shape == (record.critic.shape[0], len(OracleFacts.__dataclass_fields__))
-    rows = [OracleFacts.from_row(r) for r in record.oracle_facts]
-    assert rows[0].misses == 0 and rows[-1].misses == 1 and rows[-1].closed_empty
-    plain = run_episode(FactEnv(), ChunkPolicy(), spec, DisturbanceConfig(), supervisor=ScriptedLink([]))
-    assert plain.oracle_facts is None
+    return FactEnv()
