@@ -88,6 +88,9 @@ class TrainConfig(Config):
     """How the oracle labels a student's decisions in the DAgger rounds: an event at the first
     decision after it, or again at every later decision until the student recovers or it leaves
     the actor's history (sim_worker.teacher.OracleLabeller)."""
+    dagger_window: int | None = Field(default=None, ge=1)
+    """With --dagger-labels oracle-pending: nominal steps an event the student did not recover from
+    stays labelled (10: the decision after it too); None: the actor's history length."""
     imitation: dict[str, Any] = Field(default_factory=dict)
     """ImitationConfig overrides for the warm start, e.g. {"class_weight_power": 0.0} (docs/training.md)."""
     hidden: tuple[int, ...] = HIDDEN_SIZES
@@ -113,6 +116,8 @@ class TrainConfig(Config):
         problems = []
         if self.decisions == 0 and self.warm_start == "none":
             problems.append("decisions=0 trains nothing: give a budget, or a --warm-start whose student is kept")
+        if self.dagger_window is not None and self.dagger_labels != "oracle-pending":
+            problems.append("dagger_window applies to --dagger-labels oracle-pending only")
         try:  # before minutes of reference collection, not after
             ImitationConfig(**self.imitation)
         except ValueError as error:
@@ -201,6 +206,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             imitation=ImitationConfig(**cfg.imitation),
             rounds=cfg.warm_start_rounds,
             labels=cfg.dagger_labels,
+            window=cfg.dagger_window,
             progress=progress,
         )
     with _trainer(cfg, run, privileged_dim) as trainer:

@@ -31,12 +31,14 @@ def warm_start(
     imitation=None,
     rounds: int = 1,
     labels: str = "oracle",
+    window: int | None = None,
     progress: bool = True,
 ) -> dict:
     """Run the teacher's episodes (`rollout_cfg`: supervisor "oracle", explore, saved episodes),
     replay them into imitation data, fit a fresh actor-critic, then `rounds` - 1 DAgger rounds
     (module docstring), the student's decisions labelled as `labels` says ("oracle" or
-    "oracle-pending", `sim_worker.teacher.OracleLabeller`); write the last student as checkpoint
+    "oracle-pending", `sim_worker.teacher.OracleLabeller`, pending for `window` nominal steps, None: the
+    actor's history); write the last student as checkpoint
     v000000 in `checkpoint_dir` (the trainer resumes from it). Returns what happened (JSON-able)."""
     from agentic_exec.contract import ExecutionMode
     from agentic_exec.method.imitation import ImitationConfig, episode_returns, executed_modes, imitate
@@ -74,7 +76,9 @@ def warm_start(
                 }
             )
         run_rollout(cfg, progress=progress)
-        new = teacher_episodes(cfg.run_dir, low_level_policy, cfg.references_dir, session, "live" if r == 0 else labels)
+        new = teacher_episodes(
+            cfg.run_dir, low_level_policy, cfg.references_dir, session, "live" if r == 0 else labels, window
+        )
         if not new and r == 0:
             raise RuntimeError(f"the teacher's rollout in {cfg.run_dir} left no decisions to imitate")
         episodes += new

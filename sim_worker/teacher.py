@@ -100,19 +100,23 @@ def replay(
     config: SessionConfig,
     references: ReferenceCache,
     labels: Labels = "live",
+    window: int | None = None,
 ) -> TeacherEpisode | None:
     """Rebuild one episode's decisions (`row`: its episodes.jsonl line, `arrays`: its .npz). None
     when it has no decision. Raises ReplayMismatch when the replay disagrees with the live session.
 
     labels "live": the modes the live supervisor chose (the teacher ran the episode); "oracle" or
     "oracle-pending": the modes the oracle would have chosen at each of these decisions, from the
-    simulator facts the episode saved (`oracle_facts`), whoever ran it (`OracleLabeller`)."""
+    simulator facts the episode saved (`oracle_facts`), whoever ran it (`OracleLabeller`; an event
+    stays pending for `window` nominal steps, None: the actor's history)."""
     if "critic" not in arrays:
         raise ValueError(f"episode {row['episode_id']} has no critic vectors: record the teacher with explore")
     if labels != "live" and "oracle_facts" not in arrays:
         raise ValueError(f"episode {row['episode_id']} saved no oracle facts: it was recorded without explore")
     labeller = (
-        OracleLabeller(pending=labels == "oracle-pending", window=config.history_length) if labels != "live" else None
+        OracleLabeller(pending=labels == "oracle-pending", window=window or config.history_length)
+        if labels != "live"
+        else None
     )
     info = EpisodeInfo(row["episode_id"], row["task_id"], low_level_policy)
     library = references.get(low_level_policy, row["task_id"])
@@ -169,6 +173,7 @@ def teacher_episodes(
     references_dir: Path | None,
     config: SessionConfig | None = None,
     labels: Labels = "live",
+    window: int | None = None,
 ) -> list[TeacherEpisode]:
     """Every episode a rollout saved under `run_dir` (episodes.jsonl + episodes/*.npz), labelled
     as `replay` says."""
@@ -178,7 +183,7 @@ def teacher_episodes(
     episodes = []
     for row in in_plan_order(run_dir, run.read_episodes()):
         with np.load(run.episode_file(row)) as arrays:
-            episode = replay(row, arrays, low_level_policy, config, references, labels)
+            episode = replay(row, arrays, low_level_policy, config, references, labels, window)
         if episode is not None:
             episodes.append(episode)
     return episodes

@@ -117,6 +117,8 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
     live = teacher_episodes(tmp_path / "run" / "warm_start", "scripted", references, session, "live")
     relabelled = teacher_episodes(tmp_path / "run" / "warm_start", "scripted", references, session, "oracle")
     assert [e.modes.tolist() for e in live] == [e.modes.tolist() for e in relabelled]
+    pending = teacher_episodes(tmp_path / "run" / "warm_start", "scripted", references, session, "oracle-pending", 10)
+    assert [e.modes.tolist() for e in live] == [e.modes.tolist() for e in pending]  # following its own labels
     metrics = [
         json.loads(line) for line in (tmp_path / "run" / "checkpoints" / "metrics.jsonl").read_text().splitlines()
     ]

@@ -28,3 +28,11 @@ def test_a_zero_budget_needs_a_warm_start_to_keep():
     with pytest.raises(ValidationError, match="decisions=0 trains nothing"):
         TrainConfig(decisions=0)
     assert TrainConfig(decisions=0, warm_start="oracle").decisions == 0
+
+
+def test_a_pending_window_needs_pending_labels():
+    with pytest.raises(ValidationError, match="dagger_window applies to --dagger-labels oracle-pending"):
+        TrainConfig(dagger_window=10)
+    with pytest.raises(ValidationError):
+        TrainConfig(dagger_labels="oracle-pending", dagger_window=0)
+    assert TrainConfig(dagger_labels="oracle-pending", dagger_window=10).dagger_window == 10
