@@ -242,7 +242,8 @@ def plot_training_curve(
     metrics_file: Path, path: Path, title: str, references: dict[str, float] | None = None, window: int | None = None
 ) -> None:
     """Per update of the training episodes: success rate (with `references`, e.g. always-execute's
-    evaluated success, as dashed lines), episode return and the share of each recovery mode,
+    evaluated success, as dashed lines, and the greedy evaluations of DAgger students, phase
+    "dagger-eval", as a line of markers), episode return and the share of each recovery mode,
     against decisions; raw points faint, a running mean over `window` updates (default a tenth of
     them) drawn over them."""
     import matplotlib
@@ -255,8 +256,10 @@ def plot_training_curve(
         if metrics_file.exists()
         else []
     )
+    evaluated = [r for r in rows if "eval/success_rate" in r]
+    rows = [r for r in rows if "eval/success_rate" not in r]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    if rows:
+    if rows or evaluated:
         x = np.array([r["decisions"] for r in rows])
         k = window or max(1, len(rows) // 10)
         panels = (
@@ -275,6 +278,14 @@ def plot_training_curve(
                 ax.plot(x, running_mean(y, k), color=color, label=f"{name} (mean of {k})")
             ax.set_xlabel("training decisions")
             ax.set_ylabel(label)
+        if evaluated:
+            axes[0].plot(
+                [r["decisions"] for r in evaluated],
+                [r["eval/success_rate"] for r in evaluated],
+                "o-",
+                color="C3",
+                label=f"each round's student, greedy ({evaluated[0]['eval/episodes']} evaluation episodes)",
+            )
         for i, (name, value) in enumerate((references or {}).items()):
             axes[0].axhline(value, color=f"C{i + 4}", linestyle="--", label=name)
         for ax in axes:

@@ -33,6 +33,9 @@ def run_curve(run_dir: Path, key: str, window: int) -> tuple[np.ndarray, np.ndar
     if not metrics.is_file():
         raise FileNotFoundError(f"{metrics} not found: is {run_dir} a train run directory?")
     rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if key in r]  # e.g. eval/success_rate: the greedy evaluations' rows only
+    if not rows:
+        raise ValueError(f"{metrics} has no {key!r} rows")
     x = np.array([r["decisions"] for r in rows], dtype=float)
     y = np.array([r.get(key, np.nan) for r in rows], dtype=float)
     return x, running_mean(y, window)
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         configs[label] = [Path(r) for r in runs.split(",") if r]
     try:
         plot(configs, args.out, args.key, args.window, args.title)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}")

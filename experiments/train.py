@@ -91,6 +91,10 @@ class TrainConfig(Config):
     dagger_window: int | None = Field(default=None, ge=1)
     """With --dagger-labels oracle-pending: nominal steps an event the student did not recover from
     stays labelled (10: the decision after it too); None: the actor's history length."""
+    round_eval_episodes: int = Field(default=0, ge=0)
+    """With --warm-start oracle: evaluate every round's student greedily on this many episodes of the
+    first --eval-settings setting (the first episodes of the final evaluation), for a learning
+    curve of the greedy students (metrics.jsonl eval/success_rate, training_curve.png); 0: none."""
     imitation: dict[str, Any] = Field(default_factory=dict)
     """ImitationConfig overrides for the warm start, e.g. {"class_weight_power": 0.0} (docs/training.md)."""
     hidden: tuple[int, ...] = HIDDEN_SIZES
@@ -116,6 +120,8 @@ class TrainConfig(Config):
         problems = []
         if self.decisions == 0 and self.warm_start == "none":
             problems.append("decisions=0 trains nothing: give a budget, or a --warm-start whose student is kept")
+        if self.round_eval_episodes and self.warm_start == "none":
+            problems.append("round_eval_episodes evaluates the warm start's students: give --warm-start oracle")
         if self.dagger_window is not None and self.dagger_labels != "oracle-pending":
             problems.append("dagger_window applies to --dagger-labels oracle-pending only")
         try:  # before minutes of reference collection, not after
@@ -207,6 +213,16 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             rounds=cfg.warm_start_rounds,
             labels=cfg.dagger_labels,
             window=cfg.dagger_window,
+            round_eval=RolloutConfig(
+                **common,
+                episodes=cfg.round_eval_episodes,
+                seed=cfg.seed,
+                references_dir=cfg.references,
+                disturbance=DisturbanceConfig(enabled=cfg.eval_settings[0] == "disturbance"),
+                run_dir=run.path / "warm_start",
+            )
+            if cfg.round_eval_episodes
+            else None,
             progress=progress,
         )
     with _trainer(cfg, run, privileged_dim) as trainer:

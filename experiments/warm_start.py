@@ -32,6 +32,7 @@ def warm_start(
     rounds: int = 1,
     labels: str = "oracle",
     window: int | None = None,
+    round_eval=None,
     progress: bool = True,
 ) -> dict:
     """Run the teacher's episodes (`rollout_cfg`: supervisor "oracle", explore, saved episodes),
@@ -39,7 +40,9 @@ def warm_start(
     (module docstring), the student's decisions labelled as `labels` says ("oracle" or
     "oracle-pending", `sim_worker.teacher.OracleLabeller`, pending for `window` nominal steps, None: the
     actor's history); write the last student as checkpoint
-    v000000 in `checkpoint_dir` (the trainer resumes from it). Returns what happened (JSON-able)."""
+    v000000 in `checkpoint_dir` (the trainer resumes from it). With `round_eval` (a rollout config
+    without supervisor) every round's student is also evaluated greedily on its episodes, one
+    metrics.jsonl row each (phase "dagger-eval"). Returns what happened (JSON-able)."""
     from agentic_exec.contract import ExecutionMode
     from agentic_exec.method.imitation import ImitationConfig, episode_returns, executed_modes, imitate
     from agentic_exec.method.network import ActorCritic, CheckpointMeta
@@ -66,11 +69,9 @@ def warm_start(
     for r in range(rounds):
         cfg = rollout_cfg
         if r > 0:  # the newest student supervises; the oracle labels afterwards
-            student = base_dir / f"student_round{r - 1:02d}.safetensors"
-            LearnedPolicy(network, meta).save_checkpoint(student)
             cfg = rollout_cfg.model_copy(
                 update={
-                    "supervisor": str(student),
+                    "supervisor": str(base_dir / f"student_round{r - 1:02d}.safetensors"),
                     "seed": rollout_cfg.seed + 1000 * r,
                     "run_dir": base_dir / f"round{r:02d}",
                 }
@@ -106,6 +107,12 @@ def warm_start(
                 "decisions": len(modes),
             },
         )
+        student = base_dir / f"student_round{r:02d}.safetensors"
+        LearnedPolicy(network, meta).save_checkpoint(student)
+        evaluated = None
+        if round_eval is not None:
+            evaluated = _evaluate_student(round_eval, student, base_dir / f"eval_round{r:02d}", progress)
+            _log_round_evaluation(checkpoint_dir, r, len(modes), evaluated)
         new_modes = np.concatenate([e.modes for e in new]) if new else np.zeros(0, dtype=np.int64)
         new_executed = np.concatenate([executed_modes(e) for e in new]) if new else np.zeros(0, dtype=np.int64)
         history.append(
@@ -119,6 +126,7 @@ def warm_start(
                 "executed": {m.name: int(np.sum(new_executed == m)) for m in ExecutionMode},
                 "agreement": float(np.mean(new_modes == new_executed)) if len(new_modes) else None,
                 "accuracy": metrics["imitation/accuracy"],
+                "evaluated": evaluated,
             }
         )
         if r > 0:
@@ -179,6 +187,35 @@ def _log_student_round(checkpoint_dir: Path, r: int, trained_on: int, episodes, 
     }
     for mode in ExecutionMode:
         row[f"charts/decisions_{mode.name.lower()}"] = float(np.mean(executed == mode)) if len(executed) else 0.0
+    checkpoint_dir.mkdir(parents=True, exist_ok=True)
+    with (checkpoint_dir / METRICS_FILE).open("a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def _evaluate_student(template, student: Path, run_dir: Path, progress: bool) -> dict:
+    """Success of `student`, greedy, on the episodes of `template` (a RolloutConfig)."""
+    from sim_worker.rollout import run_rollout
+    from sim_worker.run_dir import RunDir
+
+    cfg = template.model_copy(update={"supervisor": str(student), "run_dir": run_dir, "explore": False})
+    run_rollout(cfg, progress=progress)
+    rows = RunDir(run_dir).read_episodes()
+    return {"episodes": len(rows), "successes": int(sum(bool(r["success"]) for r in rows))}
+
+
+def _log_round_evaluation(checkpoint_dir: Path, r: int, trained_on: int, evaluated: dict) -> None:
+    """One metrics.jsonl row for a round's greedy evaluation, at x = the decisions its student
+    was fitted on; the training curve draws it beside the training episodes' success."""
+    from trainer.learner import METRICS_FILE
+
+    row = {
+        "decisions": trained_on,
+        "generation": 1,
+        "phase": "dagger-eval",
+        "round": r,
+        "eval/success_rate": evaluated["successes"] / max(evaluated["episodes"], 1),
+        "eval/episodes": evaluated["episodes"],
+    }
     checkpoint_dir.mkdir(parents=True, exist_ok=True)
     with (checkpoint_dir / METRICS_FILE).open("a") as f:
         f.write(json.dumps(row) + "\n")

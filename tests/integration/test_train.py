@@ -93,6 +93,7 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
         warm_start="oracle",
         warm_start_episodes=2,
         warm_start_rounds=2,
+        round_eval_episodes=1,
         imitation={"epochs": 20},
         baselines=["always-execute"],
         timeout="failure",
@@ -122,8 +123,13 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
     metrics = [
         json.loads(line) for line in (tmp_path / "run" / "checkpoints" / "metrics.jsonl").read_text().splitlines()
     ]
-    dagger = metrics[0]  # the round the student supervised, at the decisions it was fitted on
-    assert dagger["phase"] == "dagger" and dagger["decisions"] == warm["rounds"][0]["decisions"]
+    (dagger,) = [m for m in metrics if m.get("phase") == "dagger"]  # the round the student supervised,
+    assert dagger["decisions"] == warm["rounds"][0]["decisions"]  # at the decisions it was fitted on
+    # each round's student evaluated greedily on the evaluation's first episode
+    evaluated = [m for m in metrics if m.get("phase") == "dagger-eval"]
+    assert [m["round"] for m in evaluated] == [0, 1] and [m["eval/episodes"] for m in evaluated] == [1, 1]
+    assert [m["decisions"] for m in evaluated] == [warm["rounds"][0]["decisions"], warm["decisions"]]
+    assert [m["eval/success_rate"] for m in evaluated] == [r["evaluated"]["successes"] for r in warm["rounds"]]
     assert dagger["charts/success_rate"] == warm["rounds"][1]["successes"] / 2
     assert metrics[-1]["generation"] == 2  # resumed from the warm start's checkpoint
     assert {(r["setting"], r["policy"]) for r in summary["rows"]} == {

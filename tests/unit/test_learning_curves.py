@@ -39,3 +39,24 @@ def test_the_command_draws_configurations_and_names_a_missing_run(tmp_path, caps
     assert out.stat().st_size > 0
     assert main([f"b={tmp_path / 'nothing'}", "--out", str(out)]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_the_greedy_evaluations_are_a_curve_of_their_own(tmp_path, capsys):
+    """A DAgger run's metrics.jsonl mixes training rows and its rounds' greedy evaluations; each
+    key draws from the rows that carry it."""
+    from experiments.learning_curves import run_curve
+
+    run = tmp_path / "run" / "checkpoints"
+    run.mkdir(parents=True)
+    rows = []
+    for i in range(1, 4):
+        rows.append({"decisions": 1000 * i, "phase": "dagger-eval", "eval/success_rate": 0.2 * i})
+        rows.append({"decisions": 1000 * i, "phase": "dagger", "charts/success_rate": 0.5})
+    (run / "metrics.jsonl").write_text("\n".join(map(json.dumps, rows)))
+    x, y = run_curve(tmp_path / "run", "eval/success_rate", window=1)
+    np.testing.assert_allclose(x, [1000, 2000, 3000]) and np.testing.assert_allclose(y, [0.2, 0.4, 0.6])
+    x, y = run_curve(tmp_path / "run", "charts/success_rate", window=1)
+    np.testing.assert_allclose(y, [0.5, 0.5, 0.5])
+    out = tmp_path / "curves.png"
+    assert main([f"a={tmp_path / 'run'}", "--out", str(out), "--key", "no/such"]) == 2
+    assert "no 'no/such' rows" in capsys.readouterr().err

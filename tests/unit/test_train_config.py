@@ -36,3 +36,9 @@ def test_a_pending_window_needs_pending_labels():
     with pytest.raises(ValidationError):
         TrainConfig(dagger_labels="oracle-pending", dagger_window=0)
     assert TrainConfig(dagger_labels="oracle-pending", dagger_window=10).dagger_window == 10
+
+
+def test_round_evaluations_need_a_warm_start():
+    with pytest.raises(ValidationError, match="round_eval_episodes evaluates the warm start's students"):
+        TrainConfig(round_eval_episodes=10)
+    assert TrainConfig(warm_start="oracle", round_eval_episodes=10).round_eval_episodes == 10
