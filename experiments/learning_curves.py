@@ -5,7 +5,9 @@ mean across seeds at every point of a common decision grid.
     python -m experiments.learning_curves --out curves.png \
         "paper PPO=runs/a-s0,runs/a-s1,runs/a-s2" "warm start=runs/b-s0,runs/b-s1,runs/b-s2"
 
-Each run is a `train` run directory (its checkpoints/metrics.jsonl is read).
+Each run is a `train` run directory (its checkpoints/metrics.jsonl is read). `--key
+eval/success_rate --window 1` draws the greedy evaluations of DAgger rounds
+(`train --round-eval-episodes`); `--reference "always-execute=0.26"` adds a dashed line.
 """
 
 from __future__ import annotations
@@ -54,7 +56,14 @@ def band(curves: list[tuple[np.ndarray, np.ndarray]], points: int = 100):
     return grid, mean, mean - half, mean + half
 
 
-def plot(configs: dict[str, list[Path]], out: Path, key: str, window: int, title: str) -> None:
+def plot(
+    configs: dict[str, list[Path]],
+    out: Path,
+    key: str,
+    window: int,
+    title: str,
+    references: dict[str, float] | None = None,
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -65,6 +74,8 @@ def plot(configs: dict[str, list[Path]], out: Path, key: str, window: int, title
         grid, mean, lo, hi = band([run_curve(r, key, window) for r in runs])
         ax.plot(grid, mean, color=f"C{i}", label=f"{label} ({len(runs)} seeds)")
         ax.fill_between(grid, lo, hi, color=f"C{i}", alpha=0.2)
+    for j, (label, value) in enumerate((references or {}).items()):
+        ax.axhline(value, color=f"C{len(configs) + j}", linestyle="--", label=label)
     ax.set_xlabel("training decisions")
     ax.set_ylabel(key.rsplit("/", 1)[-1].replace("_", " "))
     ax.set_title(title)
@@ -81,7 +92,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--key", default="charts/success_rate", help="the metrics.jsonl column to draw")
     parser.add_argument("--window", type=int, default=5, help="updates in each run's running mean")
     parser.add_argument("--title", default="learning curves, 95% band over seeds")
+    parser.add_argument(
+        "--reference", action="append", default=[], metavar="LABEL=VALUE", help="a dashed horizontal line (repeatable)"
+    )
     args = parser.parse_args(argv)
+    references = {}
+    for spec in args.reference:
+        label, sep, value = spec.partition("=")
+        try:
+            references[label] = float(value)
+        except ValueError:
+            parser.error(f"--reference {spec!r}: expected LABEL=NUMBER")
+        if not sep or not label:
+            parser.error(f"--reference {spec!r}: expected LABEL=NUMBER")
     configs: dict[str, list[Path]] = {}
     for spec in args.configs:
         label, sep, runs = spec.partition("=")
@@ -89,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{spec!r}: expected LABEL=RUN[,RUN...]")
         configs[label] = [Path(r) for r in runs.split(",") if r]
     try:
-        plot(configs, args.out, args.key, args.window, args.title)
+        plot(configs, args.out, args.key, args.window, args.title, references)
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

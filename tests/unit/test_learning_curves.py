@@ -58,5 +58,9 @@ def test_the_greedy_evaluations_are_a_curve_of_their_own(tmp_path, capsys):
     x, y = run_curve(tmp_path / "run", "charts/success_rate", window=1)
     np.testing.assert_allclose(y, [0.5, 0.5, 0.5])
     out = tmp_path / "curves.png"
+    assert main([f"a={tmp_path / 'run'}", "--out", str(out), "--key", "eval/success_rate", "--reference", "b=0.3"]) == 0
+    assert out.stat().st_size > 0
     assert main([f"a={tmp_path / 'run'}", "--out", str(out), "--key", "no/such"]) == 2
     assert "no 'no/such' rows" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([f"a={tmp_path / 'run'}", "--out", str(out), "--reference", "b=high"])
