@@ -26,7 +26,8 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # it holds p; rounding alone can put a bound a hair past it at 0 or n successes
+    return (min(max(0.0, centre - half), p), max(min(1.0, centre + half), p))
 
 
 def paired_difference(a: list[bool], b: list[bool], z: float = Z95) -> tuple[float, float, float]:
@@ -212,8 +213,8 @@ def plot_comparison(rows: list[dict], path: Path, title: str, figsize: tuple[flo
                 continue
             xs.append(j + (i - (len(policies) - 1) / 2) * width)
             ys.append(r["rate"])
-            err[0].append(r["rate"] - r["ci"][0])
-            err[1].append(r["ci"][1] - r["rate"])
+            err[0].append(max(r["rate"] - r["ci"][0], 0.0))
+            err[1].append(max(r["ci"][1] - r["rate"], 0.0))
         ax.bar(xs, ys, width, yerr=err, capsize=3, label=policy)
     ax.set_xticks(range(len(settings)), settings)
     ax.set_ylim(0, 1.05)

@@ -13,6 +13,21 @@ def test_wilson_interval_matches_the_textbook_values_and_stays_inside_0_1():
     assert lo == pytest.approx(0.5625, abs=1e-4) and hi == pytest.approx(0.8090, abs=1e-4)
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
     assert wilson_interval(0, 0) == (0.0, 1.0)
+    for n in range(1, 120):  # the bounds hold the rate itself, to the last bit (0/50 once gave 7e-18)
+        for k in (0, n):
+            lo, hi = wilson_interval(k, n)
+            assert lo <= k / n <= hi
+
+
+def test_the_success_plot_draws_a_rate_of_zero(tmp_path):
+    from experiments.evaluation import plot_comparison
+
+    rows = [
+        {"setting": "disturbance", "policy": "threshold", "rate": 0.0, "ci": list(wilson_interval(0, 50))},
+        {"setting": "disturbance", "policy": "always-execute", "rate": 1.0, "ci": list(wilson_interval(50, 50))},
+    ]
+    plot_comparison(rows, tmp_path / "success.png", "a rate of 0")
+    assert (tmp_path / "success.png").stat().st_size > 0
 
 
 def test_paired_difference_counts_only_discordant_pairs_and_never_collapses():
