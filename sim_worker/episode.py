@@ -119,9 +119,11 @@ class EpisodeRecord:
     #: With `explore`: the critic's privileged vector sent with each step's record [T, P]
     #: (a teacher's episodes become imitation data from it, `sim_worker.teacher`).
     critic: np.ndarray | None = None
-    #: With `explore` and a FactTracker: the simulator's `OracleFacts.to_row` with each step's
-    #: record [T, F] (zeros on rollback steps), so the oracle can label any supervisor's decisions
-    #: afterwards (`sim_worker.teacher`, the warm start's later rounds).
+    #: With `explore` or `save_facts`, a supervisor and a FactTracker: the simulator's
+    #: `OracleFacts.to_row` with each step's record [T, F] (row t: after control step t; zeros on
+    #: rollback steps), so the oracle can label any supervisor's decisions afterwards
+    #: (`sim_worker.teacher`, the warm start's later rounds) and `agentic-exec eval` can tell
+    #: what each decision met (`agentic_exec.method.degradation`).
     oracle_facts: np.ndarray | None = None
 
     def summary(self) -> dict:
@@ -176,6 +178,7 @@ def run_episode(
     rollback: RollbackConfig | None = None,
     explore: bool = False,
     record: bool = False,
+    save_facts: bool = False,
 ) -> EpisodeRecord:
     """Run one episode to success, the step budget or a RESET directive.
 
@@ -189,7 +192,9 @@ def run_episode(
     then the critic's privileged state goes with every step record. A supervisor that asks for
     oracle facts (the oracle, a diagnostic) gets the env's `facts` with every step record.
     `record` keeps every step's demonstration observation and simulator state
-    (`agentic-exec record-demos`).
+    (`agentic-exec record-demos`). `save_facts` keeps the env's oracle facts of every step record
+    (`EpisodeRecord.oracle_facts`, as `explore` does); they are read-only observations of the
+    simulator, so the episode runs the same with and without them.
     """
     t_start = time.perf_counter()
     obs, info = env.reset(seed=spec.seed, options={"init_state": spec.init_state, "episode_id": spec.episode_id})
@@ -215,7 +220,7 @@ def run_episode(
     sim_states: list[np.ndarray] = []
     critics: list[np.ndarray] = []
     fact_rows: list[np.ndarray] = []
-    keep_facts = explore and tracker is not None
+    keep_facts = (explore or save_facts) and tracker is not None
     if record:
         from agentic_exec.demos import demo_observation
     try:

@@ -79,6 +79,9 @@ class RolloutConfig(Config):
     """Training episodes: the supervisor samples modes and the critic's privileged state is sent."""
     trainer: str | None = None
     """HOST:PORT of a trainer for the supervisor started here (training)."""
+    save_facts: bool = False
+    """Keep the simulator's oracle facts of every step in the episode files (`oracle_facts`; with a
+    supervisor), as explore does; `agentic-exec eval` labels its decisions from them."""
     record: bool = False
     """Keep every step's demonstration observation and simulator state in the episode files
     (`agentic-exec record-demos`)."""
@@ -217,7 +220,14 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, superv
                     emit("startup", {"worker": worker_id, "connect_s": connect_s, "policy": policy, **env.timings})
                 record = run_surviving(
                     lambda spec=spec, env=env: run_episode(
-                        env, source, spec, cfg.disturbance, supervisor=link, explore=cfg.explore, record=cfg.record
+                        env,
+                        source,
+                        spec,
+                        cfg.disturbance,
+                        supervisor=link,
+                        explore=cfg.explore,
+                        record=cfg.record,
+                        save_facts=cfg.save_facts,
                     ),
                     wait_for_services,
                     cfg.reconnect_s,
