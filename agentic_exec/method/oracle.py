@@ -68,6 +68,33 @@ class OracleState:
         self.misses, self.drops, self.misplaced = facts.misses, facts.drops, facts.misplaced
 
 
+# The oracle's detectors, one implementation: its rules and the degradation labels of
+# `agentic-exec eval` (agentic_exec/method/degradation.py) both read them.
+
+
+def grasp_event(f: OracleFacts, seen: OracleState) -> str:
+    """The grasp event since the counters `seen` remembers: "miss" (a grasp closed on nothing),
+    "misplaced" (a held object let go off its target), "drop" (it slipped out of the closed
+    fingers) or "" (none), tested in that order."""
+    if f.misses > seen.misses:
+        return "miss"
+    if f.misplaced > seen.misplaced:
+        return "misplaced"
+    if f.drops > seen.drops:
+        return "drop"
+    return ""
+
+
+def collided(f: OracleFacts, cfg: OracleConfig) -> bool:
+    """In contact for `collision_steps` steps in a row, holding nothing."""
+    return f.contact_steps >= cfg.collision_steps and not f.holding
+
+
+def stalled(f: OracleFacts, cfg: OracleConfig) -> bool:
+    """The arm stood still for `stall_steps` steps."""
+    return f.still_steps >= cfg.stall_steps
+
+
 class OraclePolicy(AgenticPolicy):
     """Decides from `OracleFacts` (see the module docstring); deterministic, log_prob 0.
     `act` without facts raises ValueError (the supervisor reports it as a broken episode)."""
@@ -98,15 +125,12 @@ class OraclePolicy(AgenticPolicy):
             return ExecutionMode.RESET, "fallen"
         if state.recoveries >= cfg.max_recoveries:
             return ExecutionMode.EXECUTE, ""
-        if f.misses > state.misses:
-            return ExecutionMode.RETRY, "miss"
-        if f.misplaced > state.misplaced:
-            return ExecutionMode.RETRY, "misplaced"
-        if f.drops > state.drops:
-            return ExecutionMode.REPAIR, "drop"
-        if f.contact_steps >= cfg.collision_steps and not f.holding:
+        event = grasp_event(f, state)
+        if event:
+            return (ExecutionMode.REPAIR if event == "drop" else ExecutionMode.RETRY), event
+        if collided(f, cfg):
             return ExecutionMode.REPAIR, "collision"
-        if f.still_steps >= cfg.stall_steps:
+        if stalled(f, cfg):
             again = state.last_recovery == "stall" and f.progress <= state.progress_at_recovery
             return (ExecutionMode.REPAIR if again else ExecutionMode.RETRY), "stall"
         return ExecutionMode.EXECUTE, ""
