@@ -22,6 +22,7 @@ COMMANDS = {
     "train-policy": "services.backends.diffusion.cli",
     "trainer": "trainer.cli",
     "train": "experiments.train_cli",
+    "eval": "experiments.eval_cli",
     "headroom": "experiments.headroom_cli",
     "worker": "sim_worker.worker_cli",
     "health": "services.health_probe",

@@ -7,9 +7,11 @@ success with 95% Wilson intervals, the paired difference against always-execute
 (`experiments/evaluation.py`), the recoveries and how the failures ended (`EpisodeRecord.failure`),
 plus a per-task table and a bar plot.
 
-Every rollout has its own run directory under the headroom run directory
-(`<frozen>/<setting>/<supervisor>/<suite>`); `run_rollout` resumes a directory that already holds
-episodes, so the same command with the same `--run-dir` picks up an interrupted run.
+It is a preset of `agentic-exec eval` (`eval_config`): the same grid runner
+(`experiments.grid`), so every rollout has its own run directory under the headroom run
+directory (`<frozen>/<setting>/<supervisor>/<suite>`), finished episodes are never run again and
+the same command with the same `--run-dir` picks up an interrupted run; eval's Table I, labels
+and Figure 6 are written into the run directory as well.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from pydantic import Field
 
 from agentic_exec.config import Config
 from agentic_exec.contract import POLICY_NAMES
-from agentic_exec.suites import check_suite, init_state_of, parse_task_range
+from agentic_exec.suites import check_suite, parse_task_range
 from sim_worker.oracle import FAILURES
 
 SETTINGS = ("standard", "disturbance")
@@ -132,57 +134,47 @@ def parse_tasks(text: str) -> dict[str, list[int]]:
 
 
 def rollout_dir(cfg: HeadroomConfig, frozen: str, setting: str, supervisor: str, suite: str) -> Path:
-    return cfg.run_dir / frozen / setting / supervisor / suite
+    from experiments.grid import cell_dir
+
+    return cell_dir(cfg.run_dir, frozen, setting, supervisor, suite)
+
+
+def eval_config(cfg: HeadroomConfig):
+    """The `agentic-exec eval` grid this headroom measurement is (`experiments.grid.EvalConfig`)."""
+    from experiments.grid import EvalConfig
+
+    return EvalConfig(
+        frozen=cfg.frozen,
+        suites=list(cfg.tasks),
+        tasks=format_tasks(cfg.tasks),
+        episodes=cfg.episodes,
+        settings=cfg.settings,
+        supervisors=cfg.supervisors,
+        seed=cfg.seed,
+        workers=cfg.workers,
+        max_steps=cfg.max_steps,
+        references_dir=cfg.references_dir,
+        run_dir=cfg.run_dir,
+    )
 
 
 def run_headroom(cfg: HeadroomConfig, progress: bool = True) -> dict:
-    """Run every (frozen policy, setting, supervisor, suite) rollout, resuming finished ones, and
-    write the report; returns the summary (also written as JSON next to the report)."""
-    from tqdm import tqdm
-
-    from sim_worker.disturbance import DisturbanceConfig
-    from sim_worker.rollout import RolloutConfig, run_rollout
-    from sim_worker.run_dir import RunDir
+    """Run (or resume) the headroom grid as `agentic-exec eval` does (its Table I and Figure 6
+    land in the run directory too) and write the headroom report; returns the summary (also
+    written as JSON next to the report)."""
+    from experiments.eval_report import run_eval
+    from experiments.grid import load_episodes
 
     cfg.run_dir.mkdir(parents=True, exist_ok=True)
     (cfg.run_dir / "headroom_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
-    plan = [
-        (f, s, sup, suite) for f in cfg.frozen for s in cfg.settings for sup in cfg.supervisors for suite in cfg.tasks
-    ]
     t0 = time.perf_counter()
-    episodes: dict[tuple[str, str, str], list[dict]] = {}
-    bar = tqdm(plan, desc="headroom", unit="rollout", disable=not progress, position=0, dynamic_ncols=True)
-    for frozen, setting, supervisor, suite in bar:
-        bar.set_postfix_str(f"{frozen.name} / {setting} / {supervisor} / {suite}")
-        out = rollout_dir(cfg, frozen.name, setting, supervisor, suite)
-        rollout = RolloutConfig(
-            suite=suite,
-            tasks=cfg.tasks[suite],
-            episodes=cfg.episodes,
-            workers=cfg.workers,
-            backend=frozen.backend,
-            backend_options=frozen.options,
-            seed=cfg.seed,
-            disturbance=DisturbanceConfig(enabled=setting == "disturbance"),
-            supervisor=supervisor,
-            references_dir=cfg.references_dir,
-            max_steps=cfg.max_steps,
-            save_episodes=False,
-            run_dir=out,
-        )
-        run_rollout(rollout, progress=progress)
-        rows = RunDir(out).read_episodes()
-        planned = {(t, init_state_of(e)) for t in cfg.tasks[suite] for e in range(cfg.episodes)}
-        episodes.setdefault((frozen.name, setting, supervisor), []).extend(
-            r for r in rows if (r["task_index"], r["init_state"]) in planned
-        )
-    bar.close()
+    grid = eval_config(cfg)
+    run_eval(grid, progress=progress)
     # Wall time over every invocation on this run directory, so a resumed run reports its whole cost.
-    spent_file = cfg.run_dir / "headroom_wall_s.txt"
-    spent = float(spent_file.read_text()) if spent_file.exists() else 0.0
-    spent += time.perf_counter() - t0
-    spent_file.write_text(f"{spent:.1f}\n")
-    summary = summarize(cfg, episodes, spent)
+    from experiments.grid import add_wall_time
+
+    spent = add_wall_time(cfg.run_dir / "headroom_wall_s.txt", time.perf_counter() - t0)
+    summary = summarize(cfg, load_episodes(grid), spent)
     write_report(cfg, summary)
     return summary
 
@@ -191,11 +183,14 @@ def summarize(cfg: HeadroomConfig, episodes: dict[tuple[str, str, str], list[dic
     """Rows per (frozen policy, setting, supervisor): `evaluation.compare`'s figures on the
     episodes every supervisor finished, plus failure counts and per-task successes."""
     from experiments.evaluation import compare
+    from experiments.grid import supervisor_name
 
     rows = []
     for frozen in cfg.frozen:
         for setting in cfg.settings:
-            by_supervisor = {sup: episodes.get((frozen.name, setting, sup), []) for sup in cfg.supervisors}
+            by_supervisor = {
+                sup: episodes.get((frozen.name, setting, supervisor_name(sup)), []) for sup in cfg.supervisors
+            }
             compared = compare({setting: by_supervisor}, baseline=cfg.supervisors[0])
             common = set.intersection(*({r["episode_id"] for r in eps} for eps in by_supervisor.values()))
             for row in compared:

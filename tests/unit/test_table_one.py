@@ -1,0 +1,160 @@
+"""Table I (experiments.table_one) on a small synthetic episode set with known answers: rates,
+the paired difference and its interval, per-task rows, the averages beside the paper's, and the
+Markdown / CSV forms; and the eval options (experiments.eval_cli, experiments.grid)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+
+import pytest
+
+from experiments import table_one
+
+
+def _ep(suite: str, task: int, i: int, success: bool, reason: str = "") -> dict:
+    return {
+        "episode_id": f"{suite}/{task}/{i}/0",
+        "suite": suite,
+        "task_index": task,
+        "success": success,
+        "end_reason": reason or ("success" if success else "budget"),
+        "steps": 100,
+        "recoveries": {"RETRY": 0, "REPAIR": 0, "RESET": int(reason == "reset")},
+    }
+
+
+def _episodes() -> dict:
+    """libero_spatial tasks 0 and 1, 5 paired episodes each. Always-execute: 4 successes (3 on
+    task 0, 1 on task 1). Oracle: 7 (every one of always-execute's, plus 3 more; on task 1 one
+    of its failures is a RESET). Under a second frozen policy the oracle gains 1 of 10."""
+    base = [
+        _ep("libero_spatial", t, i, s)
+        for t, wins in ((0, 3), (1, 1))
+        for i, s in enumerate([True] * wins + [False] * (5 - wins))
+    ]
+    oracle = [_ep("libero_spatial", 0, i, i < 5) for i in range(5)]
+    oracle += [_ep("libero_spatial", 1, i, i < 2, reason="" if i < 4 else "reset") for i in range(5)]
+    other_base = [_ep("libero_spatial", t, i, i == 0) for t in (0, 1) for i in range(5)]
+    other = [_ep("libero_spatial", t, i, i == 0 or (t, i) == (0, 1)) for t in (0, 1) for i in range(5)]
+    return {
+        ("a", "standard", "always-execute"): base,
+        ("a", "standard", "oracle"): oracle,
+        ("b", "standard", "always-execute"): other_base,
+        ("b", "standard", "oracle"): other,
+    }
+
+
+def _table() -> dict:
+    return table_one.build(
+        _episodes(),
+        ["a", "b"],
+        ["standard"],
+        ["always-execute", "oracle"],
+        {"libero_spatial": [0, 1]},
+        5,
+        "now",
+    )
+
+
+def _find(table, frozen, task, supervisor) -> dict:
+    (row,) = [r for r in table["rows"] if (r["frozen"], r["task"], r["supervisor"]) == (frozen, task, supervisor)]
+    return row
+
+
+def test_the_paired_difference_and_its_interval_have_the_known_values():
+    table = _table()
+    base, oracle = _find(table, "a", "all", "always-execute"), _find(table, "a", "all", "oracle")
+    assert (base["successes"], base["episodes"], oracle["successes"]) == (4, 10, 7)
+    assert oracle["delta"] == pytest.approx(0.3) and "delta" not in base
+    # Agresti-Min by hand: 3 pairs only the oracle won, 0 the other way; +0.5 each, n + 2 = 12.
+    diff, half = (3.5 - 0.5) / 12, 1.959963984540054 * math.sqrt(4.0 - 3.0**2 / 12) / 12
+    assert oracle["delta_ci"] == pytest.approx([diff - half, diff + half])
+    assert oracle["delta_ci"] == pytest.approx([-0.0444, 0.5444], abs=1e-4)
+
+
+def test_per_task_rows_and_a_reset_counting_as_a_failure():
+    table = _table()
+    t1 = _find(table, "a", 1, "oracle")
+    assert (t1["successes"], t1["episodes"], t1["recoveries"]["RESET"]) == (2, 5, 1)
+    assert t1["delta"] == pytest.approx(0.2)
+    assert _find(table, "a", 0, "oracle")["delta"] == pytest.approx(0.4)
+
+
+def test_the_average_per_suite_is_over_frozen_policies_beside_the_papers():
+    (avg,) = _table()["averages"]
+    assert avg["supervisor"] == "oracle" and avg["frozen_policies"] == 2
+    assert avg["mean_delta"] == pytest.approx((0.3 + 0.1) / 2)
+    assert avg["paper_delta"] == 5.1
+
+
+def test_only_episodes_every_supervisor_finished_are_compared():
+    episodes = _episodes()
+    episodes[("a", "standard", "oracle")] = episodes[("a", "standard", "oracle")][:-1]  # one not finished
+    table = table_one.build(
+        episodes, ["a"], ["standard"], ["always-execute", "oracle"], {"libero_spatial": [0, 1]}, 5, ""
+    )
+    assert _find(table, "a", "all", "always-execute")["episodes"] == 9
+    assert _find(table, "a", 1, "oracle")["episodes"] == 4
+
+
+def test_markdown_and_csv_carry_the_same_rows():
+    table = _table()
+    text = table_one.markdown(table, "agentic-exec eval --episodes 5")
+    assert "## a, standard" in text and "| libero_spatial | 40.0 (4/10) | 70.0 (7/10) | +30.0 pts [" in text
+    assert "| standard | libero_spatial | oracle | 2 | +20.0 | +5.1 |" in text
+    assert "| libero_spatial/1 | 20.0 (1/5) | 40.0 (2/5) | +20.0 pts [" in text
+    rows = list(csv.DictReader(io.StringIO(table_one.to_csv(table["rows"]))))
+    assert len(rows) == len(table["rows"]) == 2 * 3 * 2
+    first = rows[1]
+    assert (first["frozen"], first["task"], first["supervisor"], first["successes"]) == ("a", "all", "oracle", "7")
+    assert float(first["delta"]) == pytest.approx(0.3) and rows[0]["delta"] == ""
+
+
+def _eval(*argv: str):
+    from agentic_exec.cli import build_parser
+    from experiments.eval_cli import config_from_args
+
+    return config_from_args(build_parser().parse_args(["eval", *argv]))
+
+
+def test_eval_options_select_suites_tasks_and_supervisors(tmp_path):
+    ckpt = tmp_path / "spatial.pt"
+    ckpt.write_bytes(b"")
+    cfg = _eval("--suites", "libero_spatial,libero_10", "--tasks", "0-2", "--supervisors", f"oracle,{ckpt}")
+    assert cfg.selection() == {"libero_spatial": [0, 1, 2], "libero_10": [0, 1, 2]}
+    assert cfg.supervisors == ["always-execute", "oracle", str(ckpt)]  # the w/o column is always there
+    assert [f.spec() for f in cfg.frozen] == ["scripted-no-recovery=scripted,recover=false"]
+    cfg = _eval("--tasks", "libero_goal:1,4,libero_object:0", "--supervisors", f"always-execute,mine={ckpt}")
+    assert cfg.selection() == {"libero_goal": [1, 4], "libero_object": [0]}
+    from experiments.grid import cell_dir, supervisor_name, supervisor_target
+
+    assert [supervisor_name(s) for s in cfg.supervisors] == ["always-execute", "mine"]
+    assert supervisor_target(cfg.supervisors[1]) == str(ckpt)
+    assert (
+        cell_dir(tmp_path, "f", "standard", cfg.supervisors[1], "libero_goal")
+        == tmp_path / "f/standard/mine/libero_goal"
+    )
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--suites", "libero_90"], "unknown suite"),
+        (["--tasks", "0-10"], "tasks are 0-9"),
+        (["--settings", "windy"], "unknown setting"),
+        (["--supervisors", "no/such.pt"], "unknown supervisors"),
+        (["--frozen", "x=nosuchbackend"], "frozen policy x"),
+        (["--frozen", "noequals"], "NAME=BACKEND"),
+    ],
+)
+def test_a_bad_eval_option_is_a_usage_error_without_a_traceback(argv, says, capsys):
+    from agentic_exec.cli import main
+
+    try:
+        status = main(["eval", *argv])
+    except SystemExit as exc:  # argparse refuses a malformed option itself
+        status = exc.code
+    err = capsys.readouterr().err
+    assert status == 2 and says in err.replace("\n", " ") and "Traceback" not in err
