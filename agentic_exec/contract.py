@@ -164,6 +164,9 @@ class OracleFacts:
     """Pick-and-place subgoals of the task."""
     misplaced: int = 0
     """Times the fingers opened and let a held goal object go where its subgoal does not hold."""
+    obstacle_steps: int = 0
+    """Consecutive steps in which the robot touches an obstacle: an object or fixture of the scene
+    that no subgoal names (neither moved nor a target); the table does not count."""
 
     def to_row(self) -> np.ndarray:
         """The facts as one int32 row in field order (an episode file's `oracle_facts`)."""
@@ -171,6 +174,9 @@ class OracleFacts:
 
     @classmethod
     def from_row(cls, row) -> OracleFacts:
-        """Inverse of `to_row`."""
+        """Inverse of `to_row`. A shorter row (an episode file written before later fields were
+        added) leaves those fields at their defaults; a longer one is an error."""
+        if len(row) > len(fields(cls)):
+            raise ValueError(f"an OracleFacts row has {len(fields(cls))} values, got {len(row)}")
         # annotations are strings here (postponed evaluation)
-        return cls(*(bool(v) if f.type == "bool" else int(v) for f, v in zip(fields(cls), row, strict=True)))
+        return cls(*(bool(v) if f.type == "bool" else int(v) for f, v in zip(fields(cls), row, strict=False)))

@@ -4,7 +4,8 @@ on (docs/oracle.md) and how a failed episode ended (`EpisodeRecord.failure`).
 `FactTracker` follows one LIBERO env step by step. It reads MuJoCo's contact list for whether the
 fingers hold a goal object (robosuite's grasp test over each finger's geoms, not only its pad: a
 bowl held by the rim often touches one finger's body, not its pad), the goal
-objects' heights for a fall, and the grip site and finger width from the proprioceptive state
+objects' heights for a fall, whether the robot touches an obstacle (an object or fixture no
+subgoal names: `obstacle_steps`), and the grip site and finger width from the proprioceptive state
 for misses, drops and stalls. Goal objects are the objects of the task's pick-and-place
 subgoals (`agentic_exec.task_goals`, the parser the scripted expert reads its goals with, and
 `agentic_exec.scene` for whether a placement holds); a task without any (only articulated
@@ -53,6 +54,7 @@ class FactTracker:
     def __init__(self, task_id: str):
         self.task_id = task_id
         self._goals = _place_goals(task_id)
+        self._named = _goal_names(task_id)
         self._sim = None
         self.reset(None)
 
@@ -65,7 +67,7 @@ class FactTracker:
         self._prev_pos: np.ndarray | None = None
         self._prev_width: float | None = None
         self.misses = self.drops = self.misplaced = 0
-        self.contact_steps = self.still_steps = 0
+        self.contact_steps = self.still_steps = self.obstacle_steps = 0
         self._held_streak = self._lost_streak = self._empty_streak = 0
         self._holding = False
         self._closure_held = False  # the current closure of the fingers held an object
@@ -82,6 +84,7 @@ class FactTracker:
         self._prev_pos, self._prev_width = eef_pos, width
         self.still_steps = self.still_steps + 1 if moved < STILL_M else 0
         self.contact_steps = self.contact_steps + 1 if contact else 0
+        self.obstacle_steps = self.obstacle_steps + 1 if self._touches_obstacle() else 0
         closed = width < CLOSED_WIDTH
         if not closed:
             self._closure_held = self._closure_counted = False
@@ -125,6 +128,7 @@ class FactTracker:
             progress=progress,
             subgoals=len(self._goals),
             misplaced=self.misplaced,
+            obstacle_steps=self.obstacle_steps,
         )
 
     def classify(self, reason: str) -> str:
@@ -169,6 +173,17 @@ class FactTracker:
                 continue
             self._objects.append(ids(obj.contact_geoms))
             self._bodies.append(raw.obj_body_id[goal.obj])
+        # Obstacles: every object and fixture of the scene that no subgoal names (neither moved
+        # nor a target), with its child bodies; the table, the floor and the robot are none.
+        robot_root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, raw.robots[0].robot_model.root_body)
+        self._robot = _under(model, [robot_root])
+        scene = {**getattr(raw, "objects_dict", {}), **getattr(raw, "fixtures_dict", {})}
+        roots = [
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, obj.root_body)
+            for name, obj in scene.items()
+            if not any(n == name or n.startswith(name + "_") for n in self._named)
+        ]
+        self._obstacles = _under(model, [r for r in roots if r >= 0])
 
     def _heights(self) -> np.ndarray:
         return np.array([self._raw.sim.data._data.xpos[b][2] for b in self._bodies], dtype=float)
@@ -194,6 +209,16 @@ class FactTracker:
                 held = True
         return held, touched
 
+    def _touches_obstacle(self) -> bool:
+        """A robot geom touches an obstacle geom (see `_index`)."""
+        if self._raw is None:
+            return False
+        data = self._raw.sim.data._data
+        if data.ncon == 0 or not self._obstacles.any():
+            return False
+        g1, g2 = data.contact.geom1[: data.ncon], data.contact.geom2[: data.ncon]
+        return bool(np.any((self._robot[g1] & self._obstacles[g2]) | (self._robot[g2] & self._obstacles[g1])))
+
     def _fallen(self) -> bool:
         if self._raw is None or not self._bodies:
             return False
@@ -214,6 +239,30 @@ class FactTracker:
             return sum(subgoal_satisfied(scene, goal) for goal in self._goals)
         except SceneError:
             return 0
+
+
+def _under(model, roots: list[int]) -> np.ndarray:
+    """A mask over geom ids: True for the geoms of the bodies `roots` and their descendants."""
+    inside = np.zeros(model.nbody, dtype=bool)
+    inside[roots] = True
+    for b in range(1, model.nbody):  # a parent's id is below its child's
+        inside[b] |= inside[model.body_parentid[b]]
+    return inside[model.geom_bodyid]
+
+
+def _goal_names(task_id: str) -> set[str]:
+    """What the task's subgoals name: the objects they move and their targets (objects,
+    fixtures or regions of them); empty when the goal cannot be parsed."""
+    from agentic_exec.task_goals import GoalError, PlaceGoal, load_goal
+
+    try:
+        goal = load_goal(task_id)
+    except GoalError:
+        return set()
+    names = set()
+    for sub in goal.subgoals:
+        names |= {sub.obj, sub.target} if isinstance(sub, PlaceGoal) else {sub.target, getattr(sub, "fixture", "")}
+    return names - {""}
 
 
 def _place_goals(task_id: str) -> list:

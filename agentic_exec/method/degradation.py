@@ -13,8 +13,9 @@ The first rule that holds names the decision, in this order:
 2. `grasp`: a grasp event since the previous decision (K nominal steps before): a grasp that
    closed on nothing, a held object that slipped out of the closed fingers, or one let go off
    its target;
-3. `collision`: in contact (the wrist force flag) for `collision_steps` steps in a row, holding
-   nothing: the arm pushes against a fixture or an object it does not hold;
+3. `collision`: the robot touched an obstacle (an object or fixture no subgoal names, not the
+   table: `OracleFacts.obstacle_steps`) for `obstacle_steps` steps in a row, or the oracle's
+   collision detector holds (the wrist force flag for `collision_steps` steps, holding nothing);
 4. `unreachable`: a goal object is out of reach: it fell off the table;
 5. `low_quality`: none of the above, and the policy is not getting anywhere: the arm stood still
    for `stall_steps` steps, or the decision's q_agg (lam q_local + (1 - lam) q_global) was below
@@ -61,6 +62,9 @@ class DegradationConfig(Config):
     """q_agg below this at the decision is low quality (the threshold rule's t1)."""
     lam: float = ThresholdConfig().lam
     """lambda of q_agg = lam q_local + (1 - lam) q_global."""
+    obstacle_steps: int = Field(default=3, ge=1)
+    """Consecutive steps touching an obstacle that count as a collision (the facts' debounce:
+    a brush for a step or two is not one)."""
     decision_interval: int = Field(default=DECISION_INTERVAL, ge=1)
     """K: nominal steps between decisions; the previous decision's facts are K nominal steps back."""
     oracle: OracleConfig = Field(default_factory=OracleConfig)
@@ -92,7 +96,7 @@ def degradation(d: DecisionFacts, cfg: DegradationConfig | None = None) -> str:
     seen.see(d.previous)
     if grasp_event(d.facts, seen):
         return "grasp"
-    if collided(d.facts, cfg.oracle):
+    if collided(d.facts, cfg.oracle) or d.facts.obstacle_steps >= cfg.obstacle_steps:
         return "collision"
     if d.facts.fallen:
         return "unreachable"

@@ -72,6 +72,38 @@ def test_without_recovery_a_missed_grasp_is_never_regrasped():
     assert set(outcome["phases_after"]) <= blind and Phase.LIFT in outcome["phases_after"]
 
 
+def test_obstacles_are_the_objects_and_fixtures_no_subgoal_names():
+    """libero_spatial 0 (the black bowl between the plate and the ramekin onto the plate): the
+    other bowl, the cookies, the ramekin, the stove and the cabinet are obstacles; the goal's
+    bowl and plate, the table and the robot are not. An episode of the expert touches none."""
+    import mujoco
+    import numpy as np
+
+    env = LiberoEnv(LiberoEnvConfig(*TASK, privileged=True))
+    try:
+        obs, _ = env.reset(seed=0, options={"init_state": 0, "episode_id": "e"})
+        model, facts = env.raw.sim.model._model, env.facts
+
+        def roots(mask) -> set[str]:
+            bodies = model.body_rootid[model.geom_bodyid[np.flatnonzero(mask)]]
+            return {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in bodies}
+
+        assert roots(facts._obstacles) == {
+            f"{name}_main"
+            for name in ("akita_black_bowl_2", "cookies_1", "glazed_rim_porcelain_ramekin_1", "flat_stove_1")
+        } | {"wooden_cabinet_1_main"}
+        assert roots(facts._robot) == {"robot0_base"} and not (facts._robot & facts._obstacles).any()
+        expert = ScriptedBackend()
+        expert.reset("e", "libero_spatial/0", 0)
+        touched = 0
+        for _ in range(60):
+            obs, *_ = env.step(expert.infer(obs)[0])
+            touched = max(touched, env.facts.facts().obstacle_steps)
+        assert touched == 0
+    finally:
+        env.close()
+
+
 def test_the_oracle_rolls_back_where_always_execute_lets_the_miss_stand(tmp_path):
     """The same episodes under always-execute and the oracle: the oracle triggers recoveries
     (rollbacks that reach their target, then a fresh attempt), always-execute none."""

@@ -37,10 +37,19 @@ def test_each_rule_names_its_degradation():
     assert _at(facts=OracleFacts(contact_steps=10)) == "collision"
     assert _at(facts=OracleFacts(contact_steps=9)) == "none"
     assert _at(facts=OracleFacts(contact_steps=30, holding=True)) == "none"  # pressing what it holds
+    assert _at(facts=OracleFacts(obstacle_steps=3, holding=True)) == "collision"  # touching a fixture
+    assert _at(facts=OracleFacts(obstacle_steps=2)) == "none"
     assert _at(facts=OracleFacts(fallen=True)) == "unreachable"
     assert _at(facts=OracleFacts(still_steps=30)) == "low_quality"
     assert _at(q_local=0.4, q_global=0.8) == "low_quality"  # q_agg 0.6 < 0.65
     assert _at(q_local=0.5, q_global=0.8) == "none"  # q_agg 0.65
+
+
+def test_a_row_saved_before_obstacle_steps_existed_still_reads():
+    old = OracleFacts(misses=2, obstacle_steps=0).to_row()[:-1]  # 10 columns, as files had them
+    assert OracleFacts.from_row(old) == OracleFacts(misses=2)
+    with pytest.raises(ValueError):
+        OracleFacts.from_row([0] * 12)
 
 
 def test_the_first_rule_that_holds_wins():

@@ -176,7 +176,7 @@ def test_headroom_settings_are_checked_up_front():
 
 def test_facts_pack_into_a_row_and_back():
     facts = OracleFacts(holding=True, closed_empty=False, misses=2, drops=1, fallen=True, contact_steps=7,
-                        still_steps=31, progress=1, subgoals=2, misplaced=3)  # fmt: skip
+                        still_steps=31, progress=1, subgoals=2, misplaced=3, obstacle_steps=4)  # fmt: skip
     row = facts.to_row()
     assert row.dtype == np.int32 and row.shape == (len(OracleFacts.__dataclass_fields__),)
     assert OracleFacts.from_row(row) == facts
