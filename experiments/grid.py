@@ -197,10 +197,8 @@ def run_grid(cfg: EvalConfig, progress: bool = True, until=None) -> bool:
     selection = cfg.selection()
     grid = cells(cfg)
     total = sum(len(selection[c[3]]) * cfg.episodes for c in grid)
-    done = {id(c): len(cell_episodes(cfg, c)) for c in grid}
-    bar = tqdm(
-        total=total, initial=sum(done.values()), desc="eval", unit="ep", disable=not progress, dynamic_ncols=True
-    )
+    done = [len(cell_episodes(cfg, c)) for c in grid]
+    bar = tqdm(total=total, initial=sum(done), desc="eval", unit="ep", disable=not progress, dynamic_ncols=True)
     stopped = False
 
     def finished() -> bool:
@@ -211,9 +209,9 @@ def run_grid(cfg: EvalConfig, progress: bool = True, until=None) -> bool:
 
     t0 = time.perf_counter()
     try:
-        for cell in grid:
+        for cell, finished_before in zip(grid, done, strict=True):
             frozen, setting, supervisor, suite = cell
-            if done[id(cell)] == len(selection[suite]) * cfg.episodes:
+            if finished_before == len(selection[suite]) * cfg.episodes:
                 continue
             bar.set_postfix_str(f"{frozen.name} / {setting} / {supervisor_name(supervisor)} / {suite}")
             rollout = RolloutConfig(

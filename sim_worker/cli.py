@@ -74,6 +74,7 @@ def add_rollout_options(p: argparse.ArgumentParser, *, optional_episode_files: b
     p.add_argument("--max-steps", type=int, help="step budget per episode (default: the suite's, e.g. 220)")
     if optional_episode_files:
         p.add_argument("--no-save-episodes", action="store_true", help="skip the per-episode .npz files")
+        p.add_argument("--save-facts", action="store_true", help=_field("save_facts")[1])
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -99,6 +100,7 @@ def rollout_config_from_args(args, default_name: str = "rollout"):
         call_timeout_s=args.call_timeout,
         reconnect_s=args.reconnect,
         save_episodes=not getattr(args, "no_save_episodes", False),
+        save_facts=getattr(args, "save_facts", False),
         max_steps=args.max_steps,
         supervisor=getattr(args, "supervisor", None),
         supervisor_server=getattr(args, "supervisor_server", None),
