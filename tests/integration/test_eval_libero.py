@@ -85,3 +85,10 @@ def test_eval_stops_resumes_and_writes_table_one_and_figure_six(tmp_path):
     pooled = figure["pooled"].get("oracle", {})
     assert sum(sum(m.values()) for m in pooled.values()) == decisions
     assert (cfg.run_dir / "figure6.png").stat().st_size > 0
+
+    # The report comes from the run directory alone: rebuilt from its stored config and episodes.
+    from experiments.eval_report import write_report
+    from experiments.grid import read_config
+
+    rebuilt = write_report(read_config(cfg.run_dir))
+    assert rebuilt["table"]["rows"] == table["rows"] and rebuilt["labels"] == len(labels)
