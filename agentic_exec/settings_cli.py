@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, SecretStr, ValidationError
 
 
 def _json(text: str) -> Any:
@@ -76,6 +76,10 @@ def _parsed_by(parse: Callable[[str], Any]) -> Callable[[str], Any]:
     return convert
 
 
+def _is_secret(annotation: Any) -> bool:
+    return annotation is SecretStr or SecretStr in typing.get_args(annotation)
+
+
 def add_model_options(
     parser: argparse.ArgumentParser,
     model: type[BaseModel],
@@ -84,9 +88,10 @@ def add_model_options(
     text: dict[str, TextOption] | None = None,
 ) -> None:
     """`flags` renames options (field -> flag, e.g. {"grace_s": "--grace"}); `skip` leaves fields
-    out; `text` gives fields a text form of their own (`TextOption`)."""
+    out; `text` gives fields a text form of their own (`TextOption`). A secret field (SecretStr) is
+    never an option: a command line is visible to every user of the machine (`ps`)."""
     for name, info, group in _ordered_fields(parser, model):
-        if name in skip:
+        if name in skip or _is_secret(info.annotation):
             continue
         flag = (flags or {}).get(name, "--" + name.replace("_", "-"))
         kind, choices = _kind(info.annotation)

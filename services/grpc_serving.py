@@ -10,6 +10,12 @@ names the CA bundle that signed the servers; it then presents AGENTIC_EXEC_TLS_C
 both are set, for servers that require mutual TLS. AGENTIC_EXEC_TLS_SERVER_NAME overrides the
 name checked against the server's certificate (a certificate issued for a service name,
 reached through another address). A TLS server refuses plaintext clients and vice versa.
+
+Authentication (services.grpc_auth). A server with a token (its settings' grpc_token, else
+AGENTIC_EXEC_API_TOKEN) refuses every call but health checks that does not carry it; a client
+sends AGENTIC_EXEC_API_TOKEN when it is set. A server bound beyond loopback must authenticate
+its callers, by the token or by mutual TLS: without either it refuses to start
+(`TlsServerSettings.grpc_security`).
 """
 
 from __future__ import annotations
@@ -20,15 +26,17 @@ import os
 import signal
 import threading
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, ClassVar
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
-from pydantic import AfterValidator
+from pydantic import AfterValidator, SecretStr
 
 from agentic_exec.config import Config
+from services.grpc_auth import TOKEN_ENV, TokenInterceptor, deployment_token, with_token
 
 log = logging.getLogger(__name__)
 
@@ -103,11 +111,34 @@ TLS_ENV = {
 }
 
 
+@dataclass(frozen=True)
+class GrpcSecurity:
+    """How a server authenticates: its TLS credentials (None: plaintext) and the token calls must
+    carry (None: none), with the interceptor that checks it (`interceptors()`, `refused`)."""
+
+    credentials: grpc.ServerCredentials | None
+    token: str | None = field(repr=False)
+    interceptor: TokenInterceptor | None = field(init=False, default=None)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "interceptor", TokenInterceptor(self.token) if self.token else None)
+
+    def interceptors(self) -> list[grpc.ServerInterceptor]:
+        return [self.interceptor] if self.interceptor is not None else []
+
+    def refused(self) -> dict[str, int]:
+        """Calls refused for their token so far, by reason (services.grpc_auth.REFUSALS)."""
+        return dict(self.interceptor.refused) if self.interceptor is not None else {}
+
+
 class TlsServerSettings(Config):
-    """The TLS fields every server's settings carry (module docstring)."""
+    """The TLS and token fields every server's settings carry (module docstring)."""
 
     #: Title of these fields' group in a CLI's --help, after the server's own options (settings_cli).
-    cli_group: ClassVar[str] = "TLS (optional; also from AGENTIC_EXEC_TLS_* variables)"
+    cli_group: ClassVar[str] = (
+        f"authentication (TLS also from AGENTIC_EXEC_TLS_* variables; the bearer token only from {TOKEN_ENV}; "
+        "beyond loopback a token or mutual TLS is required)"
+    )
 
     tls_cert: Path | None = None
     """PEM certificate chain of the gRPC server (TLS); None: AGENTIC_EXEC_TLS_CERT, else plaintext."""
@@ -117,8 +148,28 @@ class TlsServerSettings(Config):
     """PEM CA bundle; clients must present a certificate it signed (mutual TLS); None: AGENTIC_EXEC_TLS_CLIENT_CA,
     else no client certificate is asked for."""
 
+    grpc_token: SecretStr | None = None
+    """Bearer token every gRPC call but health checks must carry; None: AGENTIC_EXEC_API_TOKEN, else none (allowed
+    only on a loopback address or with mutual TLS). Set it through the environment, never on a command line."""
+
     def server_credentials(self, environ: Mapping[str, str] | None = None) -> grpc.ServerCredentials | None:
         return server_credentials(self.tls_cert, self.tls_key, self.tls_client_ca, environ)
+
+    def grpc_security(self, environ: Mapping[str, str] | None = None) -> GrpcSecurity:
+        """The server's TLS credentials and token (fields, else the environment). ValueError, one
+        line, when it would bind beyond loopback and authenticate no caller: neither a token nor
+        mutual TLS (plain TLS proves the server to its clients, not the clients to it)."""
+        env = os.environ if environ is None else environ
+        token = self.grpc_token.get_secret_value().strip() if self.grpc_token is not None else ""
+        token = token or deployment_token(env)
+        mutual = bool(self.tls_client_ca or env.get(TLS_ENV["client_ca"]))
+        host = getattr(self, "host", "127.0.0.1")
+        if not token and not mutual and not is_loopback(host):
+            raise ValueError(
+                f"host {host} is reachable beyond this machine, so its gRPC calls need a credential: set "
+                f"{TOKEN_ENV} (or require mutual TLS with --tls-cert, --tls-key and --tls-client-ca, or bind 127.0.0.1)"
+            )
+        return GrpcSecurity(self.server_credentials(env), token)
 
 
 def _read(path: str | Path, what: str) -> bytes:
@@ -156,11 +207,12 @@ def server_credentials(
 
 def open_channel(target: str, options: list, environ: Mapping[str, str] | None = None) -> grpc.Channel:
     """A channel to `target` with `options`: TLS when AGENTIC_EXEC_TLS_CA is set (module
-    docstring), else plaintext."""
+    docstring), else plaintext; every call carries AGENTIC_EXEC_API_TOKEN when it is set."""
     env = os.environ if environ is None else environ
+    token = deployment_token(env)
     ca = env.get(TLS_ENV["ca"])
     if not ca:
-        return grpc.insecure_channel(target, options=options)
+        return with_token(grpc.insecure_channel(target, options=options), token)
     cert, key = env.get(TLS_ENV["cert"]), env.get(TLS_ENV["key"])
     credentials = grpc.ssl_channel_credentials(
         root_certificates=_read(ca, "CA"),
@@ -169,7 +221,7 @@ def open_channel(target: str, options: list, environ: Mapping[str, str] | None =
     )
     if name := env.get(TLS_ENV["server_name"]):
         options = [*options, ("grpc.ssl_target_name_override", name)]
-    return grpc.secure_channel(target, credentials, options=options)
+    return with_token(grpc.secure_channel(target, credentials, options=options), token)
 
 
 def bind(server: grpc.Server, host: str, port: int, credentials: grpc.ServerCredentials | None = None) -> int:

@@ -87,6 +87,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         return _fail(str(exc))
     try:
+        cfg.grpc_security()  # a public bind without a credential is refused before the backend loads
+    except ValueError as exc:
+        return _fail(str(exc))
+    try:
         backend = backend_from_config(cfg)
     except BackendError as exc:
         return _fail(str(exc))

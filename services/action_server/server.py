@@ -21,6 +21,7 @@ from services.action_server.backend import BackendError, PolicyBackend, create_b
 from services.action_server.servicer import SERVICE_NAME, ActionServerServicer
 from services.grpc_serving import (
     DEFAULT_MAX_MESSAGE_BYTES,
+    GrpcSecurity,
     Host,
     TlsServerSettings,
     add_standard_services,
@@ -80,6 +81,8 @@ class RunningServer:
     backend: PolicyBackend
     servicer: ActionServerServicer
     health: health.HealthServicer
+    #: TLS and token of the server; `security.refused()` counts the calls refused for their token.
+    security: GrpcSecurity | None = None
     _stopped: bool = field(default=False, repr=False)
 
     @property
@@ -107,29 +110,36 @@ def start_server(cfg: ServerConfig, backend: PolicyBackend | None = None) -> Run
 
     Registers the ActionServer, the standard grpc.health.v1 service (SERVING for "" and for
     "agentic_exec.v1.ActionServer") and server reflection. Raises RuntimeError when the
-    address cannot be bound, BackendError when the backend cannot be created.
+    address cannot be bound, BackendError when the backend cannot be created, ValueError when it
+    would bind beyond loopback without a credential (`TlsServerSettings.grpc_security`).
     """
+    security = cfg.grpc_security()  # before anything starts: a refusal leaves nothing behind
     owns_backend = backend is None
     backend = backend_from_config(cfg) if backend is None else backend
     try:
         servicer = ActionServerServicer(backend, max_episodes=cfg.max_episodes)
-        server = grpc.server(futures.ThreadPoolExecutor(max_workers=cfg.max_workers), options=cfg.grpc_options())
+        server = grpc.server(
+            futures.ThreadPoolExecutor(max_workers=cfg.max_workers),
+            options=cfg.grpc_options(),
+            interceptors=security.interceptors(),
+        )
         action_server_pb2_grpc.add_ActionServerServicer_to_server(servicer, server)
         health_servicer = add_standard_services(server, SERVICE_NAME)
-        port = bind(server, cfg.host, cfg.port, cfg.server_credentials())
+        port = bind(server, cfg.host, cfg.port, security.credentials)
         server.start()
     except BaseException:
         if owns_backend:
             backend.close()
         raise
-    running = RunningServer(server, port, cfg, backend, servicer, health_servicer)
+    running = RunningServer(server, port, cfg, backend, servicer, health_servicer, security)
     meta = servicer.meta
     log.info(
-        "action server listening on %s (backend=%s version=%s cameras=%s)",
+        "action server listening on %s (backend=%s version=%s cameras=%s%s)",
         running.address,
         meta.backend,
         meta.version,
         ",".join(meta.cameras) or "none",
+        ", token required" if security.token else "",
     )
     return running
 

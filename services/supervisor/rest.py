@@ -31,6 +31,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from services.grpc_auth import deployment_token
 from services.supervisor.live_page import LIVE_PAGE
 from services.supervisor.rest_metrics import SupervisorCollector
 from services.supervisor.rest_models import (
@@ -151,6 +152,7 @@ def create_app(
     api_token: str | None,
     ready: Callable[[], bool],
     checkpoint_dir: Path | None = None,
+    grpc_refused: Callable[[], Mapping[str, int]] | None = None,
 ) -> FastAPI:
     """The REST app over `registry` and `policy`.
 
@@ -158,7 +160,8 @@ def create_app(
     disables it) guards POST /v1/policy/checkpoint; `ready()` decides /readyz (an exception counts
     as not ready). Checkpoints load only from inside `checkpoint_dir` (symbolic links resolved;
     a relative path is relative to it); None refuses every load. The app keeps its own
-    Prometheus CollectorRegistry, so several apps can live in one process.
+    Prometheus CollectorRegistry, so several apps can live in one process; `grpc_refused()`, when
+    given, is the gRPC server's count of calls refused for their token, by reason (/metrics).
     """
     app = FastAPI(
         title="agentic-exec supervisor",
@@ -171,7 +174,7 @@ def create_app(
     root = Path(checkpoint_dir).expanduser().resolve() if checkpoint_dir is not None else None
     require_token = _bearer_check(api_token)
     metrics = CollectorRegistry(auto_describe=False)
-    metrics.register(SupervisorCollector(registry, policy))
+    metrics.register(SupervisorCollector(registry, policy, grpc_refused))
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     def live_page() -> HTMLResponse:
@@ -294,14 +297,30 @@ def create_app(
     return app
 
 
-def start_rest_server(settings: Any, registry: Registry, policy: Policy, ready: Callable[[], bool]) -> RestServer:
+def start_rest_server(
+    settings: Any,
+    registry: Registry,
+    policy: Policy,
+    ready: Callable[[], bool],
+    grpc_refused: Callable[[], Mapping[str, int]] | None = None,
+) -> RestServer:
     """The REST API for a supervisor, started on `settings.host`:`settings.rest_port` (0: a free
     port; read `.port`). `settings` is a pydantic model (SupervisorSettings) with `host`,
-    `rest_port` and `api_token` (SecretStr, str or None); /v1/config serves its other fields."""
+    `rest_port` and `api_token` (SecretStr, str or None; None: the deployment's
+    AGENTIC_EXEC_API_TOKEN, if set); /v1/config serves its other fields."""
     token = settings.api_token
     token = token.get_secret_value() if hasattr(token, "get_secret_value") else token
+    token = token or deployment_token()
     checkpoint_dir = getattr(settings, "checkpoint_dir", None)
-    app = create_app(registry, policy, settings.model_dump(mode="json"), token, ready, checkpoint_dir=checkpoint_dir)
+    app = create_app(
+        registry,
+        policy,
+        settings.model_dump(mode="json"),
+        token,
+        ready,
+        checkpoint_dir=checkpoint_dir,
+        grpc_refused=grpc_refused,
+    )
     return RestServer(app, settings.host, settings.rest_port).start()
 
 

@@ -10,12 +10,14 @@ Metric names (all prefixed `agentic_exec_supervisor_`):
 - `policy_version{policy}` gauge.
 - `decision_latency_ms{quantile="0.5"|"0.99"}` gauge over the registry's latency window (NaN
   before the first decision; the registry keeps the percentiles, not a histogram).
+- `grpc_unauthenticated_total{reason="missing"|"wrong"}` counter: gRPC calls refused for their
+  bearer token (services.grpc_auth); absent when the gRPC server requires no token.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
@@ -34,9 +36,10 @@ class SupervisorCollector(Collector):
     """Yields the metrics above from `registry.stats()`, `registry.snapshots()` and `policy`,
     read afresh at every scrape."""
 
-    def __init__(self, registry: Any, policy: Any):
+    def __init__(self, registry: Any, policy: Any, grpc_refused: Callable[[], Mapping[str, int]] | None = None):
         self._registry = registry
         self._policy = policy
+        self._grpc_refused = grpc_refused
 
     def collect(self) -> Iterator[Metric]:
         stats = Stats.model_validate(as_dict(self._registry.stats()))
@@ -81,3 +84,12 @@ class SupervisorCollector(Collector):
         latency.add_metric(["0.5"], _value(stats.decision_latency_ms.p50))
         latency.add_metric(["0.99"], _value(stats.decision_latency_ms.p99))
         yield latency
+
+        refused = self._grpc_refused() if self._grpc_refused is not None else {}
+        if refused:
+            calls = CounterMetricFamily(
+                PREFIX + "grpc_unauthenticated", "gRPC calls refused for their bearer token", labels=["reason"]
+            )
+            for reason, n in refused.items():
+                calls.add_metric([reason], n)
+            yield calls

@@ -20,6 +20,7 @@ from grpc_health.v1 import health
 from agentic_exec.method.policies import PolicyHolder, make_policy
 from agentic_exec.v1 import supervisor_pb2_grpc
 from services.grpc_serving import (
+    GrpcSecurity,
     add_standard_services,
     bind,
     format_address,
@@ -50,6 +51,8 @@ class RunningSupervisor:
     rest: Any = None
     #: The link to the trainer (None when settings.trainer is None).
     trainer_link: Any = None
+    #: TLS and token of the gRPC server; `security.refused()` counts the calls refused for their token.
+    security: GrpcSecurity | None = None
     _stopped: bool = field(default=False, repr=False)
 
     @property
@@ -76,7 +79,9 @@ def start_supervisor(settings: SupervisorSettings, holder: PolicyHolder | None =
 
     Registers the Supervisor, the standard grpc.health.v1 service (SERVING for "" and for
     "agentic_exec.v1.Supervisor") and server reflection. Raises RuntimeError when the address
-    cannot be bound, ValueError / CheckpointError for a bad policy."""
+    cannot be bound, ValueError / CheckpointError for a bad policy, ValueError when it would bind
+    beyond loopback without a credential (`TlsServerSettings.grpc_security`)."""
+    security = settings.grpc_security()  # before anything starts: a refusal leaves nothing behind
     import torch  # already imported by the policies module; here only to set its threads
 
     torch.set_num_threads(settings.torch_threads)
@@ -100,20 +105,24 @@ def start_supervisor(settings: SupervisorSettings, holder: PolicyHolder | None =
         registry.episode_sink = link.submit
     servicer = SupervisorServicer(registry)
     server = grpc.server(
-        futures.ThreadPoolExecutor(max_workers=settings.max_workers), options=server_options(settings.max_message_bytes)
+        futures.ThreadPoolExecutor(max_workers=settings.max_workers),
+        options=server_options(settings.max_message_bytes),
+        interceptors=security.interceptors(),
     )
     supervisor_pb2_grpc.add_SupervisorServicer_to_server(servicer, server)
     health_servicer = add_standard_services(server, SERVICE_NAME)
     try:
-        port = bind(server, settings.host, settings.port, settings.server_credentials())
+        port = bind(server, settings.host, settings.port, security.credentials)
         server.start()
         running = RunningSupervisor(
-            server, port, settings, registry, holder, servicer, health_servicer, trainer_link=link
+            server, port, settings, registry, holder, servicer, health_servicer, trainer_link=link, security=security
         )
         if settings.rest_port is not None:
             from services.supervisor.rest import start_rest_server
 
-            running.rest = start_rest_server(settings, registry, holder, ready=lambda: not running._stopped)
+            running.rest = start_rest_server(
+                settings, registry, holder, ready=lambda: not running._stopped, grpc_refused=security.refused
+            )
             log.info("supervisor REST API on %s", running.rest.url)
     except BaseException:  # nothing started here may outlive a failed start: the trainer link's threads too
         server.stop(0)

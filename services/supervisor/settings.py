@@ -14,6 +14,7 @@ from typing import Any
 from pydantic import Field, SecretStr, model_validator
 
 from agentic_exec.contract import ALWAYS_EXECUTE, DECISION_INTERVAL, HISTORY_LENGTH
+from services.grpc_auth import TOKEN_ENV, deployment_token
 from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, Host, TlsServerSettings, is_loopback
 
 ENV_PREFIX = "AGENTIC_EXEC_SUPERVISOR_"
@@ -62,8 +63,9 @@ class SupervisorSettings(TlsServerSettings):
     rest_port: int | None = Field(default=8052, ge=0, le=65535)
     """Port of the REST API (people and tools); 0 picks a free one; None: no REST API."""
     api_token: SecretStr | None = None
-    """Bearer token the REST API requires for changes (checkpoint loading); None: none required, allowed only while
-    the supervisor binds a loopback address. Set it through the environment (AGENTIC_EXEC_SUPERVISOR_API_TOKEN),
+    """Bearer token the REST API requires for changes (checkpoint loading); None: the deployment's
+    AGENTIC_EXEC_API_TOKEN, else none required, allowed only while the supervisor binds a loopback address. Set it
+    through the environment (AGENTIC_EXEC_API_TOKEN, or AGENTIC_EXEC_SUPERVISOR_API_TOKEN for the REST API alone),
     never on a command line."""
     checkpoint_dir: Path | None = None
     """The only directory POST /v1/policy/checkpoint loads from (a relative path in a request is relative to it);
@@ -80,7 +82,8 @@ class SupervisorSettings(TlsServerSettings):
         if self.rest_port is not None and not token and not is_loopback(self.host):
             return [
                 f"host {self.host} is reachable beyond this machine, so the REST API needs api_token: set "
-                f"{ENV_PREFIX}API_TOKEN (or bind 127.0.0.1, or serve no REST API)"
+                f"{TOKEN_ENV} (or {ENV_PREFIX}API_TOKEN for the REST API alone; or bind 127.0.0.1, or serve no "
+                "REST API)"
             ]
         return []
 
@@ -93,10 +96,13 @@ class SupervisorSettings(TlsServerSettings):
     def from_env(
         cls, environ: Mapping[str, str] | None = None, *, no_rest: bool = False, **overrides: Any
     ) -> SupervisorSettings:
-        """Settings from AGENTIC_EXEC_SUPERVISOR_* variables, then `overrides` (None values are
-        ignored, so a CLI can pass every option); `no_rest` turns the REST API off. An unknown
+        """Settings from AGENTIC_EXEC_SUPERVISOR_* variables (api_token, unless set, from
+        AGENTIC_EXEC_API_TOKEN), then `overrides` (None values are ignored, so a CLI can pass every
+        option); `no_rest` turns the REST API off. An unknown
         variable with the prefix is an error: a misspelt setting must not be silently ignored."""
         values = cls.values_from_env(ENV_PREFIX, environ)
+        if values.get("api_token") is None and (token := deployment_token(environ)):
+            values["api_token"] = token  # one token for the deployment, the REST API's too
         values.update({k: v for k, v in overrides.items() if v is not None})
         if no_rest:
             values["rest_port"] = None
