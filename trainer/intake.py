@@ -16,7 +16,10 @@ An episode is accepted whole or not at all. It is refused (and counted by reason
 - "stale": a decision's policy version is more than `max_lag` versions behind the current one
   (Sample Factory masks such samples, RLinf drops them; we drop the whole episode so that
   GAE never runs over a partial trajectory);
-- "malformed": shapes, sizes, modes, an end reason or a RESET that do not fit.
+- "malformed": shapes, sizes, non-finite values, modes, an end reason or a RESET that do not fit,
+  more decisions than `max_decisions`, or a task this trainer does not train (`task_id`). The
+  trainer answers these with INVALID_ARGUMENT (trainer/service.py): input no honest supervisor
+  sends. They are checked before anything is kept, so nothing of such an episode is learned.
 """
 
 from __future__ import annotations
@@ -28,10 +31,32 @@ import numpy as np
 
 from agentic_exec.contract import N_MODES, EndReason
 from agentic_exec.method.rewards import Outcome, RewardConfig, TimeoutRule, episode_outcome, episode_rewards
+from agentic_exec.suites import TaskSelectionError, parse_task_range
 from agentic_exec.tensor import TensorError, decode_tensor
 from agentic_exec.v1 import trainer_pb2
 
 REASONS = ("duplicate", "generation", "stale", "malformed")
+#: Longest worker id accepted: the intake remembers every worker's last sequence number.
+MAX_WORKER_ID = 256
+
+
+def task_filter(task_id: str):
+    """A predicate on an episode's task id for a trainer of `task_id`: "" takes every task;
+    "<suite>/<tasks>" (tasks as `parse_task_range` reads them) those tasks of that suite; any
+    other text only itself."""
+    if not task_id:
+        return lambda _task: True
+    suite, _, selection = task_id.partition("/")
+    try:
+        indices = set(parse_task_range(selection, n_tasks=10_000))
+    except TaskSelectionError:
+        return lambda task: task == task_id
+
+    def accepts(task: str) -> bool:
+        other, _, index = task.partition("/")
+        return other == suite and index.isdigit() and int(index) in indices
+
+    return accepts
 
 
 @dataclass
@@ -75,14 +100,19 @@ def decode_episode(
     privileged_dim: int,
     rewards: RewardConfig,
     timeout: TimeoutRule,
+    max_decisions: int = 4096,
 ) -> Episode:
     """Arrays of a TrainingEpisode, with its outcome and rewards as `rewards` and `timeout` make
     them; EpisodeRefused("malformed") when anything does not fit."""
     try:
-        if not message.worker_id:
-            raise ValueError("worker_id is empty")
+        if not message.worker_id or len(message.worker_id) > MAX_WORKER_ID:
+            raise ValueError(f"worker_id is empty or longer than {MAX_WORKER_ID} characters")
         if not message.decisions:
             raise ValueError("no decisions")
+        if len(message.decisions) > max_decisions:
+            raise ValueError(f"{len(message.decisions)} decisions, more than {max_decisions}")
+        if message.steps < 0 or not 0 <= message.recovery_steps <= message.steps:
+            raise ValueError(f"steps {message.steps}, recovery_steps {message.recovery_steps}")
         if message.reason not in tuple(EndReason):
             raise ValueError(f"reason {message.reason!r} is not one of {', '.join(EndReason)}")
         obs = np.stack(
@@ -112,7 +142,7 @@ def decode_episode(
         outcome = episode_outcome(message.reason, message.success, int(modes[-1]), timeout)
         scored = episode_rewards(modes, outcome, rewards)  # ValueError for a RESET that does not fit
     except (TensorError, ValueError) as exc:
-        raise EpisodeRefused("malformed", f"episode {message.episode_id!r}: {exc}") from None
+        raise EpisodeRefused("malformed", f"episode {message.episode_id[:100]!r}: {exc}") from None
     return Episode(
         worker_id=message.worker_id,
         sequence=int(message.sequence),
@@ -141,7 +171,9 @@ class EpisodeIntake:
     `last_sequence` (worker id -> last sequence accepted) refuses duplicates; `consumed` (worker id
     -> last sequence an update used) is what a checkpoint saves, so a restarted trainer starts from
     it and never counts an episode twice (episodes accepted but not yet used when it died are
-    lost, never doubled). `rewards` and `timeout` are the trainer's (`decode_episode`)."""
+    lost, never doubled). `rewards` and `timeout` are the trainer's (`decode_episode`); an episode
+    of a task `task_id` does not name (`task_filter`) or of more than `max_decisions` decisions is
+    malformed."""
 
     def __init__(
         self,
@@ -151,8 +183,11 @@ class EpisodeIntake:
         timeout: TimeoutRule,
         max_lag: int = 2,
         last_sequence: dict | None = None,
+        task_id: str = "",
+        max_decisions: int = 4096,
     ):
         self.obs_dim, self.privileged_dim, self.max_lag = obs_dim, privileged_dim, max_lag
+        self.task_id, self.max_decisions, self._task_ok = task_id, max_decisions, task_filter(task_id)
         self.rewards, self.timeout = rewards, timeout
         self.last_sequence: dict[str, int] = dict(last_sequence or {})
         self.consumed: dict[str, int] = dict(last_sequence or {})
@@ -163,6 +198,12 @@ class EpisodeIntake:
     def submit(self, message: trainer_pb2.TrainingEpisode, generation: int, version: int) -> Episode:
         """Accept `message` for the current (generation, version); raises EpisodeRefused."""
         try:
+            if len(message.decisions) > self.max_decisions or not self._task_ok(message.task_id):
+                raise EpisodeRefused(
+                    "malformed",
+                    f"episode of task {message.task_id[:100]!r} with {len(message.decisions)} decisions "
+                    f"(this trainer: task {self.task_id!r}, at most {self.max_decisions})",
+                )
             with self._lock:  # cheapest check first: a retried submission is the common refusal
                 last = self.last_sequence.get(message.worker_id, -1)
             if message.worker_id and message.sequence <= last:
@@ -172,7 +213,9 @@ class EpisodeIntake:
             oldest = min((d.policy_version for d in message.decisions), default=version)
             if version - oldest > self.max_lag:
                 raise EpisodeRefused("stale", f"version {oldest} is {version - oldest} behind {version}")
-            episode = decode_episode(message, self.obs_dim, self.privileged_dim, self.rewards, self.timeout)
+            episode = decode_episode(
+                message, self.obs_dim, self.privileged_dim, self.rewards, self.timeout, self.max_decisions
+            )
             with self._lock:
                 last = self.last_sequence.get(episode.worker_id, -1)
                 if episode.sequence <= last:

@@ -17,7 +17,14 @@ import grpc
 from grpc_health.v1 import health
 
 from agentic_exec.v1 import trainer_pb2_grpc
-from services.grpc_serving import add_standard_services, bind, format_address, run_until_signal, server_options
+from services.grpc_serving import (
+    GrpcSecurity,
+    add_standard_services,
+    bind,
+    format_address,
+    run_until_signal,
+    server_options,
+)
 from trainer.intake import EpisodeIntake
 from trainer.learner import Learner
 from trainer.service import SERVICE_NAME, TrainerCore, TrainerServicer
@@ -34,6 +41,8 @@ class RunningTrainer:
     core: TrainerCore
     health: health.HealthServicer
     thread: threading.Thread
+    #: TLS and token of the server; `security.refused()` counts the calls refused for their token.
+    security: GrpcSecurity | None = None
     _stopped: bool = field(default=False, repr=False)
 
     @property
@@ -53,7 +62,9 @@ class RunningTrainer:
 
 
 def start_trainer(settings: TrainerSettings) -> RunningTrainer:
-    """Build the learner (resuming when a checkpoint exists), publish, bind and start."""
+    """Build the learner (resuming when a checkpoint exists), publish, bind and start. ValueError
+    when it would bind beyond loopback without a credential (`TlsServerSettings.grpc_security`)."""
+    security = settings.grpc_security()  # before anything starts: a refusal leaves nothing behind
     import torch
 
     torch.set_num_threads(1)  # batch-sized MLPs: threads only fight the simulation workers
@@ -65,19 +76,25 @@ def start_trainer(settings: TrainerSettings) -> RunningTrainer:
         settings.timeout,
         settings.max_lag,
         learner.state.consumed,
+        task_id=settings.task_id,
+        max_decisions=settings.max_episode_decisions,
     )
     intake.dropped.update({k: v for k, v in learner.state.dropped.items() if k in intake.dropped})
     core = TrainerCore(learner, intake)
     core.publish()  # before any episode is accepted: supervisors must act with this generation
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=settings.max_workers), options=server_options())
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=settings.max_workers),
+        options=server_options(settings.max_message_bytes),
+        interceptors=security.interceptors(),
+    )
     trainer_pb2_grpc.add_TrainerServicer_to_server(TrainerServicer(core), server)
     health_servicer = add_standard_services(server, SERVICE_NAME)
-    port = bind(server, settings.host, settings.port, settings.server_credentials())
+    port = bind(server, settings.host, settings.port, security.credentials)
     server.start()
     core.ready = True
     thread = threading.Thread(target=core.run_updates, name="trainer-updates", daemon=True)
     thread.start()
-    running = RunningTrainer(server, port, settings, core, health_servicer, thread)
+    running = RunningTrainer(server, port, settings, core, health_servicer, thread, security)
     log.info(
         "trainer listening on %s (generation %d, version %d%s)",
         running.address,

@@ -108,7 +108,9 @@ class TrainerServicer(trainer_pb2_grpc.TrainerServicer):
         try:
             self.core.intake.submit(request, learner.generation, learner.version)
         except EpisodeRefused as exc:
-            log.info("episode %s refused: %s", request.episode_id, exc)
+            log.info("episode %.100r refused: %s", request.episode_id, exc)
+            if exc.reason == "malformed":  # input no honest supervisor sends: a protocol error, not a reply
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc)[:1000])
             reply.reason = exc.reason
             return reply
         reply.accepted, reply.reason = True, "ok"

@@ -14,7 +14,7 @@ from pydantic import Field, model_validator
 
 from agentic_exec.contract import DECISION_INTERVAL, HIDDEN_SIZES, HISTORY_LENGTH
 from agentic_exec.method.rewards import TimeoutRule
-from services.grpc_serving import Host, TlsServerSettings
+from services.grpc_serving import DEFAULT_MAX_MESSAGE_BYTES, Host, TlsServerSettings
 
 ENV_PREFIX = "AGENTIC_EXEC_TRAINER_"
 DEFAULT_PORT = 50053
@@ -53,7 +53,14 @@ class TrainerSettings(TlsServerSettings):
     log_dir: Path | None = None
     """TensorBoard event files; None: no TensorBoard logs."""
     task_id: str = ""
-    """The task this policy is for (one agentic policy per task), recorded in checkpoints."""
+    """The task this policy is for (one agentic policy per task), recorded in checkpoints: "<suite>/<tasks>" (tasks as
+    --tasks takes them, e.g. libero_spatial/0 or libero_spatial/0-9); an episode of another task is refused. "":
+    episodes of any task are taken."""
+    max_episode_decisions: int = Field(default=4096, ge=1)
+    """Decisions an episode may hold; a longer one is refused as malformed (a LIBERO episode holds at most a few
+    hundred)."""
+    max_message_bytes: int = Field(default=DEFAULT_MAX_MESSAGE_BYTES, ge=1024 * 1024)
+    """Largest message accepted or sent, bytes (a policy checkpoint goes out in one message)."""
     max_workers: int = Field(default=16, ge=2)
     """Threads serving calls (each policy watcher holds one)."""
     grace_s: float = Field(default=2.0, ge=0.0)

@@ -128,6 +128,10 @@ class TrainerLink:
                         time.sleep(delay)
                         delay = min(delay * 2, 2.0)
                         continue
+                    if exc.code() == grpc.StatusCode.INVALID_ARGUMENT:  # the trainer's "malformed"
+                        self.refused["malformed"] = self.refused.get("malformed", 0) + 1
+                        log.warning("trainer refused episode %s as malformed: %s", message.episode_id, exc.details())
+                        break
                     self.lost += 1
                     log.error("episode %s not delivered: %s: %s", message.episode_id, exc.code().name, exc.details())
                     break
