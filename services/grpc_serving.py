@@ -224,6 +224,65 @@ def open_channel(target: str, options: list, environ: Mapping[str, str] | None =
     return with_token(grpc.secure_channel(target, credentials, options=options), token)
 
 
+class RequestDecoding(grpc.ServerInterceptor):
+    """Parses every request inside its handler instead of in grpcio, so that a message that does
+    not parse is answered INVALID_ARGUMENT ("... does not parse") without a logged traceback, and
+    ends a request stream as if the client had closed it. (grpcio 1.86 answers INTERNAL and, for
+    a request stream, leaves the call open in its core: the server's stop() then never returns,
+    so one corrupt message from anyone would hang every later shutdown.)"""
+
+    def intercept_service(self, continuation, handler_call_details):
+        handler = continuation(handler_call_details)
+        if handler is None or handler.request_deserializer is None:
+            return handler
+        parse, name = handler.request_deserializer, handler_call_details.method
+
+        def refuse(context: grpc.ServicerContext) -> None:
+            context.set_code(grpc.StatusCode.INVALID_ARGUMENT)
+            context.set_details(f"a request message of {name} does not parse")
+
+        def parsed(raw, context):
+            for data in raw:
+                try:
+                    request = parse(data)
+                except Exception:  # DecodeError, or anything a broken message makes protobuf raise
+                    refuse(context)
+                    return
+                yield request
+
+        def one(data, context):
+            try:
+                return parse(data)
+            except Exception:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"a request message of {name} does not parse")
+
+        serialize = handler.response_serializer
+        if handler.request_streaming and handler.response_streaming:
+            behavior = handler.stream_stream
+            return grpc.stream_stream_rpc_method_handler(lambda r, c: behavior(parsed(r, c), c), None, serialize)
+        if handler.request_streaming:
+            behavior = handler.stream_unary
+            return grpc.stream_unary_rpc_method_handler(lambda r, c: behavior(parsed(r, c), c), None, serialize)
+        if handler.response_streaming:
+            behavior = handler.unary_stream
+            return grpc.unary_stream_rpc_method_handler(lambda r, c: behavior(one(r, c), c), None, serialize)
+        behavior = handler.unary_unary
+        return grpc.unary_unary_rpc_method_handler(lambda r, c: behavior(one(r, c), c), None, serialize)
+
+
+def new_server(max_workers: int, max_message_bytes: int, security: GrpcSecurity) -> grpc.Server:
+    """A thread-pool gRPC server with the message-size limits (`server_options`), the token check
+    of `security` (first: a stranger's call is refused before anything reads it) and
+    `RequestDecoding`."""
+    from concurrent import futures
+
+    return grpc.server(
+        futures.ThreadPoolExecutor(max_workers=max_workers),
+        options=server_options(max_message_bytes),
+        interceptors=[*security.interceptors(), RequestDecoding()],
+    )
+
+
 def bind(server: grpc.Server, host: str, port: int, credentials: grpc.ServerCredentials | None = None) -> int:
     """Bind host:port (0: a free port), with TLS when `credentials` are given, and return the
     port bound; RuntimeError when it cannot."""

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import threading
-from concurrent import futures
 from dataclasses import dataclass, field
 
 import grpc
@@ -22,8 +21,8 @@ from services.grpc_serving import (
     add_standard_services,
     bind,
     format_address,
+    new_server,
     run_until_signal,
-    server_options,
 )
 from trainer.intake import EpisodeIntake
 from trainer.learner import Learner
@@ -82,11 +81,7 @@ def start_trainer(settings: TrainerSettings) -> RunningTrainer:
     intake.dropped.update({k: v for k, v in learner.state.dropped.items() if k in intake.dropped})
     core = TrainerCore(learner, intake)
     core.publish()  # before any episode is accepted: supervisors must act with this generation
-    server = grpc.server(
-        futures.ThreadPoolExecutor(max_workers=settings.max_workers),
-        options=server_options(settings.max_message_bytes),
-        interceptors=security.interceptors(),
-    )
+    server = new_server(settings.max_workers, settings.max_message_bytes, security)
     trainer_pb2_grpc.add_TrainerServicer_to_server(TrainerServicer(core), server)
     health_servicer = add_standard_services(server, SERVICE_NAME)
     port = bind(server, settings.host, settings.port, security.credentials)

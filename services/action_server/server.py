@@ -8,7 +8,6 @@ NOT_SERVING on the health service, drains in-flight calls for `grace_s` and clos
 from __future__ import annotations
 
 import logging
-from concurrent import futures
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,6 +26,7 @@ from services.grpc_serving import (
     add_standard_services,
     bind,
     format_address,
+    new_server,
     run_until_signal,
     server_options,
 )
@@ -118,11 +118,7 @@ def start_server(cfg: ServerConfig, backend: PolicyBackend | None = None) -> Run
     backend = backend_from_config(cfg) if backend is None else backend
     try:
         servicer = ActionServerServicer(backend, max_episodes=cfg.max_episodes)
-        server = grpc.server(
-            futures.ThreadPoolExecutor(max_workers=cfg.max_workers),
-            options=cfg.grpc_options(),
-            interceptors=security.interceptors(),
-        )
+        server = new_server(cfg.max_workers, cfg.max_message_bytes, security)
         action_server_pb2_grpc.add_ActionServerServicer_to_server(servicer, server)
         health_servicer = add_standard_services(server, SERVICE_NAME)
         port = bind(server, cfg.host, cfg.port, security.credentials)

@@ -10,7 +10,6 @@ SIGINT, reports NOT_SERVING, and lets open streams finish for `grace_s`.
 from __future__ import annotations
 
 import logging
-from concurrent import futures
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -24,8 +23,8 @@ from services.grpc_serving import (
     add_standard_services,
     bind,
     format_address,
+    new_server,
     run_until_signal,
-    server_options,
 )
 from services.supervisor.servicer import SERVICE_NAME, SupervisorServicer
 from services.supervisor.sessions import SessionRegistry
@@ -104,11 +103,7 @@ def start_supervisor(settings: SupervisorSettings, holder: PolicyHolder | None =
             raise RuntimeError(f"no policy from trainer {settings.trainer} within {settings.trainer_wait_s} s")
         registry.episode_sink = link.submit
     servicer = SupervisorServicer(registry)
-    server = grpc.server(
-        futures.ThreadPoolExecutor(max_workers=settings.max_workers),
-        options=server_options(settings.max_message_bytes),
-        interceptors=security.interceptors(),
-    )
+    server = new_server(settings.max_workers, settings.max_message_bytes, security)
     supervisor_pb2_grpc.add_SupervisorServicer_to_server(servicer, server)
     health_servicer = add_standard_services(server, SERVICE_NAME)
     try:
