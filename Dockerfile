@@ -29,9 +29,18 @@ COPY sim_worker ./sim_worker
 COPY trainer ./trainer
 COPY experiments ./experiments
 COPY deploy ./deploy
-RUN pip install ".[sim]" && python -m sim_worker.warmup
+RUN pip install ".[sim]"
 
-# The named volumes of docker-compose.yml mount here.
-RUN mkdir -p runs references checkpoints
+# The services run as an unprivileged user: a compromised service holds no root in its container,
+# and the code (root-owned) is read-only to it. The named volumes of docker-compose.yml mount on
+# the directories below; a new named volume takes over their owner, so the user can write them.
+RUN useradd --uid 10001 --user-group --create-home agentic \
+ && mkdir -p runs references checkpoints \
+ && chown agentic:agentic runs references checkpoints
+USER agentic
+# robosuite's numba cache: site-packages is not the user's to write, so the cache lives in its home,
+# filled here, as that user, once.
+ENV NUMBA_CACHE_DIR=/home/agentic/.cache/numba
+RUN python -m sim_worker.warmup
 ENTRYPOINT ["agentic-exec"]
 CMD ["--help"]

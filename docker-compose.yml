@@ -31,8 +31,8 @@ services:
       timeout: 10s
       retries: 12
       start_period: 60s
-    ports:
-    - 50051:50051
+    environment:
+      AGENTIC_EXEC_API_TOKEN: ${API_TOKEN:?set API_TOKEN, the token of every gRPC and REST call in this deployment}
     restart: unless-stopped
     stop_grace_period: 30s
   trainer:
@@ -68,6 +68,8 @@ services:
       start_period: 60s
     volumes:
     - checkpoints:/app/checkpoints
+    environment:
+      AGENTIC_EXEC_API_TOKEN: ${API_TOKEN:?set API_TOKEN, the token of every gRPC and REST call in this deployment}
     restart: unless-stopped
     stop_grace_period: 30s
   supervisor:
@@ -109,13 +111,12 @@ services:
       trainer:
         condition: service_healthy
     ports:
-    - 50052:50052
     - 8052:8052
     volumes:
     - references:/app/references
     - checkpoints:/app/checkpoints
     environment:
-      AGENTIC_EXEC_SUPERVISOR_API_TOKEN: ${API_TOKEN:?set API_TOKEN for the supervisor's REST API}
+      AGENTIC_EXEC_API_TOKEN: ${API_TOKEN:?set API_TOKEN, the token of every gRPC and REST call in this deployment}
     restart: unless-stopped
     stop_grace_period: 30s
   sim-worker:
@@ -145,6 +146,8 @@ services:
         condition: service_healthy
     volumes:
     - runs:/app/runs
+    environment:
+      AGENTIC_EXEC_API_TOKEN: ${API_TOKEN:?set API_TOKEN, the token of every gRPC and REST call in this deployment}
     deploy:
       replicas: ${WORKERS:-2}
     restart: unless-stopped

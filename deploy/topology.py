@@ -25,6 +25,13 @@ TRAINER_SERVICE = "agentic_exec.v1.Trainer"
 #: Named volumes and where every container mounts them (the image's working directory is /app).
 VOLUMES = {"runs": "/app/runs", "references": "/app/references", "checkpoints": "/app/checkpoints"}
 
+#: Beyond loopback, every service requires the deployment's token and every client sends it
+#: (services.grpc_auth; the supervisor's REST API takes the same one); compose refuses to start
+#: without API_TOKEN.
+TOKEN_ENVIRONMENT = {
+    "AGENTIC_EXEC_API_TOKEN": "${API_TOKEN:?set API_TOKEN, the token of every gRPC and REST call in this deployment}"
+}
+
 
 class TopologyConfig(Config):
     """What to deploy."""
@@ -46,6 +53,9 @@ class TopologyConfig(Config):
     privileged_dim: int | None = None
     """Size of the trainer's critic input (the workers' privileged vector); None: derived from the task, as
     `agentic-exec train` does (sim_worker.env.critic_dim; builds the task's env once)."""
+    publish_grpc: bool = False
+    """Also publish the gRPC ports of the action server and the supervisor on the host (compose `ports`), for
+    workers outside the compose network; off: only the supervisor's REST API and live page are published."""
 
     def check(self) -> list[str]:
         problems = [f"workers must be >= 1, got {self.workers}"] if self.workers < 1 else []
@@ -114,13 +124,15 @@ class Service:
 def services(cfg: TopologyConfig, where: Placement) -> list[Service]:
     """The services in start order (each after the ones it depends on)."""
     p = where.ports
+    env = dict(TOKEN_ENVIRONMENT) if where.bind != "127.0.0.1" else {}
     out = []
     out.append(
         Service(
             "action-server",
             ("serve", "--backend", cfg.backend, "--host", where.bind, "--port", str(p["action-server"])),
             probe=("health", f"127.0.0.1:{p['action-server']}", "--service", ACTION_SERVER_SERVICE),
-            published=(p["action-server"],),
+            published=(p["action-server"],) if cfg.publish_grpc else (),
+            environment=dict(env),
         )
     )
     supervise = [
@@ -136,12 +148,6 @@ def services(cfg: TopologyConfig, where: Placement) -> list[Service]:
         "--checkpoint-dir",
         "checkpoints",
     ]
-    supervisor_env = {}
-    if where.bind != "127.0.0.1":
-        # Beyond loopback the REST API needs a token; compose refuses to start without one.
-        supervisor_env["AGENTIC_EXEC_SUPERVISOR_API_TOKEN"] = (
-            "${API_TOKEN:?set API_TOKEN for the supervisor's REST API}"
-        )
     depends = ()
     if cfg.training:
         out.append(
@@ -163,6 +169,7 @@ def services(cfg: TopologyConfig, where: Placement) -> list[Service]:
                 ),
                 probe=("health", f"127.0.0.1:{p['trainer']}", "--service", TRAINER_SERVICE),
                 volumes=("checkpoints",),
+                environment=dict(env),
             )
         )
         supervise += ["--policy", ALWAYS_EXECUTE, "--trainer", where.address("trainer")]
@@ -175,9 +182,10 @@ def services(cfg: TopologyConfig, where: Placement) -> list[Service]:
             tuple(supervise),
             probe=("health", f"127.0.0.1:{p['supervisor']}", "--service", SUPERVISOR_SERVICE),
             depends_on=depends,
-            published=(p["supervisor"], p["supervisor-rest"]),
+            # The REST API and live page, for people; the gRPC port only when asked.
+            published=((p["supervisor"],) if cfg.publish_grpc else ()) + (p["supervisor-rest"],),
             volumes=("references", "checkpoints"),
-            environment=supervisor_env,
+            environment=dict(env),
         )
     )
     worker = [
@@ -203,6 +211,7 @@ def services(cfg: TopologyConfig, where: Placement) -> list[Service]:
             tuple(worker),
             depends_on=("action-server", "supervisor"),
             volumes=("runs",),
+            environment=dict(env),
             replicated=True,
         )
     )

@@ -7,6 +7,10 @@ stopped). A service that exits is started again, like compose's `restart: unless
 its peers reconnect on their own. Ctrl-C (or SIGTERM) stops everything -- workers first, then
 the services they use -- and exits 0. Each service's log goes to <logs>/<service>.log.
 
+The services bind 127.0.0.1, where no token is required; with API_TOKEN (or
+AGENTIC_EXEC_API_TOKEN) set, every service requires it and every client sends it, as under
+docker compose.
+
 `--write-compose PATH` writes docker-compose.yml from the same topology instead;
 `--check-compose PATH` exits 1 when the file differs from it.
 """
@@ -80,8 +84,11 @@ def _status(unit: _Running, state: str, detail: str = "") -> None:
 
 def _spawn(unit: _Running) -> None:
     from agentic_exec.processes import ROOT
+    from services.grpc_auth import TOKEN_ENV
 
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    if os.environ.get("API_TOKEN") and not os.environ.get(TOKEN_ENV):
+        env[TOKEN_ENV] = os.environ["API_TOKEN"]  # the deployment's token, as compose passes it
     log = unit.log.open("a")
     # A session of its own: Ctrl-C reaches `up` only, which stops the services in order.
     unit.proc = subprocess.Popen(

@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from agentic_exec.cli import build_parser, main
-from deploy.topology import COMPOSE, Placement, TopologyConfig, compose_dict, services
+from deploy.topology import COMPOSE, TOKEN_ENVIRONMENT, Placement, TopologyConfig, compose_dict, services
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -50,8 +50,18 @@ def test_compose_shape_workers_scale_and_wait_for_healthy_peers():
     assert set(compose["volumes"]) == {"runs", "references", "checkpoints"}
     images = {s["image"] for s in svcs.values()}
     assert len(images) == 1 and all(s["build"]["context"] == "." for s in svcs.values())
-    # Beyond loopback the supervisor's REST API needs a token: compose refuses to start without one.
-    assert "API_TOKEN:?" in svcs["supervisor"]["environment"]["AGENTIC_EXEC_SUPERVISOR_API_TOKEN"]
+    # One token for the deployment, required by every server and sent by every client (workers too):
+    # compose refuses to start without API_TOKEN.
+    for name, service in svcs.items():
+        assert service["environment"] == {"AGENTIC_EXEC_API_TOKEN": TOKEN_ENVIRONMENT["AGENTIC_EXEC_API_TOKEN"]}
+        assert "${API_TOKEN:?" in service["environment"]["AGENTIC_EXEC_API_TOKEN"], name
+    # Only the supervisor's REST API and live page reach the host; the gRPC ports stay on the compose network.
+    assert {name: s.get("ports") for name, s in svcs.items() if "ports" in s} == {"supervisor": ["8052:8052"]}
+    published = compose_dict(TopologyConfig(publish_grpc=True))["services"]
+    assert published["action-server"]["ports"] == ["50051:50051"]
+    assert published["supervisor"]["ports"] == ["50052:50052", "8052:8052"]
+    # Local processes bind loopback: no token needed (one set in the environment is still used).
+    assert all(not svc.environment for svc in services(TopologyConfig(), Placement()))
 
 
 def test_check_compose_tells_a_drifted_file(tmp_path, capsys):
@@ -107,3 +117,11 @@ def test_tasks_whose_critic_inputs_differ_need_one_topology_each(monkeypatch, ca
     assert "deploy one topology per task" in capsys.readouterr().err
     monkeypatch.setattr(sim_worker.env, "critic_dim", lambda suite, task: 7)
     assert TopologyConfig(tasks="0-1").critic_dim() == 7
+
+
+def test_the_image_runs_as_an_unprivileged_user():
+    lines = [line.split() for line in (ROOT / "Dockerfile").read_text().splitlines() if line and line[0].isupper()]
+    users = [words[1] for words in lines if words[0] == "USER"]
+    assert users and users[-1] not in ("root", "0"), users
+    entry = next(i for i, words in enumerate(lines) if words[0] == "ENTRYPOINT")
+    assert max(i for i, words in enumerate(lines) if words[0] == "USER") < entry
