@@ -42,8 +42,8 @@ MAX_WORKER_ID = 256
 
 def task_filter(task_id: str):
     """A predicate on an episode's task id for a trainer of `task_id`: "" takes every task;
-    "<suite>/<tasks>" (tasks as `parse_task_range` reads them) those tasks of that suite; any
-    other text only itself."""
+    "<suite>/<tasks>" (tasks as `parse_task_range` reads them; "all": every task of the suite)
+    those tasks of that suite; any other text only itself."""
     if not task_id:
         return lambda _task: True
     suite, _, selection = task_id.partition("/")

@@ -11,7 +11,7 @@ import pytest
 from agentic_exec.method.rewards import Outcome, RewardConfig, episode_rewards
 from agentic_exec.tensor import encode_tensor
 from agentic_exec.v1 import trainer_pb2
-from trainer.intake import EpisodeIntake, EpisodeRefused
+from trainer.intake import MAX_WORKER_ID, EpisodeIntake, EpisodeRefused, task_filter
 
 D, P = 500, 3
 
@@ -110,6 +110,33 @@ def test_malformed_episodes_are_refused_whole(bad):
     with pytest.raises(EpisodeRefused) as info:
         intake.submit(episode(**bad), 1, 0)
     assert info.value.reason == "malformed" and intake.pending_decisions() == 0 and intake.last_sequence == {}
+
+
+def test_episodes_of_other_tasks_or_absurd_sizes_are_malformed():
+    intake = make_intake(task_id="libero_spatial/0-2", max_decisions=8)
+    accepted = episode(n=3)
+    accepted.task_id = "libero_spatial/2"
+    intake.submit(accepted, 1, 0)
+    for task in ("libero_spatial/3", "libero_object/0", "libero_spatial/", "libero_spatial/x", ""):
+        other = episode(seq=1)
+        other.task_id = task
+        with pytest.raises(EpisodeRefused, match="malformed"):
+            intake.submit(other, 1, 0)
+    long, steps, worker = episode(seq=1, n=9), episode(seq=1), episode(worker="w" * (MAX_WORKER_ID + 1))
+    steps.recovery_steps = steps.steps + 1
+    for bad in (long, steps, worker):
+        bad.task_id = "libero_spatial/0"
+        with pytest.raises(EpisodeRefused, match="malformed"):
+            intake.submit(bad, 1, 0)
+    assert intake.dropped["malformed"] == 8 and intake.pending_decisions() == 3
+
+
+def test_task_filter():
+    assert task_filter("")("anything") and task_filter("t/0")("t/0") and not task_filter("t/0")("t/1")
+    assert task_filter("custom task")("custom task") and not task_filter("custom task")("libero_spatial/0")
+    spatial = task_filter("libero_spatial/all")  # every task of the suite, however many it has
+    assert spatial("libero_spatial/9") and spatial("libero_spatial/89") and not spatial("libero_goal/0")
+    assert not spatial("libero_spatial/-1") and not spatial("libero_spatial/1/2")
 
 
 def test_take_waits_for_a_full_batch():
