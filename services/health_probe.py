@@ -3,7 +3,9 @@
 
 Exit status 0 when the service answers SERVING, 1 otherwise (NOT_SERVING, unknown service,
 unreachable within --timeout), 2 for bad arguments. TLS as every client: AGENTIC_EXEC_TLS_CA
-(and _CERT/_KEY for mutual TLS) from the environment, or --tls-ca/--tls-cert/--tls-key.
+(and _CERT/_KEY for mutual TLS) from the environment, or --tls-ca/--tls-cert/--tls-key. The
+health service needs no token (services.grpc_auth: orchestrator probes have no secret); the
+probe sends AGENTIC_EXEC_API_TOKEN all the same when it is set, as every client does.
 """
 
 from __future__ import annotations
