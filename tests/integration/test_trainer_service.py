@@ -120,6 +120,9 @@ def test_a_killed_trainer_resumes_with_a_new_generation_and_counts_no_episode_tw
         link = SupervisorLink(f"127.0.0.1:{supervisor.port}", worker_id="worker-k")
         client = TrainerClient(address)
         _train_until(link, client, 2)
+        # The status shows version 2 as soon as the update ends, a moment before its checkpoint is
+        # renamed into place; on a loaded machine that moment is long enough for the kill to land in it.
+        _wait(lambda: (tmp_path / "ckpt" / "v000002").is_dir(), what="the checkpoint of version 2")
         proc.send_signal(signal.SIGKILL)  # mid-training: no drain, no final checkpoint
         proc.wait(timeout=10)
     newest = sorted((tmp_path / "ckpt").glob("v[0-9]*"))[-1]
