@@ -16,6 +16,7 @@ from __future__ import annotations
 import threading
 from abc import ABC, abstractmethod
 from collections import OrderedDict
+from collections.abc import Sequence
 from typing import Generic, TypeVar
 
 import numpy as np
@@ -37,7 +38,17 @@ class PolicyBackend(ABC):
     called before `infer` sees that episode; `infer(obs)` returns float32 actions of shape
     [metadata.chunk_size, metadata.action_dim]. Implementations raise BackendError for an
     input they refuse. Calls for different episodes may arrive from several threads.
+
+    Batching (optional): `infer_batch(observations)` answers several observations, of
+    different episodes, in one call; a backend with a batched path overrides it and sets
+    `max_batch` to the batch size worth gathering. The default answers them one by one with
+    `infer`, and `max_batch = 1` tells the action server not to batch (it then calls `infer`
+    directly, as without batching).
     """
+
+    #: Requests worth answering in one `infer_batch` call; the action server's default batch size
+    #: (`--max-batch 0`). 1: no batched path, so the server does not batch unless told to.
+    max_batch: int = 1
 
     @abstractmethod
     def metadata(self) -> BackendMetadata: ...
@@ -47,6 +58,19 @@ class PolicyBackend(ABC):
 
     @abstractmethod
     def infer(self, obs: Observation) -> np.ndarray: ...
+
+    def infer_batch(self, observations: Sequence[Observation]) -> list[np.ndarray | Exception]:
+        """One entry per observation, in order: its actions (as `infer` returns them) or the
+        exception it failed with (BackendError for an input refused), so one bad request fails
+        alone. An episode's result must not depend on which other episodes share the call.
+        Raises only when the whole call fails. Default: `infer` for each, one by one."""
+        out: list[np.ndarray | Exception] = []
+        for obs in observations:
+            try:
+                out.append(self.infer(obs))
+            except Exception as exc:  # each request's failure is its own reply
+                out.append(exc)
+        return out
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release resources; called once by the owner when done."""

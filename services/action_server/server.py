@@ -18,6 +18,7 @@ from pydantic import Field
 
 from agentic_exec.v1 import action_server_pb2_grpc
 from services.action_server.backend import BackendError, PolicyBackend, create_backend
+from services.action_server.batcher import Batcher
 from services.action_server.servicer import SERVICE_NAME, ActionServerServicer
 from services.grpc_serving import (
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -54,9 +55,20 @@ class ServerConfig(TlsServerSettings):
     """Seconds in-flight calls get to finish on shutdown before they are cancelled."""
     max_episodes: int = Field(default=4096, ge=1)
     """Episodes remembered between Reset and Infer (least recently used evicted first)."""
+    max_batch: int = Field(default=0, ge=0, le=1024)
+    """Infer requests (from any streams and unary calls) answered by one batched backend call; 1: no batching,
+    each call alone; 0: the backend's own choice (8 for the Diffusion Policy, 1 for backends without a batched
+    path: the scripted expert, the adapters)."""
+    batch_wait_ms: float = Field(default=2.0, ge=0.0, le=1000.0)
+    """Longest a batch waits for more requests after its first, milliseconds (it closes earlier once full, or
+    once every open stream has a request in it)."""
 
     def grpc_options(self) -> list[tuple[str, int]]:
         return server_options(self.max_message_bytes)
+
+    def batch_size(self, backend: PolicyBackend) -> int:
+        """The batch size to serve `backend` with: max_batch, or for 0 the backend's own."""
+        return self.max_batch or max(1, int(getattr(backend, "max_batch", 1)))
 
 
 def backend_from_config(cfg: ServerConfig) -> PolicyBackend:
@@ -80,6 +92,7 @@ class RunningServer:
     backend: PolicyBackend
     servicer: ActionServerServicer
     health: health.HealthServicer
+    batcher: Batcher | None = None
     _stopped: bool = field(default=False, repr=False)
 
     @property
@@ -95,6 +108,8 @@ class RunningServer:
         # Health first, so load balancers and wait_ready() stop sending work here.
         self.health.enter_graceful_shutdown()
         self.server.stop(self.config.grace_s if grace_s is None else grace_s).wait()
+        if self.batcher is not None:
+            self.batcher.close()
         try:
             self.backend.close()
         except Exception:
@@ -111,25 +126,31 @@ def start_server(cfg: ServerConfig, backend: PolicyBackend | None = None) -> Run
     """
     owns_backend = backend is None
     backend = backend_from_config(cfg) if backend is None else backend
+    batch_size, batcher = cfg.batch_size(backend), None
     try:
-        servicer = ActionServerServicer(backend, max_episodes=cfg.max_episodes)
+        if batch_size > 1:
+            batcher = Batcher(backend, batch_size, cfg.batch_wait_ms / 1000.0)
+        servicer = ActionServerServicer(backend, max_episodes=cfg.max_episodes, batcher=batcher)
         server = grpc.server(futures.ThreadPoolExecutor(max_workers=cfg.max_workers), options=cfg.grpc_options())
         action_server_pb2_grpc.add_ActionServerServicer_to_server(servicer, server)
         health_servicer = add_standard_services(server, SERVICE_NAME)
         port = bind(server, cfg.host, cfg.port, cfg.server_credentials())
         server.start()
     except BaseException:
+        if batcher is not None:
+            batcher.close()
         if owns_backend:
             backend.close()
         raise
-    running = RunningServer(server, port, cfg, backend, servicer, health_servicer)
+    running = RunningServer(server, port, cfg, backend, servicer, health_servicer, batcher)
     meta = servicer.meta
     log.info(
-        "action server listening on %s (backend=%s version=%s cameras=%s)",
+        "action server listening on %s (backend=%s version=%s cameras=%s batching=%s)",
         running.address,
         meta.backend,
         meta.version,
         ",".join(meta.cameras) or "none",
+        f"up to {batch_size}, wait {cfg.batch_wait_ms:g} ms" if batcher else "off",
     )
     return running
 

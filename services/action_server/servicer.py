@@ -8,10 +8,15 @@ the wire, keeps the set of episodes announced with Reset, and maps errors to sta
 - a backend that crashes or returns a broken chunk (wrong shape, non-finite) -> INTERNAL.
 
 Neither ends the server: each call fails on its own and the next one is served.
+
+With a Batcher (`--max-batch` > 1) a validated request is handed to it instead of calling the
+backend in the gRPC thread, and the thread waits for its batch's answer (batcher.py): a
+request whose deadline passes before a batch takes it -> DEADLINE_EXCEEDED.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections.abc import Iterator
@@ -23,19 +28,32 @@ from agentic_exec.observation import Observation, observation_from_proto
 from agentic_exec.policy import BackendError, EpisodeTable, PolicyBackend
 from agentic_exec.tensor import TensorError, encode_tensor
 from agentic_exec.v1 import action_server_pb2, action_server_pb2_grpc
+from services.action_server.batcher import Abandoned, Batcher, BatcherClosed, DeadlineExpired
 from services.action_server.metadata import metadata_to_proto
 
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = action_server_pb2.DESCRIPTOR.services_by_name["ActionServer"].full_name
 
+#: A call with more time left than this (seconds) has no deadline to speak of (grpc reports a
+#: call without one as having a huge time remaining).
+_NO_DEADLINE_S = 1e6
+
+
+def _time_left(context: grpc.ServicerContext) -> float | None:
+    """Seconds until the call's deadline (for a stream: the stream's), None without one."""
+    remaining = context.time_remaining()
+    return None if remaining is None or remaining > _NO_DEADLINE_S else remaining
+
 
 class ActionServerServicer(action_server_pb2_grpc.ActionServerServicer):
     """The ActionServer over one backend. The backend's metadata is read once, at construction:
-    it fixes the state dimension, the cameras and whether privileged state is required."""
+    it fixes the state dimension, the cameras and whether privileged state is required.
+    `batcher`: batch Infer calls across streams and unary calls (None: each call alone)."""
 
-    def __init__(self, backend: PolicyBackend, max_episodes: int = 4096) -> None:
+    def __init__(self, backend: PolicyBackend, max_episodes: int = 4096, batcher: Batcher | None = None) -> None:
         self.backend = backend
+        self.batcher = batcher
         self.meta = backend.metadata()
         self.episodes: EpisodeTable[None] = EpisodeTable(max_episodes)
         self._metadata_proto = metadata_to_proto(self.meta)
@@ -51,8 +69,9 @@ class ActionServerServicer(action_server_pb2_grpc.ActionServerServicer):
         # One request at a time, in arrival order: a response is yielded before the next
         # request is read, so per-episode backend state advances in step order. A bad request
         # aborts the stream (INVALID_ARGUMENT), as the proto documents.
-        for request in request_iterator:
-            yield self._infer(request, context)
+        with self.batcher.caller() if self.batcher else contextlib.nullcontext():
+            for request in request_iterator:
+                yield self._infer(request, context)
 
     def Reset(self, request: action_server_pb2.ResetRequest, context: grpc.ServicerContext):
         if not request.episode_id:
@@ -105,13 +124,22 @@ class ActionServerServicer(action_server_pb2_grpc.ActionServerServicer):
         obs = self._decode(request, context)
         start = time.perf_counter()
         try:
-            actions = self.backend.infer(obs)
+            if self.batcher is None:
+                actions = self.backend.infer(obs)
+                infer_ms = (time.perf_counter() - start) * 1000.0
+            else:  # infer_ms: the batch's backend call
+                actions, infer_ms = self.batcher.infer(obs, _time_left(context), context.is_active)
+        except DeadlineExpired as exc:
+            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(exc))
+        except Abandoned as exc:
+            context.abort(grpc.StatusCode.CANCELLED, str(exc))
+        except BatcherClosed as exc:
+            context.abort(grpc.StatusCode.UNAVAILABLE, str(exc))
         except BackendError as exc:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
         except Exception as exc:
             log.exception("backend.infer failed for episode %r step %d", obs.episode_id, obs.step)
             context.abort(grpc.StatusCode.INTERNAL, f"backend failed: {type(exc).__name__}: {exc}")
-        infer_ms = (time.perf_counter() - start) * 1000.0
         problem = self._check_actions(actions)
         if problem:
             log.error("backend %r returned a broken chunk: %s", self.meta.backend, problem)

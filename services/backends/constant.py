@@ -51,6 +51,10 @@ class ConstantBackend(PolicyBackend):
     server then requires in each observation, `value` (finite), `delay_ms` (>= 0) slept inside
     `infer` to imitate a model. It keeps no per-episode state (the server tracks episodes), so
     it is safe to call from several threads.
+
+    Batched: `infer_batch` sleeps `delay_ms` once for the whole batch (a model whose batch costs
+    what one observation does, the ideal case of batching); `max_batch` (default 1: the server
+    does not batch it unless told to) is its batch size for `--max-batch 0`.
     """
 
     VERSION = "1"
@@ -62,6 +66,7 @@ class ConstantBackend(PolicyBackend):
         cameras: CameraOption = None,
         value: float = 0.0,
         delay_ms: float = 0.0,
+        max_batch: int = 1,
     ) -> None:
         if int(action_dim) <= 0 or int(chunk_size) <= 0:
             raise ValueError(f"action_dim and chunk_size must be positive, got {action_dim} and {chunk_size}")
@@ -69,6 +74,9 @@ class ConstantBackend(PolicyBackend):
             raise ValueError(f"value must be finite, got {value}")
         if float(delay_ms) < 0:
             raise ValueError(f"delay_ms must be >= 0, got {delay_ms}")
+        if int(max_batch) < 1:
+            raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        self.max_batch = int(max_batch)
         self._cameras = parse_cameras(cameras)
         self._delay_s = float(delay_ms) / 1000.0
         self._actions = np.full((int(chunk_size), int(action_dim)), float(value), dtype=np.float32)
@@ -95,10 +103,25 @@ class ConstantBackend(PolicyBackend):
             raise BackendError("episode_id is empty")
 
     def infer(self, obs: Observation) -> np.ndarray:
+        self._check(obs)
+        if self._delay_s:
+            time.sleep(self._delay_s)
+        return self._actions
+
+    def infer_batch(self, observations) -> list[np.ndarray | Exception]:
+        out: list[np.ndarray | Exception] = []
+        for obs in observations:
+            try:
+                self._check(obs)
+                out.append(self._actions)
+            except BackendError as exc:
+                out.append(exc)
+        if self._delay_s:
+            time.sleep(self._delay_s)
+        return out
+
+    def _check(self, obs: Observation) -> None:
         missing = sorted(set(self._cameras) - set(obs.images))
         if missing:
             # The server checks this already; repeated for in-process callers.
             raise BackendError(f"observation lacks cameras {missing}")
-        if self._delay_s:
-            time.sleep(self._delay_s)
-        return self._actions
