@@ -258,3 +258,58 @@ def test_a_library_refuses_two_policies_for_one_task_and_checkpoints_without_a_t
     (tmp_path / "none").mkdir()
     with pytest.raises(BackendError, match="neither a checkpoint nor checkpoint directories"):
         create_backend("diffusion", checkpoint=str(tmp_path / "none"))
+
+
+def test_an_episodes_actions_are_bit_identical_alone_and_in_any_batch(trained):
+    """One denoising loop over a batch; each episode's own noise stream and the batch-invariant
+    network make its actions independent of who shares the batch."""
+    _, cfg = trained
+
+    def observation(episode: int, step: int):
+        obs = scene_observation(step, 0.1 + episode / 40 + step / 100)
+        obs.episode_id, obs.task_id = f"e{episode}", "libero_spatial/0"
+        return obs
+
+    def run(calls: list[list[int]] | None) -> dict:
+        """Actions by (episode, step): `calls` groups the episodes of each step into infer_batch
+        calls; None: each episode alone through infer."""
+        backend = create_backend("diffusion", checkpoint=str(cfg.out))
+        for e in range(5):
+            backend.reset(f"e{e}", "libero_spatial/0", seed=100 + e)
+        out = {}
+        for step in (0, 8, 16):
+            if calls is None:
+                out.update({(e, step): backend.infer(observation(e, step)) for e in range(5)})
+                continue
+            for group in calls:
+                for e, actions in zip(group, backend.infer_batch([observation(e, step) for e in group]), strict=True):
+                    out[e, step] = actions
+        return out
+
+    alone = run(None)
+    for calls in ([[0, 1, 2, 3, 4]], [[3, 1], [4, 0, 2]], [[4], [2, 3, 0, 1]]):
+        batched = run(calls)
+        assert all(np.array_equal(batched[key], alone[key]) for key in alone), calls
+    assert not np.array_equal(alone[0, 0], alone[1, 0])  # the episodes' noise streams differ
+
+
+def test_a_refused_observation_fails_alone_in_a_batch(trained):
+    _, cfg = trained
+    backend = create_backend("diffusion", checkpoint=str(cfg.out))
+    assert backend.max_batch > 1
+    backend.reset("known", "libero_spatial/0", seed=1)
+    known, unknown = scene_observation(0), scene_observation(0)
+    known.episode_id, unknown.episode_id = "known", "never-reset"
+    results = backend.infer_batch([unknown, known])
+    assert isinstance(results[0], BackendError) and "unknown episode" in str(results[0])
+    assert isinstance(results[1], np.ndarray) and results[1].shape == (8, 7)
+
+
+def test_batch_invariant_layers_compute_what_the_library_layers_do():
+    """The per-sample linear and (transposed) convolutions are the same maps as torch's."""
+    net = ConditionalUnet1D(UNetConfig(action_dim=7, cond_dim=10, channels=(16, 32), step_embed_dim=16))
+    x, cond = torch.randn(3, 16, 7), torch.randn(3, 10)
+    with torch.no_grad():
+        library = net(x, torch.tensor([3, 50, 90]), cond)
+        invariant = net.set_batch_invariant(True)(x, torch.tensor([3, 50, 90]), cond)
+    torch.testing.assert_close(invariant, library, rtol=1e-4, atol=1e-5)

@@ -7,12 +7,19 @@ first), exactly as training windows are built (`train.WindowSampler`). The vecto
 `agentic_exec.demos.demo_observation`, the function the demonstrations were recorded with.
 Each `infer` samples a prediction with DDIM and returns its first `action_horizon` actions,
 clipped to [-1, 1] (LIBERO's OSC_POSE delta range; gripper -1 open / +1 close).
+
+`infer_batch` runs one denoising loop over a batch of episodes (per task of a library). Each
+episode draws its noise from its own generator, seeded at reset, and the network runs in
+batch-invariant mode (network.py), so an episode's actions are bit-identical alone and in any
+batch: who shares the batch changes nothing. `infer` is the same computation for one episode.
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -68,8 +75,11 @@ class DiffusionBackend(PolicyBackend):
     each serving the task its config names), `inference_steps` (override the DDIM steps of the
     checkpoints), `threads` (torch CPU threads for this process; default: leave torch's
     setting). A missing or bad checkpoint raises BackendError naming it. Episodes are
-    independent; each has its own lock.
+    independent; each has its own lock. `max_batch` (default 8) is the batch size the action
+    server gathers for `infer_batch` when not told (`--max-batch 0`).
     """
+
+    max_batch = 8
 
     def __init__(self, checkpoint: str = "", inference_steps: int | None = None, threads: int | None = None):
         import torch
@@ -88,6 +98,8 @@ class DiffusionBackend(PolicyBackend):
                 "(each with config.json and model.safetensors)"
             )
         loaded = [_load(d, inference_steps) for d in dirs]
+        for _, task in loaded:
+            task.policy.network.set_batch_invariant(True)
         self._torch = torch
         self._episodes: EpisodeTable[_Episode] = EpisodeTable()
         if len(loaded) == 1:
@@ -165,6 +177,36 @@ class DiffusionBackend(PolicyBackend):
         self._episodes.start(episode_id, task_id, _Episode(task, generator, deque(maxlen=task.keep)))
 
     def infer(self, obs: Observation) -> np.ndarray:
+        episode, vector = self._prepare(obs)
+        return self._sample(episode.task, [(episode, obs.step, vector)])[0]
+
+    def infer_batch(self, observations: Sequence[Observation]) -> list[np.ndarray | Exception]:
+        """One denoising loop per task over its episodes (module docstring); a refused
+        observation (unknown episode, wrong size) is its own BackendError. An episode given twice
+        is answered in order, its later step in a later loop."""
+        results: list[np.ndarray | Exception | None] = [None] * len(observations)
+        pending = []
+        for i, obs in enumerate(observations):
+            try:
+                pending.append((i, obs.step, *self._prepare(obs)))
+            except BackendError as exc:
+                results[i] = exc
+        while pending:
+            rounds: dict[int, list] = {}  # id(task) -> this loop's (index, step, episode, vector)
+            seen, later = set(), []
+            for item in pending:
+                episode = item[2]
+                (later if id(episode) in seen else rounds.setdefault(id(episode.task), [])).append(item)
+                seen.add(id(episode))
+            for items in rounds.values():
+                chunks = self._sample(items[0][2].task, [(episode, step, vector) for _, step, episode, vector in items])
+                for (i, *_), chunk in zip(items, chunks, strict=True):
+                    results[i] = chunk
+            pending = later
+        return results
+
+    def _prepare(self, obs: Observation) -> tuple[_Episode, np.ndarray]:
+        """The observation's episode and observation vector; BackendError for a refused one."""
         try:
             episode = self._episodes.get(obs.episode_id, obs.task_id)
         except BackendError as error:
@@ -179,14 +221,25 @@ class DiffusionBackend(PolicyBackend):
             raise BackendError(
                 f"diffusion backend: observation has {vector.size} values, the policy takes {config.obs_dim}"
             )
-        with episode.lock:
-            history = episode.history
-            if history and history[-1][0] == obs.step:  # the same step again (a retried call)
-                history.pop()
-            history.append((obs.step, vector))
-            stacked = np.stack(_window(config, history, obs.step))[None]
-            actions = episode.task.policy.sample(stacked, generator=episode.generator)[0]
-        return np.clip(actions[: config.action_horizon], -1.0, 1.0).astype(np.float32)
+        return episode, vector
+
+    def _sample(self, task: _Task, items: list[tuple[_Episode, int, np.ndarray]]) -> list[np.ndarray]:
+        """Chunks for distinct episodes of one task, each at (step, observation vector), from
+        one batched sample; each episode's history and noise stream advance under its lock."""
+        config = task.config
+        with contextlib.ExitStack() as locks:
+            # In one order everywhere, so two callers sharing episodes cannot deadlock.
+            for episode, _, _ in sorted(items, key=lambda item: id(item[0])):
+                locks.enter_context(episode.lock)
+            windows = []
+            for episode, step, vector in items:
+                history = episode.history
+                if history and history[-1][0] == step:  # the same step again (a retried call)
+                    history.pop()
+                history.append((step, vector))
+                windows.append(np.stack(_window(config, history, step)))
+            actions = task.policy.sample(np.stack(windows), generator=[episode.generator for episode, _, _ in items])
+        return [np.clip(a[: config.action_horizon], -1.0, 1.0).astype(np.float32) for a in actions]
 
 
 def _load(directory: Path, inference_steps: int | None) -> tuple[str, _Task]:

@@ -7,6 +7,15 @@ flattened). Output: the predicted noise, same shape as the input sequence. Convo
 over time (channels = action dimensions). Every residual block modulates its features with a
 per-channel scale and bias computed from [timestep embedding, condition] (FiLM). The horizon
 must be divisible by 2 ** (len(channels) - 1): each level but the last halves it.
+
+Batch invariance (`ConditionalUnet1D.set_batch_invariant`): CPU and GPU libraries pick their
+matrix-multiply and convolution kernels by batch size, so a sample's result moves in the last
+bits with the number of samples beside it. In batch-invariant mode the linear and convolution
+layers compute each sample as its own matrix product (`torch.bmm`, one fixed-shape product per
+sample; convolutions as im2col products), and the activations and the timestep embedding run
+sample by sample (vectorised transcendental functions take another code path in a tensor's
+tail), so a sample's output is bit-identical whatever shares its batch. Inference uses it
+(services.backends.diffusion.backend); training does not.
 """
 
 from __future__ import annotations
@@ -47,12 +56,74 @@ class UNetConfig:
         return cls(**data)
 
 
-class _SinusoidalEmbedding(nn.Module):
+class _InvariantLayer:
+    """A layer that can compute each sample alone (module docstring); off by default."""
+
+    batch_invariant = False
+
+
+class _Linear(_InvariantLayer, nn.Linear):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.batch_invariant or x.ndim != 2:
+            return super().forward(x)
+        weight = self.weight.t().unsqueeze(0).expand(x.shape[0], -1, -1)
+        return torch.bmm(x.unsqueeze(1), weight).squeeze(1) + self.bias
+
+
+def _conv_per_sample(x: torch.Tensor, weight: torch.Tensor, bias, stride: int, padding: int) -> torch.Tensor:
+    """Conv1d (no dilation, one group) of x [B, cin, T] with weight [cout, cin, k] as one
+    im2col matrix product per sample."""
+    batch, cin, _ = x.shape
+    cout, _, kernel = weight.shape
+    cols = nn.functional.pad(x, (padding, padding)).unfold(2, kernel, stride)  # [B, cin, T_out, k]
+    cols = cols.permute(0, 1, 3, 2).reshape(batch, cin * kernel, -1)
+    out = torch.bmm(weight.reshape(1, cout, cin * kernel).expand(batch, -1, -1), cols)
+    return out if bias is None else out + bias[None, :, None]
+
+
+class _Conv1d(_InvariantLayer, nn.Conv1d):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.batch_invariant:
+            return super().forward(x)
+        return _conv_per_sample(x, self.weight, self.bias, self.stride[0], self.padding[0])
+
+
+class _ConvTranspose1d(_InvariantLayer, nn.ConvTranspose1d):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.batch_invariant:
+            return super().forward(x)
+        # A transposed convolution is a convolution of the input spread `stride` apart with the
+        # kernel flipped and its in/out channels swapped, padded by kernel - 1 - padding.
+        stride, kernel = self.stride[0], self.kernel_size[0]
+        spread = x.new_zeros(x.shape[0], x.shape[1], (x.shape[2] - 1) * stride + 1)
+        spread[:, :, ::stride] = x
+        weight = self.weight.flip(-1).transpose(0, 1)
+        return _conv_per_sample(spread, weight, self.bias, 1, kernel - 1 - self.padding[0])
+
+
+def _each_sample(fn, x: torch.Tensor) -> torch.Tensor:
+    """fn applied to every sample of x alone, as to a batch of one."""
+    return torch.cat([fn(x[i : i + 1]) for i in range(x.shape[0])])
+
+
+class _Mish(_InvariantLayer, nn.Mish):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.batch_invariant or x.shape[0] == 1:
+            return super().forward(x)
+        return _each_sample(super().forward, x)
+
+
+class _SinusoidalEmbedding(_InvariantLayer, nn.Module):
     def __init__(self, dim: int):
         super().__init__()
         self.dim = dim
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
+        if self.batch_invariant and t.shape[0] > 1:
+            return _each_sample(self._embed, t)
+        return self._embed(t)
+
+    def _embed(self, t: torch.Tensor) -> torch.Tensor:
         half = self.dim // 2
         scale = math.log(10000) / (half - 1)
         freqs = torch.exp(torch.arange(half, device=t.device, dtype=torch.float32) * -scale)
@@ -64,7 +135,7 @@ class _ConvBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish."""
 
     def __init__(self, cin: int, cout: int, kernel: int, groups: int):
-        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(groups, cout), nn.Mish())
+        super().__init__(_Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(groups, cout), _Mish())
 
 
 class _FiLMResidualBlock(nn.Module):
@@ -74,8 +145,8 @@ class _FiLMResidualBlock(nn.Module):
         super().__init__()
         self.first = _ConvBlock(cin, cout, kernel, groups)
         self.second = _ConvBlock(cout, cout, kernel, groups)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond, 2 * cout))
-        self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.film = nn.Sequential(_Mish(), _Linear(cond, 2 * cout))
+        self.skip = _Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         out = self.first(x)
@@ -95,9 +166,9 @@ class ConditionalUnet1D(nn.Module):
             raise ValueError(f"groups {c.groups} must divide every channel count {c.channels}")
         self.step_embedding = nn.Sequential(
             _SinusoidalEmbedding(c.step_embed_dim),
-            nn.Linear(c.step_embed_dim, 4 * c.step_embed_dim),
-            nn.Mish(),
-            nn.Linear(4 * c.step_embed_dim, c.step_embed_dim),
+            _Linear(c.step_embed_dim, 4 * c.step_embed_dim),
+            _Mish(),
+            _Linear(4 * c.step_embed_dim, c.step_embed_dim),
         )
         cond = c.step_embed_dim + c.cond_dim
         dims = [c.action_dim, *c.channels]
@@ -109,7 +180,7 @@ class ConditionalUnet1D(nn.Module):
                     [
                         _FiLMResidualBlock(cin, cout, cond, c.kernel_size, c.groups),
                         _FiLMResidualBlock(cout, cout, cond, c.kernel_size, c.groups),
-                        nn.Conv1d(cout, cout, 3, stride=2, padding=1) if not last else nn.Identity(),
+                        _Conv1d(cout, cout, 3, stride=2, padding=1) if not last else nn.Identity(),
                     ]
                 )
             )
@@ -124,13 +195,21 @@ class ConditionalUnet1D(nn.Module):
                     [
                         _FiLMResidualBlock(2 * cout, cin, cond, c.kernel_size, c.groups),
                         _FiLMResidualBlock(cin, cin, cond, c.kernel_size, c.groups),
-                        nn.ConvTranspose1d(cin, cin, 4, stride=2, padding=1),
+                        _ConvTranspose1d(cin, cin, 4, stride=2, padding=1),
                     ]
                 )
             )
         self.head = nn.Sequential(
-            _ConvBlock(c.channels[0], c.channels[0], c.kernel_size, c.groups), nn.Conv1d(c.channels[0], c.action_dim, 1)
+            _ConvBlock(c.channels[0], c.channels[0], c.kernel_size, c.groups), _Conv1d(c.channels[0], c.action_dim, 1)
         )
+
+    def set_batch_invariant(self, on: bool = True) -> ConditionalUnet1D:
+        """Compute each sample of a batch alone, bit-identical whatever shares the batch (module
+        docstring); slower per sample than the library's batched kernels on some shapes."""
+        for module in self.modules():
+            if isinstance(module, _InvariantLayer):
+                module.batch_invariant = on
+        return self
 
     def forward(self, sample: torch.Tensor, timestep: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """sample [B, T, action_dim], timestep [B] (or a scalar), cond [B, cond_dim] -> [B, T, action_dim]."""

@@ -65,7 +65,8 @@ class DiffusionPolicy:
 
     `sample(obs_history)` takes raw observation vectors [B, obs_horizon, obs_dim] (oldest first)
     and returns raw actions [B, pred_horizon, action_dim], denoised from Gaussian noise with DDIM
-    in `config.inference_steps` steps; `generator` makes it reproducible."""
+    in `config.inference_steps` steps; `generator` makes it reproducible, and a list of B
+    generators draws each sample's noise from its own (one noise stream per episode)."""
 
     def __init__(self, config: DiffusionConfig, obs_norm: MinMaxNormalizer, action_norm: MinMaxNormalizer):
         from diffusers import DDIMScheduler, DDPMScheduler
@@ -82,7 +83,7 @@ class DiffusionPolicy:
         return self.obs_norm.normalize(obs_history).flatten(start_dim=1)
 
     @torch.no_grad()
-    def sample(self, obs_history, generator: torch.Generator | None = None) -> np.ndarray:
+    def sample(self, obs_history, generator: torch.Generator | list[torch.Generator] | None = None) -> np.ndarray:
         c = self.config
         obs = torch.as_tensor(np.asarray(obs_history, dtype=np.float32))
         if obs.ndim != 3 or obs.shape[1:] != (c.obs_horizon, c.obs_dim):
@@ -91,7 +92,13 @@ class DiffusionPolicy:
             )
         cond = self.condition(obs)
         self.network.eval()
-        x = torch.randn((obs.shape[0], c.pred_horizon, c.action_dim), generator=generator)
+        if isinstance(generator, list):
+            if len(generator) != obs.shape[0]:
+                raise ValueError(f"{len(generator)} generators for a batch of {obs.shape[0]}")
+            # Each sample's noise as it would be drawn alone, so it does not depend on its batch.
+            x = torch.cat([torch.randn((1, c.pred_horizon, c.action_dim), generator=g) for g in generator])
+        else:
+            x = torch.randn((obs.shape[0], c.pred_horizon, c.action_dim), generator=generator)
         # A scheduler keeps its timestep list as state; a private copy makes sample() reentrant.
         sampler = type(self.sampler).from_config(self.sampler.config)
         sampler.set_timesteps(c.inference_steps)
