@@ -37,6 +37,11 @@ class TopologyConfig(Config):
     """Task indices the workers run ('0-9', '0,3' or 'all'); one agentic policy is trained per task."""
     backend: str = "scripted"
     """Frozen policy backend of the action server."""
+    max_batch: int | None = None
+    """The action server's --max-batch (requests per batched backend call; 1: off); None: its default, the
+    backend's own (8 for the Diffusion Policy, off for the scripted expert)."""
+    batch_wait_ms: float | None = None
+    """The action server's --batch-wait-ms (longest a batch waits for more requests); None: its default."""
     training: bool = True
     """A trainer, a supervisor that learns from it and exploring workers; False: evaluation with `policy`."""
     policy: str = THRESHOLD
@@ -49,6 +54,10 @@ class TopologyConfig(Config):
 
     def check(self) -> list[str]:
         problems = [f"workers must be >= 1, got {self.workers}"] if self.workers < 1 else []
+        if self.max_batch is not None and self.max_batch < 0:
+            problems.append(f"max_batch must be >= 0, got {self.max_batch}")
+        if self.batch_wait_ms is not None and self.batch_wait_ms < 0:
+            problems.append(f"batch_wait_ms must be >= 0, got {self.batch_wait_ms}")
         if self.privileged_dim is not None and self.privileged_dim < 0:
             problems.append(f"privileged_dim must be >= 0, got {self.privileged_dim}")
         return problems
@@ -115,10 +124,15 @@ def services(cfg: TopologyConfig, where: Placement) -> list[Service]:
     """The services in start order (each after the ones it depends on)."""
     p = where.ports
     out = []
+    serve = ["serve", "--backend", cfg.backend, "--host", where.bind, "--port", str(p["action-server"])]
+    if cfg.max_batch is not None:
+        serve += ["--max-batch", str(cfg.max_batch)]
+    if cfg.batch_wait_ms is not None:
+        serve += ["--batch-wait-ms", f"{cfg.batch_wait_ms:g}"]
     out.append(
         Service(
             "action-server",
-            ("serve", "--backend", cfg.backend, "--host", where.bind, "--port", str(p["action-server"])),
+            tuple(serve),
             probe=("health", f"127.0.0.1:{p['action-server']}", "--service", ACTION_SERVER_SERVICE),
             published=(p["action-server"],),
         )

@@ -30,10 +30,18 @@ def test_every_command_and_probe_is_a_real_cli_invocation():
             cmd, program, *probe = service["healthcheck"]["test"]
             assert (cmd, program) == ("CMD", "agentic-exec"), name
             assert parser.parse_args(probe).command == "health"
-    for cfg in (TopologyConfig(), TopologyConfig(training=False, max_steps=10)):
+    batched = TopologyConfig(backend="diffusion", max_batch=8, batch_wait_ms=2.5)
+    for cfg in (TopologyConfig(), TopologyConfig(training=False, max_steps=10), batched):
         for where in (COMPOSE, Placement()):
             for svc in services(cfg, where):
                 parser.parse_args(list(svc.command))
+
+
+def test_the_action_servers_batching_options_reach_its_command():
+    default = services(TopologyConfig(), COMPOSE)[0].command
+    assert "--max-batch" not in default and "--batch-wait-ms" not in default  # the server's own defaults
+    serve = list(services(TopologyConfig(max_batch=8, batch_wait_ms=2.5), COMPOSE)[0].command)
+    assert serve[serve.index("--max-batch") + 1] == "8" and serve[serve.index("--batch-wait-ms") + 1] == "2.5"
 
 
 def test_compose_shape_workers_scale_and_wait_for_healthy_peers():
