@@ -110,6 +110,15 @@ class RunningServer:
         self.server.stop(self.config.grace_s if grace_s is None else grace_s).wait()
         if self.batcher is not None:
             self.batcher.close()
+            stats = self.batcher.stats
+            log.info(
+                "batching: %d requests in %d batches (mean %.2f), %d expired, %d dropped",
+                stats.requests,
+                stats.batches,
+                stats.requests / max(stats.batches, 1),
+                stats.expired,
+                stats.dropped,
+            )
         try:
             self.backend.close()
         except Exception:

@@ -9,9 +9,11 @@ Each `infer` samples a prediction with DDIM and returns its first `action_horizo
 clipped to [-1, 1] (LIBERO's OSC_POSE delta range; gripper -1 open / +1 close).
 
 `infer_batch` runs one denoising loop over a batch of episodes (per task of a library). Each
-episode draws its noise from its own generator, seeded at reset, and the network runs in
-batch-invariant mode (network.py), so an episode's actions are bit-identical alone and in any
-batch: who shares the batch changes nothing. `infer` is the same computation for one episode.
+episode draws its noise from its own generator, seeded at reset, and (`batch_invariant`, the
+default) the network runs in batch-invariant mode (network.py) on one CPU thread, so an
+episode's actions are bit-identical alone and in any batch: who shares the batch changes
+nothing. One thread because a multi-threaded matrix product splits its work by size, which
+moves the last bits again. `infer` is the same computation for one episode.
 """
 
 from __future__ import annotations
@@ -74,14 +76,23 @@ class DiffusionBackend(PolicyBackend):
     model.safetensors; or a *policy library*, a directory of such directories, one per task,
     each serving the task its config names), `inference_steps` (override the DDIM steps of the
     checkpoints), `threads` (torch CPU threads for this process; default: leave torch's
-    setting). A missing or bad checkpoint raises BackendError naming it. Episodes are
-    independent; each has its own lock. `max_batch` (default 8) is the batch size the action
-    server gathers for `infer_batch` when not told (`--max-batch 0`).
+    setting; with `batch_invariant` the network itself runs on one). `batch_invariant` (default
+    true): an episode's actions do not depend on its batch (module docstring); false: the
+    library's kernels on `threads` threads, faster on some shapes, with actions that move in the
+    last bits with the batch. A missing or bad checkpoint raises BackendError naming it.
+    Episodes are independent; each has its own lock. `max_batch` (default 8) is the batch size
+    the action server gathers for `infer_batch` when not told (`--max-batch 0`).
     """
 
     max_batch = 8
 
-    def __init__(self, checkpoint: str = "", inference_steps: int | None = None, threads: int | None = None):
+    def __init__(
+        self,
+        checkpoint: str = "",
+        inference_steps: int | None = None,
+        threads: int | None = None,
+        batch_invariant: bool = True,
+    ):
         import torch
 
         if not checkpoint:
@@ -98,8 +109,9 @@ class DiffusionBackend(PolicyBackend):
                 "(each with config.json and model.safetensors)"
             )
         loaded = [_load(d, inference_steps) for d in dirs]
+        self.batch_invariant = bool(batch_invariant)
         for _, task in loaded:
-            task.policy.network.set_batch_invariant(True)
+            task.policy.network.set_batch_invariant(self.batch_invariant)
         self._torch = torch
         self._episodes: EpisodeTable[_Episode] = EpisodeTable()
         if len(loaded) == 1:
@@ -124,6 +136,7 @@ class DiffusionBackend(PolicyBackend):
         c = self.config
         policies = [self._single] if self._single else list(self.tasks.values())
         settings = {"checkpoint": self.checkpoint, "chunk_size": str(c.action_horizon)}
+        settings["batch_invariant"] = str(self.batch_invariant).lower()
         if self._single:
             settings.update(
                 task_id=self.task_id,
@@ -238,8 +251,26 @@ class DiffusionBackend(PolicyBackend):
                     history.pop()
                 history.append((step, vector))
                 windows.append(np.stack(_window(config, history, step)))
-            actions = task.policy.sample(np.stack(windows), generator=[episode.generator for episode, _, _ in items])
+            generators = [episode.generator for episode, _, _ in items]
+            with _one_thread(self._torch) if self.batch_invariant else contextlib.nullcontext():
+                actions = task.policy.sample(np.stack(windows), generator=generators)
         return [np.clip(a[: config.action_horizon], -1.0, 1.0).astype(np.float32) for a in actions]
+
+
+_ONE_THREAD = threading.Lock()
+
+
+@contextlib.contextmanager
+def _one_thread(torch):
+    """torch on one intra-op thread for the block (restored after). Process-wide, so the blocks
+    of all backends in the process take turns."""
+    with _ONE_THREAD:
+        before = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(before)
 
 
 def _load(directory: Path, inference_steps: int | None) -> tuple[str, _Task]:

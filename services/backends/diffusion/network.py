@@ -12,9 +12,10 @@ Batch invariance (`ConditionalUnet1D.set_batch_invariant`): CPU and GPU librarie
 matrix-multiply and convolution kernels by batch size, so a sample's result moves in the last
 bits with the number of samples beside it. In batch-invariant mode the linear and convolution
 layers compute each sample as its own matrix product (`torch.bmm`, one fixed-shape product per
-sample; convolutions as im2col products), and the activations and the timestep embedding run
-sample by sample (vectorised transcendental functions take another code path in a tensor's
-tail), so a sample's output is bit-identical whatever shares its batch. Inference uses it
+sample; convolutions as im2col products), the activations run on samples padded to whole
+vectors (vectorised transcendental functions take another code path in a tensor's tail), and
+the timestep embedding is computed per sample, so a sample's output is bit-identical whatever
+shares its batch. Inference uses it
 (services.backends.diffusion.backend); training does not.
 """
 
@@ -101,14 +102,27 @@ class _ConvTranspose1d(_InvariantLayer, nn.ConvTranspose1d):
         return _conv_per_sample(spread, weight, self.bias, 1, kernel - 1 - self.padding[0])
 
 
+#: Elementwise CPU kernels run in vectors of up to 2 x 16 floats and finish a tensor's tail (and
+#: each thread's share of a tensor over GRAIN elements) with scalar code that rounds differently.
+_ROW_ALIGN, _GRAIN = 64, 32768
+
+
 def _each_sample(fn, x: torch.Tensor) -> torch.Tensor:
-    """fn applied to every sample of x alone, as to a batch of one."""
-    return torch.cat([fn(x[i : i + 1]) for i in range(x.shape[0])])
+    """Elementwise fn on x [B, ...] with every sample's result independent of B: each sample is
+    padded to a multiple of _ROW_ALIGN values, and samples go through fn in groups small enough
+    for one thread (a sample larger than that alone), so every value takes the vector path, or
+    the same split alone and batched."""
+    flat = x.reshape(x.shape[0], -1)
+    size = flat.shape[1]
+    padded = nn.functional.pad(flat, (0, -size % _ROW_ALIGN))
+    group = max(1, _GRAIN // padded.shape[1])
+    out = torch.cat([fn(padded[i : i + group]) for i in range(0, padded.shape[0], group)])
+    return out[:, :size].reshape(x.shape)
 
 
 class _Mish(_InvariantLayer, nn.Mish):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.batch_invariant or x.shape[0] == 1:
+        if not self.batch_invariant:
             return super().forward(x)
         return _each_sample(super().forward, x)
 
@@ -119,8 +133,10 @@ class _SinusoidalEmbedding(_InvariantLayer, nn.Module):
         self.dim = dim
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
-        if self.batch_invariant and t.shape[0] > 1:
-            return _each_sample(self._embed, t)
+        if self.batch_invariant:  # a batch shares its timestep when sampling: embed it once
+            if bool((t == t[0]).all()):
+                return self._embed(t[:1]).expand(t.shape[0], -1)
+            return torch.cat([self._embed(t[i : i + 1]) for i in range(t.shape[0])])
         return self._embed(t)
 
     def _embed(self, t: torch.Tensor) -> torch.Tensor:
