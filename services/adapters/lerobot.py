@@ -126,6 +126,10 @@ class LeRobotBackend(PolicyBackend):
 
     Thread-safe: calls are serialised (one model, and in select mode one action queue)."""
 
+    #: Not batched: the instance follows one episode at a time (its action queue and LeRobot's
+    #: policy state are per episode), so calls go one by one (PolicyBackend.max_batch).
+    max_batch = 1
+
     def __init__(self, loader: Loader | None = None, **options) -> None:
         self.settings = LeRobotSettings(**options)
         self.device = self.settings.device

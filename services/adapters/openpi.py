@@ -106,6 +106,11 @@ class OpenpiBackend(PolicyBackend):
 
     Thread-safe; episodes are bookkeeping only (openpi servers keep no per-episode state)."""
 
+    #: The server does not batch: openpi's websocket protocol takes one observation per request
+    #: (its `infer_batch` is an open pull request, not in the released client), so an action
+    #: server in front of it answers calls one by one (PolicyBackend.max_batch).
+    max_batch = 1
+
     def __init__(self, **options) -> None:
         require("openpi_client", "openpi-client")
         self.settings = OpenpiSettings(**options)

@@ -95,6 +95,10 @@ class OpenVLABackend(PolicyBackend):
     A request that fails because the server closed an idle connection is sent once more on a
     fresh one (the server is stateless, so that is safe); every other failure raises."""
 
+    #: The server does not batch: OpenVLA's deploy.py answers one image per POST /act, one
+    #: request at a time (PolicyBackend.max_batch).
+    max_batch = 1
+
     def __init__(self, **options) -> None:
         require("json_numpy", "json-numpy")
         self.settings = OpenVLASettings(**options)

@@ -184,3 +184,12 @@ def test_serve_takes_max_batch_and_batch_wait_ms() -> None:
     cfg = ServerConfig(**model_overrides(args, ServerConfig))
     assert (cfg.max_batch, cfg.batch_wait_ms) == (8, 2.5)
     assert ServerConfig(backend="scripted").batch_size(create_backend("scripted")) == 1  # off for the expert
+
+
+def test_the_adapters_say_their_servers_do_not_batch() -> None:
+    from services.adapters.lerobot import LeRobotBackend
+    from services.adapters.openpi import OpenpiBackend
+    from services.adapters.openvla import OpenVLABackend
+
+    for adapter in (OpenpiBackend, OpenVLABackend, LeRobotBackend):
+        assert ServerConfig(backend="x").batch_size(adapter) == 1, adapter.__name__
