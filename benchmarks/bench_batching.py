@@ -3,10 +3,10 @@ and 4 workers, batching on vs off, and the model's batch-size curve.
 
 The benchmark writes a Diffusion Policy checkpoint with random weights (the timing does not
 depend on what the weights learned) on proprioception only, serves it with
-`agentic-exec serve --backend diffusion` in a separate process with `--max-batch 1` (off),
-again with `batch_invariant=false` (off, library kernels: the server before batching, torch's
-kernels on torch's threads) and with `--max-batch B --batch-wait-ms W` (on), and drives each
-with N workers:
+`agentic-exec serve --backend diffusion` in a separate process three ways: off, library kernels
+(the backend's default: torch's kernels on torch's threads, calls concurrent, no batching), off,
+batch-invariant (`--option batch_invariant=true --max-batch 1`) and on (`batch_invariant=true
+--max-batch B --batch-wait-ms W`), and drives each with N workers:
 threads that each run episodes as a simulation worker does (Reset, then one InferStream call
 per chunk, the chunk's control steps simulated by sleeping `--step-ms` per step, which takes no
 CPU: it stands for simulators on other cores or hosts). It prints policy calls/s, episodes per
@@ -96,15 +96,16 @@ def _worker(address: str, index: int, args, stop, measuring, warm, out: dict) ->
 
 #: Server configurations compared: name -> extra `serve` arguments (the batching ones from args).
 MODES = {
-    "off": ["--max-batch", "1"],
-    "off, library kernels": ["--max-batch", "1", "--option", "batch_invariant=false"],
+    "off, batch-invariant": ["--max-batch", "1", "--option", "batch_invariant=true"],
+    "off, library kernels": ["--max-batch", "1"],
     "on": None,
 }
 
 
 def measure(checkpoint: Path, workers: int, mode: str, args) -> dict:
     """One server, `workers` concurrent workers for warmup + seconds; figures of the measured part."""
-    extra = MODES[mode] or ["--max-batch", str(args.max_batch), "--batch-wait-ms", f"{args.wait_ms:g}"]
+    batching = ["--max-batch", str(args.max_batch), "--batch-wait-ms", f"{args.wait_ms:g}"]
+    extra = MODES[mode] or [*batching, "--option", "batch_invariant=true"]
     threads = ["--option", f"threads={args.threads}"] if args.threads else []
     serve = ["serve", "--backend", "diffusion", "--port", "0", "--option", f"checkpoint={checkpoint}", *threads]
     log_file = Path(tempfile.mkdtemp()) / "server.log"
@@ -219,7 +220,7 @@ def main() -> None:
                     f"{r['p50']:.1f} | {r['p99']:.1f} | {r['mean_batch']} |",
                     flush=True,
                 )
-            on, off, library = rows["on"], rows["off"], rows["off, library kernels"]
+            on, off, library = rows["on"], rows["off, batch-invariant"], rows["off, library kernels"]
             ratios.append(
                 (
                     workers,

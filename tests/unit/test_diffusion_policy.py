@@ -273,7 +273,7 @@ def test_an_episodes_actions_are_bit_identical_alone_and_in_any_batch(trained):
     def run(calls: list[list[int]] | None) -> dict:
         """Actions by (episode, step): `calls` groups the episodes of each step into infer_batch
         calls; None: each episode alone through infer."""
-        backend = create_backend("diffusion", checkpoint=str(cfg.out))
+        backend = create_backend("diffusion", checkpoint=str(cfg.out), batch_invariant=True)
         for e in range(5):
             backend.reset(f"e{e}", "libero_spatial/0", seed=100 + e)
         out = {}
@@ -296,7 +296,8 @@ def test_an_episodes_actions_are_bit_identical_alone_and_in_any_batch(trained):
 def test_a_refused_observation_fails_alone_in_a_batch(trained):
     _, cfg = trained
     backend = create_backend("diffusion", checkpoint=str(cfg.out))
-    assert backend.max_batch > 1
+    assert backend.max_batch == 1  # batching is offered with batch_invariant only
+    assert create_backend("diffusion", checkpoint=str(cfg.out), batch_invariant=True).max_batch == 8
     backend.reset("known", "libero_spatial/0", seed=1)
     known, unknown = scene_observation(0), scene_observation(0)
     known.episode_id, unknown.episode_id = "known", "never-reset"

@@ -9,8 +9,8 @@ Each `infer` samples a prediction with DDIM and returns its first `action_horizo
 clipped to [-1, 1] (LIBERO's OSC_POSE delta range; gripper -1 open / +1 close).
 
 `infer_batch` runs one denoising loop over a batch of episodes (per task of a library). Each
-episode draws its noise from its own generator, seeded at reset, and (`batch_invariant`, the
-default) the network runs in batch-invariant mode (network.py) on one CPU thread, so an
+episode draws its noise from its own generator, seeded at reset, and (option `batch_invariant`)
+the network runs in batch-invariant mode (network.py) on one CPU thread, so an
 episode's actions are bit-identical alone and in any batch: who shares the batch changes
 nothing. One thread because a multi-threaded matrix product splits its work by size, which
 moves the last bits again. `infer` is the same computation for one episode.
@@ -77,21 +77,22 @@ class DiffusionBackend(PolicyBackend):
     each serving the task its config names), `inference_steps` (override the DDIM steps of the
     checkpoints), `threads` (torch CPU threads for this process; default: leave torch's
     setting; with `batch_invariant` the network itself runs on one). `batch_invariant` (default
-    true): an episode's actions do not depend on its batch (module docstring); false: the
-    library's kernels on `threads` threads, faster on some shapes, with actions that move in the
-    last bits with the batch. A missing or bad checkpoint raises BackendError naming it.
-    Episodes are independent; each has its own lock. `max_batch` (default 8) is the batch size
-    the action server gathers for `infer_batch` when not told (`--max-batch 0`).
+    false): true runs the network batch-invariant on one thread, so an episode's actions do not
+    depend on its batch (module docstring), and offers batching (`max_batch` 8, the batch the
+    action server gathers for `--max-batch 0`); false: the library's kernels on `threads`
+    threads, concurrent calls, no batching unless the server is told to (`--max-batch N`, and an
+    episode's actions then move in the last bits with its batch). Measured on a 2-core CPU, the
+    library's kernels unbatched were the faster (docs/deployment.md#batched-inference). A missing
+    or bad checkpoint raises BackendError naming it. Episodes are independent; each has its own
+    lock.
     """
-
-    max_batch = 8
 
     def __init__(
         self,
         checkpoint: str = "",
         inference_steps: int | None = None,
         threads: int | None = None,
-        batch_invariant: bool = True,
+        batch_invariant: bool = False,
     ):
         import torch
 
@@ -110,6 +111,7 @@ class DiffusionBackend(PolicyBackend):
             )
         loaded = [_load(d, inference_steps) for d in dirs]
         self.batch_invariant = bool(batch_invariant)
+        self.max_batch = 8 if self.batch_invariant else 1
         for _, task in loaded:
             task.policy.network.set_batch_invariant(self.batch_invariant)
         self._torch = torch
