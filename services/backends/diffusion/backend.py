@@ -7,12 +7,21 @@ first), exactly as training windows are built (`train.WindowSampler`). The vecto
 `agentic_exec.demos.demo_observation`, the function the demonstrations were recorded with.
 Each `infer` samples a prediction with DDIM and returns its first `action_horizon` actions,
 clipped to [-1, 1] (LIBERO's OSC_POSE delta range; gripper -1 open / +1 close).
+
+`infer_batch` runs one denoising loop over a batch of episodes (per task of a library). Each
+episode draws its noise from its own generator, seeded at reset, and (option `batch_invariant`)
+the network runs in batch-invariant mode (network.py) on one CPU thread, so an
+episode's actions are bit-identical alone and in any batch: who shares the batch changes
+nothing. One thread because a multi-threaded matrix product splits its work by size, which
+moves the last bits again. `infer` is the same computation for one episode.
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -67,11 +76,24 @@ class DiffusionBackend(PolicyBackend):
     model.safetensors; or a *policy library*, a directory of such directories, one per task,
     each serving the task its config names), `inference_steps` (override the DDIM steps of the
     checkpoints), `threads` (torch CPU threads for this process; default: leave torch's
-    setting). A missing or bad checkpoint raises BackendError naming it. Episodes are
-    independent; each has its own lock.
+    setting; with `batch_invariant` the network itself runs on one). `batch_invariant` (default
+    false): true runs the network batch-invariant on one thread, so an episode's actions do not
+    depend on its batch (module docstring), and offers batching (`max_batch` 8, the batch the
+    action server gathers for `--max-batch 0`); false: the library's kernels on `threads`
+    threads, concurrent calls, no batching unless the server is told to (`--max-batch N`, and an
+    episode's actions then move in the last bits with its batch). Measured on a 2-core CPU, the
+    library's kernels unbatched were the faster (docs/deployment.md#batched-inference). A missing
+    or bad checkpoint raises BackendError naming it. Episodes are independent; each has its own
+    lock.
     """
 
-    def __init__(self, checkpoint: str = "", inference_steps: int | None = None, threads: int | None = None):
+    def __init__(
+        self,
+        checkpoint: str = "",
+        inference_steps: int | None = None,
+        threads: int | None = None,
+        batch_invariant: bool = False,
+    ):
         import torch
 
         if not checkpoint:
@@ -88,6 +110,10 @@ class DiffusionBackend(PolicyBackend):
                 "(each with config.json and model.safetensors)"
             )
         loaded = [_load(d, inference_steps) for d in dirs]
+        self.batch_invariant = bool(batch_invariant)
+        self.max_batch = 8 if self.batch_invariant else 1
+        for _, task in loaded:
+            task.policy.network.set_batch_invariant(self.batch_invariant)
         self._torch = torch
         self._episodes: EpisodeTable[_Episode] = EpisodeTable()
         if len(loaded) == 1:
@@ -112,6 +138,7 @@ class DiffusionBackend(PolicyBackend):
         c = self.config
         policies = [self._single] if self._single else list(self.tasks.values())
         settings = {"checkpoint": self.checkpoint, "chunk_size": str(c.action_horizon)}
+        settings["batch_invariant"] = str(self.batch_invariant).lower()
         if self._single:
             settings.update(
                 task_id=self.task_id,
@@ -165,6 +192,36 @@ class DiffusionBackend(PolicyBackend):
         self._episodes.start(episode_id, task_id, _Episode(task, generator, deque(maxlen=task.keep)))
 
     def infer(self, obs: Observation) -> np.ndarray:
+        episode, vector = self._prepare(obs)
+        return self._sample(episode.task, [(episode, obs.step, vector)])[0]
+
+    def infer_batch(self, observations: Sequence[Observation]) -> list[np.ndarray | Exception]:
+        """One denoising loop per task over its episodes (module docstring); a refused
+        observation (unknown episode, wrong size) is its own BackendError. An episode given twice
+        is answered in order, its later step in a later loop."""
+        results: list[np.ndarray | Exception | None] = [None] * len(observations)
+        pending = []
+        for i, obs in enumerate(observations):
+            try:
+                pending.append((i, obs.step, *self._prepare(obs)))
+            except BackendError as exc:
+                results[i] = exc
+        while pending:
+            rounds: dict[int, list] = {}  # id(task) -> this loop's (index, step, episode, vector)
+            seen, later = set(), []
+            for item in pending:
+                episode = item[2]
+                (later if id(episode) in seen else rounds.setdefault(id(episode.task), [])).append(item)
+                seen.add(id(episode))
+            for items in rounds.values():
+                chunks = self._sample(items[0][2].task, [(episode, step, vector) for _, step, episode, vector in items])
+                for (i, *_), chunk in zip(items, chunks, strict=True):
+                    results[i] = chunk
+            pending = later
+        return results
+
+    def _prepare(self, obs: Observation) -> tuple[_Episode, np.ndarray]:
+        """The observation's episode and observation vector; BackendError for a refused one."""
         try:
             episode = self._episodes.get(obs.episode_id, obs.task_id)
         except BackendError as error:
@@ -179,14 +236,43 @@ class DiffusionBackend(PolicyBackend):
             raise BackendError(
                 f"diffusion backend: observation has {vector.size} values, the policy takes {config.obs_dim}"
             )
-        with episode.lock:
-            history = episode.history
-            if history and history[-1][0] == obs.step:  # the same step again (a retried call)
-                history.pop()
-            history.append((obs.step, vector))
-            stacked = np.stack(_window(config, history, obs.step))[None]
-            actions = episode.task.policy.sample(stacked, generator=episode.generator)[0]
-        return np.clip(actions[: config.action_horizon], -1.0, 1.0).astype(np.float32)
+        return episode, vector
+
+    def _sample(self, task: _Task, items: list[tuple[_Episode, int, np.ndarray]]) -> list[np.ndarray]:
+        """Chunks for distinct episodes of one task, each at (step, observation vector), from
+        one batched sample; each episode's history and noise stream advance under its lock."""
+        config = task.config
+        with contextlib.ExitStack() as locks:
+            # In one order everywhere, so two callers sharing episodes cannot deadlock.
+            for episode, _, _ in sorted(items, key=lambda item: id(item[0])):
+                locks.enter_context(episode.lock)
+            windows = []
+            for episode, step, vector in items:
+                history = episode.history
+                if history and history[-1][0] == step:  # the same step again (a retried call)
+                    history.pop()
+                history.append((step, vector))
+                windows.append(np.stack(_window(config, history, step)))
+            generators = [episode.generator for episode, _, _ in items]
+            with _one_thread(self._torch) if self.batch_invariant else contextlib.nullcontext():
+                actions = task.policy.sample(np.stack(windows), generator=generators)
+        return [np.clip(a[: config.action_horizon], -1.0, 1.0).astype(np.float32) for a in actions]
+
+
+_ONE_THREAD = threading.Lock()
+
+
+@contextlib.contextmanager
+def _one_thread(torch):
+    """torch on one intra-op thread for the block (restored after). Process-wide, so the blocks
+    of all backends in the process take turns."""
+    with _ONE_THREAD:
+        before = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(before)
 
 
 def _load(directory: Path, inference_steps: int | None) -> tuple[str, _Task]:
