@@ -23,7 +23,7 @@ setup: $(STAMP)
 
 # The main job on a frozen policy with headroom: the scripted expert without its own recovery, pushed
 # once per episode; the agentic policy learned by imitating the oracle in 4 DAgger rounds (about
-# 4,200 decisions), then judged on 50 paired disturbance episodes against always-execute. 10.5-15
+# 4,200 decisions), then judged on 50 paired disturbance episodes against always-execute. 10-15
 # minutes on 2 cores (docs/results/dagger.md); add "oracle" to --baselines for the diagnostic bound
 # (about 2 minutes more).
 DEMO_ARGS := --suite libero_spatial --task 1 --backend-options '{"recover": false}' \
