@@ -16,7 +16,7 @@ the worker sees it, with the on/off ratios; then the latency of one `sample` at 
 library's kernels, so a GPU user can read off what batching buys there. Prints figures only;
 asserts nothing.
 
-    .venv/bin/python benchmarks/bench_batching.py  # 9 servers x ~15 s, then the curve (17 min on the loaded VM)
+    .venv/bin/python benchmarks/bench_batching.py  # 9 servers, then the curve: 169 s on the idle 2-core VM
     .venv/bin/python benchmarks/bench_batching.py --channels 64,128,256 --seconds 20 --workers 1,2,4,8
 """
 
