@@ -9,18 +9,32 @@ from pathlib import Path
 FLAGS = {"references_dir": "--references"}
 
 
+def frozen_option():
+    """--frozen NAME=BACKEND[,KEY=VALUE...], repeatable (eval and its preset headroom)."""
+    from agentic_exec.settings_cli import TextOption
+    from experiments.headroom import FrozenPolicy
+
+    return TextOption(
+        FrozenPolicy.parse,
+        lambda frozen: " ".join(f.spec() for f in frozen),
+        metavar="NAME=BACKEND[,KEY=VALUE...]",
+        repeated=True,
+    )
+
+
+def with_default_references(values: dict) -> dict:
+    """`values` with references_dir ./references when none was given and that directory exists."""
+    if "references_dir" not in values and Path("references").is_dir():
+        values["references_dir"] = Path("references")
+    return values
+
+
 def _text_options() -> dict:
     from agentic_exec.settings_cli import TextOption, comma_separated
-    from experiments.headroom import FrozenPolicy
 
     listed = TextOption(comma_separated, ",".join)
     return {
-        "frozen": TextOption(
-            FrozenPolicy.parse,
-            lambda frozen: " ".join(f.spec() for f in frozen),
-            metavar="NAME=BACKEND[,KEY=VALUE...]",
-            repeated=True,
-        ),
+        "frozen": frozen_option(),
         "suites": listed,
         "tasks": TextOption(str, str, metavar="TASKS|SUITE:TASKS[,...]"),
         "settings": listed,
@@ -60,9 +74,7 @@ def config_from_args(args: argparse.Namespace):
     values = model_overrides(args, EvalConfig)
     if "supervisors" in values and ALWAYS_EXECUTE not in values["supervisors"]:
         values["supervisors"] = [ALWAYS_EXECUTE, *values["supervisors"]]
-    if "references_dir" not in values and Path("references").is_dir():
-        values["references_dir"] = Path("references")
-    return EvalConfig(**values)
+    return EvalConfig(**with_default_references(values))
 
 
 def run(args: argparse.Namespace) -> int:

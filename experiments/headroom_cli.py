@@ -5,23 +5,18 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-#: Flags that are not --field-name.
-FLAGS = {"references_dir": "--references"}
+from experiments.eval_cli import FLAGS  # eval's flags: headroom is its preset
 
 
 def _text_options() -> dict:
     """The fields set in a text form of their own rather than JSON (`--tasks libero_object:0-2`)."""
     from agentic_exec.settings_cli import TextOption, comma_separated
-    from experiments.headroom import FrozenPolicy, format_tasks, parse_tasks
+    from experiments.eval_cli import frozen_option
+    from experiments.headroom import format_tasks, parse_tasks
 
     listed = TextOption(comma_separated, ",".join)
     return {
-        "frozen": TextOption(
-            FrozenPolicy.parse,
-            lambda frozen: " ".join(f.spec() for f in frozen),
-            metavar="NAME=BACKEND[,KEY=VALUE...]",
-            repeated=True,
-        ),
+        "frozen": frozen_option(),
         "tasks": TextOption(parse_tasks, format_tasks, metavar="SUITE:TASKS[,SUITE:TASKS...]"),
         "settings": listed,
         "supervisors": listed,
@@ -57,15 +52,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace):
     from agentic_exec.settings_cli import model_overrides
+    from experiments.eval_cli import with_default_references
     from experiments.headroom import HeadroomConfig, diffusion_policy
 
     values = model_overrides(args, HeadroomConfig)
     if args.diffusion_checkpoint is not None:
         frozen = values.get("frozen") or HeadroomConfig.model_fields["frozen"].get_default(call_default_factory=True)
         values["frozen"] = [*frozen, diffusion_policy(args.diffusion_checkpoint)]
-    if "references_dir" not in values and Path("references").is_dir():
-        values["references_dir"] = Path("references")
-    return HeadroomConfig(**values)
+    return HeadroomConfig(**with_default_references(values))
 
 
 def run(args: argparse.Namespace) -> int:
