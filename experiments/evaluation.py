@@ -213,8 +213,8 @@ def plot_comparison(rows: list[dict], path: Path, title: str, figsize: tuple[flo
                 continue
             xs.append(j + (i - (len(policies) - 1) / 2) * width)
             ys.append(r["rate"])
-            err[0].append(max(r["rate"] - r["ci"][0], 0.0))
-            err[1].append(max(r["ci"][1] - r["rate"], 0.0))
+            err[0].append(r["rate"] - r["ci"][0])
+            err[1].append(r["ci"][1] - r["rate"])
         ax.bar(xs, ys, width, yerr=err, capsize=3, label=policy)
     ax.set_xticks(range(len(settings)), settings)
     ax.set_ylim(0, 1.05)
