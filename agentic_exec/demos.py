@@ -6,7 +6,10 @@ Layout (docs/diffusion_policy.md#demonstration-files):
     data/                      attrs: total, num_demos, env_args (JSON), problem_info (JSON),
                                       bddl_file_name, env_name, agentic_exec (JSON, ours)
     data/demo_<i>/             attrs: num_samples, init_state (flattened MuJoCo state, when known)
-    data/demo_<i>/actions      [T, 7] float32, OSC_POSE deltas in [-1, 1], gripper -1 open / +1 close
+    data/demo_<i>/actions      [T, 7] float32, OSC_POSE deltas in [-1, 1], gripper -1 open / +1 close:
+                               what the demonstrator commanded (the labels a policy imitates)
+    data/demo_<i>/executed_actions  [T, 7] what the robot executed, only where a disturbance
+                               replaced some commands (optional; replay these with `states`)
     data/demo_<i>/obs/<key>    [T, ...] the observation before each action
     data/demo_<i>/rewards      [T], dones [T] (1 on the last step, as LIBERO writes them)
     data/demo_<i>/states       [T, n] flattened MuJoCo states (optional)
@@ -59,6 +62,8 @@ class Demo:
     states: np.ndarray | None = None
     attrs: dict = field(default_factory=dict)
     name: str = ""
+    #: What the robot executed where it differs from `actions` (a disturbance replaced commands).
+    executed_actions: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -181,6 +186,8 @@ def save_demos(path: str | Path, demos: Sequence[Demo], attrs: dict, mask: dict[
             group.create_dataset("dones", data=dones)
             if demo.states is not None:
                 group.create_dataset("states", data=np.asarray(demo.states))
+            if demo.executed_actions is not None:
+                group.create_dataset("executed_actions", data=np.asarray(demo.executed_actions, dtype=np.float32))
             for key, value in demo.attrs.items():
                 group.attrs[key] = json.dumps(value) if isinstance(value, dict | list) else value
             group.attrs["num_samples"] = n
@@ -260,6 +267,7 @@ def load_demos(path: str | Path, images: bool = False, demos: Sequence[str] | No
                     states=group["states"][()] if "states" in group else None,
                     attrs={k: _attr(v) for k, v in group.attrs.items()},
                     name=name,
+                    executed_actions=group["executed_actions"][()] if "executed_actions" in group else None,
                 )
             )
         attrs = {k: _attr(v) for k, v in data.attrs.items()}

@@ -93,11 +93,17 @@ def episode_demo(path: Path, row: dict):
         if not obs:
             raise RolloutError(f"{path} holds no recorded observations (was it run with record=True?)")
         states = z["sim_states"] if "sim_states" in z.files else None
-        actions = z["actions"]
+        executed = z["actions"]
+        # The labels are what the expert commanded; under a push (--disturb) the robot executed
+        # noise instead for a few steps, and a policy must not learn to imitate the noise.
+        commanded = z["policy_actions"] if "policy_actions" in z.files else executed
     attrs = {"episode_id": row["episode_id"], "init_state_index": row["init_state"], "seed": row["seed"]}
+    if row.get("disturbed_at") is not None:
+        attrs["disturbed_at"] = int(row["disturbed_at"])
     if states is not None and len(states):
         attrs["init_state"] = states[0]
-    return Demo(actions=actions, obs=obs, states=states, attrs=attrs)
+    differs = not np.array_equal(commanded, executed)
+    return Demo(actions=commanded, obs=obs, states=states, attrs=attrs, executed_actions=executed if differs else None)
 
 
 def record_demos(cfg: RecordConfig, progress: bool = True) -> list[dict]:

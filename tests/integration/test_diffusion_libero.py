@@ -15,6 +15,7 @@ from agentic_exec.demos import PROPRIO_KEYS, load_demos
 from services.action_server.server import ServerConfig, start_server
 from services.backends.diffusion.settings import TrainPolicyConfig
 from services.backends.diffusion.train import train_policy
+from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.record import RecordConfig, record_demos
 from sim_worker.rollout import RolloutConfig, run_rollout
 
@@ -103,3 +104,22 @@ def test_record_demos_command_writes_the_file(tmp_path):
     assert result.returncode == 0, result.stderr
     demos = load_demos(tmp_path / "demos" / "libero_object_t00_demo.hdf5")
     assert len(demos.demos) == 1 and demos.attrs["agentic_exec"]["policy"]["backend"] == "scripted"
+
+
+def test_pushed_demonstrations_keep_the_experts_commands_as_labels(tmp_path):
+    rollout = RolloutConfig(
+        tasks=[0], episodes=1, workers=0, backend_options={"noise": 0.0}, run_dir=tmp_path / "record",
+        disturbance=DisturbanceConfig(enabled=True, window=(0.05, 0.1)),
+    )  # fmt: skip
+    (row,) = record_demos(RecordConfig(rollout=rollout, out_dir=tmp_path / "demos"), progress=False)
+    assert row["demos"] == 1, "the expert recovers from this push and succeeds"
+    (demo,) = load_demos(row["file"]).demos
+    start = demo.attrs["disturbed_at"]
+    pushed = np.zeros(len(demo), dtype=bool)
+    pushed[start : start + 5] = True
+    # What the robot executed differs exactly on the pushed steps; the labels are the expert's
+    # commands, inside [-1, 1], where the noise reaches +-3 (clipped by the env, not here).
+    assert demo.executed_actions is not None
+    differs = np.any(demo.executed_actions != demo.actions, axis=1)
+    assert np.array_equal(differs, pushed)
+    assert np.abs(demo.actions).max() <= 1.0 and np.abs(demo.executed_actions[pushed]).max() > 1.0
