@@ -83,7 +83,11 @@ HIDDEN_SIZES: tuple[int, ...] = (256, 256)
 #: a supervisor is given is the path of a learned checkpoint. The oracle is a diagnostic on
 #: privileged simulator facts (docs/oracle.md).
 ALWAYS_EXECUTE, THRESHOLD, ORACLE = "always-execute", "threshold", "oracle"
-POLICY_NAMES: tuple[str, ...] = (ALWAYS_EXECUTE, THRESHOLD, ORACLE)
+#: The oracle with its after-push rule: a rollback at the first decision after a push ends.
+ORACLE_PUSH = "oracle-push"
+POLICY_NAMES: tuple[str, ...] = (ALWAYS_EXECUTE, THRESHOLD, ORACLE, ORACLE_PUSH)
+#: The supervisors an evaluation grid runs when none are named.
+DEFAULT_SUPERVISORS: tuple[str, ...] = (ALWAYS_EXECUTE, THRESHOLD, ORACLE)
 
 
 class EndReason(StrEnum):
@@ -167,6 +171,10 @@ class OracleFacts:
     obstacle_steps: int = 0
     """Consecutive steps in which the robot touches an obstacle: an object or fixture of the scene
     that no subgoal names (neither moved nor a target); the table does not count."""
+    disturbed_steps: int = 0
+    """Control steps so far whose action a disturbance replaced (the disturbance setting's push)."""
+    disturbed: bool = False
+    """This step's action was replaced by a disturbance."""
 
     def to_row(self) -> np.ndarray:
         """The facts as one int32 row in field order (an episode file's `oracle_facts`)."""

@@ -25,7 +25,7 @@ from pathlib import Path
 from pydantic import Field
 
 from agentic_exec.config import Config
-from agentic_exec.contract import ALWAYS_EXECUTE, POLICY_NAMES
+from agentic_exec.contract import ALWAYS_EXECUTE, DEFAULT_SUPERVISORS, POLICY_NAMES
 from agentic_exec.suites import SUITES, check_suite, init_state_of, parse_task_range
 from experiments.headroom import SETTINGS, FrozenPolicy
 
@@ -77,7 +77,7 @@ class EvalConfig(Config):
     """Paired episodes per task (initial states 0 .. episodes-1), the same for every supervisor."""
     settings: list[str] = Field(default_factory=lambda: list(SETTINGS))
     """"standard" and/or "disturbance" (one 5-step action disturbance per episode), comma-separated."""
-    supervisors: list[str] = Field(default_factory=lambda: list(POLICY_NAMES))
+    supervisors: list[str] = Field(default_factory=lambda: list(DEFAULT_SUPERVISORS))
     """Supervisors, comma-separated: always-execute (the "w/o" column), threshold, oracle (a diagnostic on
     privileged facts, docs/oracle.md), or a learned checkpoint PATH (named by its file's stem) or NAME=PATH."""
     seed: int = 0

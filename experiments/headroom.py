@@ -25,7 +25,7 @@ from typing import Any
 from pydantic import Field
 
 from agentic_exec.config import Config
-from agentic_exec.contract import POLICY_NAMES
+from agentic_exec.contract import DEFAULT_SUPERVISORS, POLICY_NAMES
 from agentic_exec.suites import check_suite, parse_task_range
 from sim_worker.oracle import FAILURES
 
@@ -75,7 +75,7 @@ class HeadroomConfig(Config):
     """Episodes per task (initial states 0 .. episodes-1), the same for every supervisor."""
     settings: list[str] = Field(default_factory=lambda: list(SETTINGS))
     """"standard" and/or "disturbance" (one 5-step action disturbance per episode), comma-separated."""
-    supervisors: list[str] = Field(default_factory=lambda: list(POLICY_NAMES))
+    supervisors: list[str] = Field(default_factory=lambda: list(DEFAULT_SUPERVISORS))
     """Agentic policies compared, comma-separated; the first is the baseline of the paired differences."""
     seed: int = 0
     """Base seed: initial states, disturbances and the frozen policies' noise follow from it."""

@@ -236,7 +236,9 @@ def run_episode(
                 servo = None
             in_recovery = servo_action is not None
             policy_action = servo_action if in_recovery else queue.next(obs)
-            action, _ = schedule.apply(env.step_count, policy_action)
+            action, disturbed = schedule.apply(env.step_count, policy_action)
+            if tracker is not None:
+                tracker.note_disturbance(disturbed)
             if record:
                 recorded.append(demo_observation(obs, images=True))
                 sim_states.append(env.sim_state())

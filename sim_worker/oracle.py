@@ -68,6 +68,7 @@ class FactTracker:
         self._prev_width: float | None = None
         self.misses = self.drops = self.misplaced = 0
         self.contact_steps = self.still_steps = self.obstacle_steps = 0
+        self.disturbed_steps, self._disturbed = 0, False
         self._held_streak = self._lost_streak = self._empty_streak = 0
         self._holding = False
         self._closure_held = False  # the current closure of the fingers held an object
@@ -75,6 +76,12 @@ class FactTracker:
         self._held_width = 0.0
         #: "dropped" or "missed_grasp": the last grasp event, cleared by a new grasp.
         self.last_loss = ""
+
+    def note_disturbance(self, disturbed: bool) -> None:
+        """Whether the action of the step just taken was replaced by a disturbance (the episode
+        loop knows; the simulator does not)."""
+        self._disturbed = bool(disturbed)
+        self.disturbed_steps += int(disturbed)
 
     def update(self, eef_pos: np.ndarray, width: float, contact: bool) -> None:
         """Account for one control step: grip-site position and finger width after it, the contact flag."""
@@ -129,6 +136,8 @@ class FactTracker:
             subgoals=len(self._goals),
             misplaced=self.misplaced,
             obstacle_steps=self.obstacle_steps,
+            disturbed_steps=self.disturbed_steps,
+            disturbed=self._disturbed,
         )
 
     def classify(self, reason: str) -> str:

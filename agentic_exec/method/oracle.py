@@ -13,6 +13,9 @@ previous decision's counters:
 
 1. a goal object fell off the table: RESET (nothing can bring it back; end the episode now);
 2. `max_recoveries` rollbacks spent this episode: EXECUTE (do not burn the budget on loops);
+2a. with `after_push` (`--supervisor oracle-push`): a push of the disturbance setting ended since
+   the last decision: RETRY, at the first decision after it, while the RETRY horizon (15 nominal
+   steps) still holds the poses from before it;
 3. a grasp closed on nothing, or a held object was let go off its target, since the last
    decision: RETRY (back to just before, and a fresh attempt of the frozen policy);
 4. a held object slipped out of the closed fingers since the last decision: REPAIR (further
@@ -22,9 +25,9 @@ previous decision's counters:
    already a stall RETRY and no subgoal has been achieved since;
 7. otherwise EXECUTE.
 
-A rule that REPAIRs right after every push of the disturbance setting, while the rollback
-horizon still holds poses from before it, was measured and left out: it won nothing back
-(docs/oracle.md, "Measured").
+A rule that REPAIRs right after every push, tried on the first Diffusion Policies, won nothing
+back (docs/oracle.md, "Measured"); rule 2a RETRYs instead and is off by default, so that "oracle"
+stays the supervisor of the headroom table (docs/results/dp_recovery.md measures both).
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from agentic_exec.config import Config
-from agentic_exec.contract import ORACLE, ExecutionMode, OracleFacts
+from agentic_exec.contract import ORACLE, ORACLE_PUSH, ExecutionMode, OracleFacts
 from agentic_exec.method.policies import AgenticPolicy
 
 
@@ -46,6 +49,8 @@ class OracleConfig(Config):
     """Consecutive contact steps, holding nothing, that count as a collision."""
     max_recoveries: int = 6
     """RETRY / REPAIR per episode, after which the oracle only EXECUTEs."""
+    after_push: bool = False
+    """RETRY at the first decision after a push ends (rule 2a; `oracle-push`)."""
 
     def check(self) -> list[str]:
         names = ("stall_steps", "collision_steps", "max_recoveries")
@@ -59,6 +64,7 @@ class OracleState:
     misses: int = 0
     drops: int = 0
     misplaced: int = 0
+    disturbed_steps: int = 0
     recoveries: int = 0
     last_recovery: str = ""
     progress_at_recovery: int = -1
@@ -66,6 +72,7 @@ class OracleState:
     def see(self, facts: OracleFacts) -> None:
         """Remember the event counters of `facts`: events up to now count as handled."""
         self.misses, self.drops, self.misplaced = facts.misses, facts.drops, facts.misplaced
+        self.disturbed_steps = facts.disturbed_steps
 
 
 # The oracle's detectors, one implementation: its rules and the degradation labels of
@@ -83,6 +90,11 @@ def grasp_event(f: OracleFacts, seen: OracleState) -> str:
     if f.drops > seen.drops:
         return "drop"
     return ""
+
+
+def push_ended(f: OracleFacts, seen: OracleState) -> bool:
+    """A disturbance replaced actions since the counters `seen` remembers, and it is over."""
+    return f.disturbed_steps > seen.disturbed_steps and not f.disturbed
 
 
 def collided(f: OracleFacts, cfg: OracleConfig) -> bool:
@@ -104,6 +116,8 @@ class OraclePolicy(AgenticPolicy):
 
     def __init__(self, config: OracleConfig | None = None):
         self.config = config or OracleConfig()
+        if self.config.after_push:
+            self.kind = ORACLE_PUSH
 
     def new_state(self) -> OracleState:
         return OracleState()
@@ -125,6 +139,8 @@ class OraclePolicy(AgenticPolicy):
             return ExecutionMode.RESET, "fallen"
         if state.recoveries >= cfg.max_recoveries:
             return ExecutionMode.EXECUTE, ""
+        if cfg.after_push and push_ended(f, state):
+            return ExecutionMode.RETRY, "push"
         event = grasp_event(f, state)
         if event:
             return (ExecutionMode.REPAIR if event == "drop" else ExecutionMode.RETRY), event

@@ -35,6 +35,7 @@ from agentic_exec.contract import (
     ALWAYS_EXECUTE,
     N_MODES,
     ORACLE,
+    ORACLE_PUSH,
     POLICY_NAMES,
     ROW_ACTION,
     ROW_DIM,
@@ -288,10 +289,10 @@ def make_policy(spec: str, *, threshold: ThresholdConfig | None = None, **expect
         return AlwaysExecutePolicy()
     if spec == THRESHOLD:
         return ThresholdPolicy(threshold)
-    if spec == ORACLE:
-        from agentic_exec.method.oracle import OraclePolicy  # imported here: it builds on this module
+    if spec in (ORACLE, ORACLE_PUSH):
+        from agentic_exec.method.oracle import OracleConfig, OraclePolicy  # imported here: it builds on this module
 
-        return OraclePolicy()
+        return OraclePolicy(OracleConfig(after_push=spec == ORACLE_PUSH))
     if Path(spec).is_file():
         return LearnedPolicy.load_checkpoint(spec, **expect)
     raise ValueError(f"unknown policy {spec!r}: use one of {', '.join(POLICY_NAMES)} or a checkpoint file path")

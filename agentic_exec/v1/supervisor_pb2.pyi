@@ -74,7 +74,7 @@ class StepRecord(_message.Message):
     def __init__(self, step: _Optional[int] = ..., proprio: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., contact: _Optional[bool] = ..., recovery: _Optional[bool] = ..., privileged: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., oracle: _Optional[_Union[OracleFacts, _Mapping]] = ...) -> None: ...
 
 class OracleFacts(_message.Message):
-    __slots__ = ("holding", "closed_empty", "misses", "drops", "fallen", "contact_steps", "still_steps", "progress", "subgoals", "misplaced", "obstacle_steps")
+    __slots__ = ("holding", "closed_empty", "misses", "drops", "fallen", "contact_steps", "still_steps", "progress", "subgoals", "misplaced", "obstacle_steps", "disturbed_steps", "disturbed")
     HOLDING_FIELD_NUMBER: _ClassVar[int]
     CLOSED_EMPTY_FIELD_NUMBER: _ClassVar[int]
     MISSES_FIELD_NUMBER: _ClassVar[int]
@@ -86,6 +86,8 @@ class OracleFacts(_message.Message):
     SUBGOALS_FIELD_NUMBER: _ClassVar[int]
     MISPLACED_FIELD_NUMBER: _ClassVar[int]
     OBSTACLE_STEPS_FIELD_NUMBER: _ClassVar[int]
+    DISTURBED_STEPS_FIELD_NUMBER: _ClassVar[int]
+    DISTURBED_FIELD_NUMBER: _ClassVar[int]
     holding: bool
     closed_empty: bool
     misses: int
@@ -97,7 +99,9 @@ class OracleFacts(_message.Message):
     subgoals: int
     misplaced: int
     obstacle_steps: int
-    def __init__(self, holding: _Optional[bool] = ..., closed_empty: _Optional[bool] = ..., misses: _Optional[int] = ..., drops: _Optional[int] = ..., fallen: _Optional[bool] = ..., contact_steps: _Optional[int] = ..., still_steps: _Optional[int] = ..., progress: _Optional[int] = ..., subgoals: _Optional[int] = ..., misplaced: _Optional[int] = ..., obstacle_steps: _Optional[int] = ...) -> None: ...
+    disturbed_steps: int
+    disturbed: bool
+    def __init__(self, holding: _Optional[bool] = ..., closed_empty: _Optional[bool] = ..., misses: _Optional[int] = ..., drops: _Optional[int] = ..., fallen: _Optional[bool] = ..., contact_steps: _Optional[int] = ..., still_steps: _Optional[int] = ..., progress: _Optional[int] = ..., subgoals: _Optional[int] = ..., misplaced: _Optional[int] = ..., obstacle_steps: _Optional[int] = ..., disturbed_steps: _Optional[int] = ..., disturbed: _Optional[bool] = ...) -> None: ...
 
 class EpisodeEnd(_message.Message):
     __slots__ = ("success", "reason")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from services.backends.scripted.backend import ScriptedBackend
@@ -127,6 +128,32 @@ def test_the_oracle_rolls_back_where_always_execute_lets_the_miss_stand(tmp_path
     assert any(d.get("rollback") == "reached" for d in recoveries)
     failed = [r for r in rows["always-execute"].values() if not r["success"]]
     assert all(r["failure"] for r in failed) and all(not r["failure"] for r in rows["oracle"].values() if r["success"])
+
+
+def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_it(tmp_path):
+    """Pushed episodes under `oracle-push`: the first non-EXECUTE decision of each is a RETRY taken
+    within one decision interval (5 nominal steps) of the push's end, and its target is a pose
+    the arm held before the push began."""
+    from sim_worker.disturbance import DisturbanceConfig
+    from sim_worker.run_dir import RunDir
+
+    cfg = RolloutConfig(
+        suite=TASK[0], tasks=[TASK[1]], episodes=2, workers=0, backend_options={"recover": False},
+        disturbance=DisturbanceConfig(enabled=True, window=(0.1, 0.3)), supervisor="oracle-push",
+        run_dir=tmp_path / "run",
+    )  # fmt: skip
+    run_rollout(cfg, progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()]
+    assert len(rows) == 2
+    for row in rows:
+        start = row["disturbed_at"]
+        first = row["decisions"][0]
+        assert first["mode"] == "RETRY" and start + 5 <= first["step"] < start + 5 + 5, (start, first)
+        assert first["rollback"] in ("reached", "budget")
+        # the target is the pose of a step before the push: its q_agg beats the pushed ones
+        episode = np.load(RunDir(tmp_path / "run").episode_file(row))
+        before = episode["proprio"][: start + 1, :3]
+        assert np.min(np.linalg.norm(before - np.array(first["target_pos"]), axis=1)) < 1e-3
 
 
 def test_headroom_end_to_end_on_a_tiny_configuration(tmp_path):

@@ -46,10 +46,12 @@ def test_each_rule_names_its_degradation():
 
 
 def test_a_row_saved_before_obstacle_steps_existed_still_reads():
-    old = OracleFacts(misses=2, obstacle_steps=0).to_row()[:-1]  # 10 columns, as files had them
+    old = OracleFacts(misses=2).to_row()[:10]  # 10 columns, as files had them
     assert OracleFacts.from_row(old) == OracleFacts(misses=2)
+    before_pushes = OracleFacts(misses=2, obstacle_steps=3).to_row()[:11]  # and 11, before the push facts
+    assert OracleFacts.from_row(before_pushes) == OracleFacts(misses=2, obstacle_steps=3)
     with pytest.raises(ValueError):
-        OracleFacts.from_row([0] * 12)
+        OracleFacts.from_row([0] * (len(OracleFacts().to_row()) + 1))
 
 
 def test_the_first_rule_that_holds_wins():

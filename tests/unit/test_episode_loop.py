@@ -129,11 +129,16 @@ def test_the_trackers_oracle_facts_reach_the_supervisor_unchanged_through_a_push
     from agentic_exec.contract import OracleFacts
 
     class Tracker:
+        noted: list[bool] = []
+
         def facts(self):
             return OracleFacts(misses=2)
 
         def classify(self, reason):
             return reason
+
+        def note_disturbance(self, disturbed):
+            self.noted.append(disturbed)
 
     env = PointEnv(max_steps=40)
     env.facts = Tracker()
@@ -144,3 +149,5 @@ def test_the_trackers_oracle_facts_reach_the_supervisor_unchanged_through_a_push
     stream = link.streams[0]
     assert len(stream.facts) == len(stream.records) > 14  # every nominal step, the push included
     assert all(f == OracleFacts(misses=2) for f in stream.facts)  # the tracker's facts, nothing added
+    # the loop told the tracker which steps the push replaced, one call per control step
+    assert [t for t, d in enumerate(env.facts.noted) if d] == [10, 11, 12, 13, 14]

@@ -70,6 +70,24 @@ def test_a_fallen_object_resets_and_the_recovery_budget_is_bounded():
     assert decide(policy, state, misses=3, fallen=True) is RESET
 
 
+def test_oracle_push_retries_once_at_the_first_decision_after_a_push_ends():
+    policy = make_policy("oracle-push")
+    assert policy.kind == "oracle-push" and policy.config.after_push
+    state = policy.new_state()
+    assert decide(policy, state, disturbed_steps=2, disturbed=True) is E  # a rollback now would be pushed too
+    assert decide(policy, state, disturbed_steps=5) is RETRY  # over: back while the horizon has the poses before it
+    assert decide(policy, state, disturbed_steps=5) is E  # the same push does not trigger twice
+    plain = OraclePolicy()  # the headroom table's oracle has no such rule
+    assert decide(plain, plain.new_state(), disturbed_steps=5) is E
+    tracker = FactTracker("libero_spatial/0")
+    for pushed in (False, True, True, False):
+        tracker.note_disturbance(pushed)
+        tracker.update(np.zeros(3), 0.08, False)
+    assert (tracker.facts().disturbed_steps, tracker.facts().disturbed) == (2, False)
+    tracker.reset(None)
+    assert tracker.facts().disturbed_steps == 0
+
+
 def test_without_facts_it_refuses_and_make_policy_knows_it():
     policy = make_policy("oracle")
     assert isinstance(policy, OraclePolicy) and policy.reads_oracle_facts and policy.describe()["diagnostic"]
@@ -108,6 +126,8 @@ def test_facts_survive_the_wire():
         progress=1,
         subgoals=2,
         misplaced=1,
+        disturbed_steps=5,
+        disturbed=True,
     )
     message = supervisor_pb2.StepRecord(step=3, oracle=supervisor_pb2.OracleFacts(**facts.__dict__))
     from agentic_exec.tensor import encode_tensor
