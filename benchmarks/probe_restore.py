@@ -19,8 +19,9 @@ rollback does), so the differences are paired:
     servo            push; then the rollback servo (the one RETRY/REPAIR use, no teleporting)
                      drives the end-effector back to its pose just before the push, the gripper
                      commanded as the policy last commanded it
+    servo-open       the same servo with the gripper held open, as RETRY/REPAIR do today
 
-Only `servo` is something a real robot can do; the teleporting variants say what a rollback
+Only the two servo variants are something a real robot can do; the teleporting ones say what a rollback
 would have to give back for the policy to work again. Each push is classified from the
 `push` variant's own simulation at its end: how far each object moved (position), how far it
 tilted (angle between its orientations), and whether the robot touched anything but the table
@@ -72,6 +73,7 @@ VARIANTS = (
     "all-but-fingers",
     "objects",
     "servo",
+    "servo-open",
 )
 RESTORES = {"full", "arm", "arm+fingers", "all-but-fingers", "objects"}
 MOVED_M, TILTED_DEG, TIPPED_DEG = 0.005, 5.0, 30.0
@@ -234,11 +236,12 @@ def run_variant(env: LiberoEnv, policy: PolicyBackend, spec: EpisodeSpec, varian
             if variant in RESTORES:
                 restore(env, snap, variant)
                 obs = env._observation(env._raw_obs)
-            if variant in RESTORES or variant == "servo":
+            if variant in RESTORES or variant.startswith("servo"):
                 queue.drop()
                 policy.reset(spec.episode_id, spec.task_id, attempt_seed(spec.seed, 1))
-            if variant == "servo":
-                servo = Rollback(snap_pose, RollbackConfig(gripper=last_gripper))
+            if variant.startswith("servo"):
+                gripper = last_gripper if variant == "servo" else RollbackConfig().gripper
+                servo = Rollback(snap_pose, RollbackConfig(gripper=gripper))
         action = servo.next_action(Pose.from_state(obs.state)) if servo is not None else None
         if action is None:
             if servo is not None:
