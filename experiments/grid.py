@@ -79,7 +79,8 @@ class EvalConfig(Config):
     """"standard" and/or "disturbance" (one 5-step action disturbance per episode), comma-separated."""
     supervisors: list[str] = Field(default_factory=lambda: list(DEFAULT_SUPERVISORS))
     """Supervisors, comma-separated: always-execute (the "w/o" column), threshold, oracle (a diagnostic on
-    privileged facts, docs/oracle.md), or a learned checkpoint PATH (named by its file's stem) or NAME=PATH."""
+    privileged facts, docs/oracle.md), oracle-push (the oracle that also rolls back right after each push),
+    or a learned checkpoint PATH (named by its file's stem) or NAME=PATH."""
     seed: int = 0
     """Base seed: initial states, disturbances and the frozen policies' noise follow from it."""
     workers: int = Field(default=1, ge=0)
