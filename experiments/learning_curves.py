@@ -56,6 +56,41 @@ def band(curves: list[tuple[np.ndarray, np.ndarray]], points: int = 100):
     return grid, mean, mean - half, mean + half
 
 
+def parse_runs(spec: str) -> tuple[str, list[Path]]:
+    """A configuration "LABEL=RUN[,RUN...]" as (label, runs); ValueError on another form."""
+    label, sep, runs = spec.partition("=")
+    paths = [Path(r) for r in runs.split(",") if r]
+    if not sep or not label or not paths:
+        raise ValueError(f"{spec!r}: expected LABEL=RUN[,RUN...]")
+    return label, paths
+
+
+def curve_bands(configs: dict[str, list[Path]], key: str, window: int, points: int = 100) -> dict[str, dict]:
+    """Per configuration, the `band` of its runs' curves of `key`: its seeds, the decisions grid,
+    the mean and the 95% interval (JSON-able)."""
+    out = {}
+    for label, runs in configs.items():
+        grid, mean, lo, hi = band([run_curve(r, key, window) for r in runs], points)
+        out[label] = {
+            "seeds": len(runs),
+            "decisions": grid.tolist(),
+            "mean": mean.tolist(),
+            "low": lo.tolist(),
+            "high": hi.tolist(),
+        }
+    return out
+
+
+def draw(ax, bands: dict[str, dict], references: dict[str, float] | None = None) -> None:
+    """`curve_bands`' lines and bands on `ax`, and dashed reference lines."""
+    for i, (label, b) in enumerate(bands.items()):
+        ax.plot(b["decisions"], b["mean"], color=f"C{i}", label=f"{label} ({b['seeds']} seeds)")
+        ax.fill_between(b["decisions"], b["low"], b["high"], color=f"C{i}", alpha=0.2)
+    for j, (label, value) in enumerate((references or {}).items()):
+        ax.axhline(value, color=f"C{len(bands) + j}", linestyle="--", label=label)
+    ax.set_xlabel("training decisions")
+
+
 def plot(
     configs: dict[str, list[Path]],
     out: Path,
@@ -69,14 +104,9 @@ def plot(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    bands = curve_bands(configs, key, window)
     fig, ax = plt.subplots(figsize=(6.5, 4))
-    for i, (label, runs) in enumerate(configs.items()):
-        grid, mean, lo, hi = band([run_curve(r, key, window) for r in runs])
-        ax.plot(grid, mean, color=f"C{i}", label=f"{label} ({len(runs)} seeds)")
-        ax.fill_between(grid, lo, hi, color=f"C{i}", alpha=0.2)
-    for j, (label, value) in enumerate((references or {}).items()):
-        ax.axhline(value, color=f"C{len(configs) + j}", linestyle="--", label=label)
-    ax.set_xlabel("training decisions")
+    draw(ax, bands, references)
     ax.set_ylabel(key.rsplit("/", 1)[-1].replace("_", " "))
     ax.set_title(title)
     ax.legend(fontsize=8)
@@ -107,10 +137,11 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--reference {spec!r}: expected LABEL=NUMBER")
     configs: dict[str, list[Path]] = {}
     for spec in args.configs:
-        label, sep, runs = spec.partition("=")
-        if not sep or not runs:
-            parser.error(f"{spec!r}: expected LABEL=RUN[,RUN...]")
-        configs[label] = [Path(r) for r in runs.split(",") if r]
+        try:
+            label, runs = parse_runs(spec)
+        except ValueError as exc:
+            parser.error(str(exc))
+        configs[label] = runs
     try:
         plot(configs, args.out, args.key, args.window, args.title, references)
     except (FileNotFoundError, ValueError) as exc:

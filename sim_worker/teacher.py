@@ -5,10 +5,10 @@ The teacher (the oracle supervisor, which decides on privileged simulator facts)
 supervised training episodes (`explore`, so each record carries the critic's vector and the
 episode keeps it). Its decisions are in the episode's summary; the actor observation it never
 looked at is rebuilt by replaying the saved steps through a supervision session exactly as the
-supervisor fed them (the same quality monitor, reference library and history rows), so the
-student learns from the inputs it will have when deployed and nothing else. The replay checks
-itself: at every decision the teacher made, the replayed q_local and q_global equal the ones the
-live session reported.
+supervisor fed them (`sim_worker.replay`: the same quality monitor, reference library and
+history rows), so the student learns from the inputs it will have when deployed and nothing
+else. The replay checks itself: at every decision the teacher made, the replayed q_local and
+q_global equal the ones the live session reported.
 """
 
 from __future__ import annotations
@@ -22,17 +22,10 @@ import numpy as np
 from agentic_exec.contract import ExecutionMode, OracleFacts
 from agentic_exec.method.oracle import OraclePolicy
 from agentic_exec.method.policies import AlwaysExecutePolicy, PolicyHolder
-from services.supervisor.session import EpisodeInfo, ReferenceCache, SessionConfig, StepRecord, SupervisionSession
+from services.supervisor.session import EpisodeInfo, ReferenceCache, SessionConfig, SupervisionSession
+from sim_worker.replay import ReplayMismatch, records_sent, replay_steps
 from sim_worker.rollout import in_plan_order
 from sim_worker.run_dir import RunDir
-from sim_worker.supervision import reported_action
-
-#: Rounding of the q scores in an episode's decision rows (`episode._decision_row`).
-_Q_TOLERANCE = 6e-5
-
-
-class ReplayMismatch(ValueError):
-    """The replayed session does not see what the live one saw (another library or settings)."""
 
 
 @dataclass(frozen=True)
@@ -121,39 +114,23 @@ def replay(
     info = EpisodeInfo(row["episode_id"], row["task_id"], low_level_policy)
     library = references.get(low_level_policy, row["task_id"])
     session = SupervisionSession(info, config, PolicyHolder(AlwaysExecutePolicy()), library)
-    proprio, actions, contact, recovery = arrays["proprio"], arrays["actions"], arrays["contact"], arrays["recovery"]
     critic = arrays["critic"]
-    # The worker sends no record for the step that ends the episode (success or budget); a RESET
-    # ends it at a decision, after its record.
-    sent = int(row["steps"]) - (0 if row["end_reason"] == "reset" else 1)
+    sent = records_sent(row)
     if critic.shape[0] != sent:
         raise ReplayMismatch(f"episode {row['episode_id']}: {critic.shape[0]} critic vectors for {sent} records")
-    taught = {d["nominal_step"]: d for d in row["decisions"]}
     obs, privileged, modes, executed = [], [], [], []
-    for t in range(sent):
-        action = reported_action(actions[t])
-        record = StepRecord(t, proprio[t + 1], action, bool(contact[t]), bool(recovery[t]), critic[t])
-        decision = session.step(record)
+    for step in replay_steps(row, arrays, session, critic):
+        decision = step.decision
         if decision is None:
             continue
-        live = taught.pop(decision.nominal_step, None)
-        mode = ExecutionMode.EXECUTE
-        if live is not None:
-            mode = ExecutionMode[live["mode"]]
-            seen = (decision.q_local, decision.q_global)
-            if max(abs(seen[0] - live["q_local"]), abs(seen[1] - live["q_global"])) > _Q_TOLERANCE:
-                raise ReplayMismatch(
-                    f"episode {row['episode_id']} nominal step {decision.nominal_step}: replayed q {seen}, "
-                    f"live ({live['q_local']}, {live['q_global']})"
-                )
+        mode = ExecutionMode[step.live["mode"]] if step.live is not None else ExecutionMode.EXECUTE
         executed.append(int(mode))
         if labeller is not None:
-            mode = labeller.label(OracleFacts.from_row(arrays["oracle_facts"][t]), mode, decision.nominal_step)
+            facts = OracleFacts.from_row(arrays["oracle_facts"][step.t])
+            mode = labeller.label(facts, mode, decision.nominal_step)
         obs.append(decision.actor_obs)
-        privileged.append(critic[t])
+        privileged.append(critic[step.t])
         modes.append(int(mode))
-    if taught:
-        raise ReplayMismatch(f"episode {row['episode_id']}: decisions at nominal steps {sorted(taught)} not replayed")
     if not modes:
         return None
     return TeacherEpisode(
