@@ -23,6 +23,7 @@ COMMANDS = {
     "trainer": "trainer.cli",
     "train": "experiments.train_cli",
     "eval": "experiments.eval_cli",
+    "report": "experiments.report_cli",
     "headroom": "experiments.headroom_cli",
     "worker": "sim_worker.worker_cli",
     "health": "services.health_probe",

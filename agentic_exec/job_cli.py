@@ -71,7 +71,8 @@ def run_job(
     from agentic_exec.logs import configure_job_logging
 
     configure_job_logging()
-    console = Console(stderr=True)
+    # soft_wrap: an error stays one line off a terminal too (rich would break it at 80 columns)
+    console = Console(stderr=True, soft_wrap=True)
     try:
         cfg = make_config()
     except ValueError as exc:  # pydantic's ValidationError is a ValueError too

@@ -40,7 +40,20 @@ def _text_options() -> dict:
         "settings": listed,
         "supervisors": TextOption(comma_separated, ",".join, metavar="NAME|PATH|NAME=PATH[,...]"),
         "run_dir": TextOption(Path, lambda _: "runs/<time>-eval"),
+        "training": training_option(),
     }
+
+
+def training_option():
+    """--training LABEL=RUN[,RUN...], repeatable (eval and report)."""
+    from agentic_exec.settings_cli import TextOption
+    from experiments.learning_curves import parse_runs
+
+    def parse(text: str) -> str:
+        parse_runs(text)  # its ValueError names the expected form
+        return text
+
+    return TextOption(parse, lambda specs: " ".join(specs) or "none", metavar="LABEL=RUN[,RUN...]", repeated=True)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

@@ -4,9 +4,10 @@ the run directory, from the stored episodes alone:
     table1.md, table1.csv, table1.json     Table I (`experiments.table_one`)
     labels.jsonl                            one degradation label per non-EXECUTE decision
     figure6.png, figure6.json               Figure 6 (`experiments.degradations`)
+    table3/4, figure3/5/7, report.html      the analyses and the HTML page (`experiments.report`)
 
-`write_report` reads only the run directory, so a later command can rebuild the report without
-simulating.
+`write_report` reads only the run directory (and the training runs the config names), so
+`agentic-exec report` rebuilds the report without simulating.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ def command_line(cfg: EvalConfig) -> str:
         parts.append("--suites " + ",".join(cfg.suites))
     if cfg.tasks != defaults.tasks:
         parts.append(f"--tasks {cfg.tasks}")
-    for name in ("episodes", "seed", "workers", "max_steps"):
+    for name in ("episodes", "seed", "workers", "max_steps", "delta_steps", "training_window"):
         if getattr(cfg, name) != getattr(defaults, name):
             parts.append(f"--{name.replace('_', '-')} {getattr(cfg, name)}")
     for name in ("settings", "supervisors"):
@@ -35,14 +36,16 @@ def command_line(cfg: EvalConfig) -> str:
             parts.append(f"--{name} " + ",".join(getattr(cfg, name)))
     if cfg.references_dir:
         parts.append(f"--references {cfg.references_dir}")
+    parts += [f"--training {spec}" for spec in cfg.training]
     parts.append(f"--run-dir {cfg.run_dir}")
     return " ".join(parts)
 
 
 def write_report(cfg: EvalConfig) -> dict:
-    """Table I and Figure 6 of the episodes `cfg.run_dir` holds; returns a summary (the table,
-    the figure's data, the label count, the files written)."""
-    from experiments import degradations, table_one
+    """Table I, Figure 6, the analyses (`experiments.report`: Tables III, IV, Figures 3, 5, 7) and
+    report.html of the episodes `cfg.run_dir` holds; returns a summary (the table, Figure 6's
+    data, the label count, the report's path, the files written)."""
+    from experiments import degradations, report, table_one
     from experiments.grid import load_episodes
     from sim_worker.disturbance import DisturbanceConfig
 
@@ -69,11 +72,16 @@ def write_report(cfg: EvalConfig) -> dict:
     labels = degradations.label_rows(labelled, DisturbanceConfig().duration)
     figure = degradations.write(labels, cfg.run_dir)
     files = ["table1.md", "table1.csv", "table1.json", degradations.LABELS_FILE, degradations.FIGURE_DATA]
+    files.append(degradations.FIGURE)
+    analysed = report.write_analyses(cfg)
+    html = report.write_html(cfg, generated, table["wall_s"])
     return {
         "table": table,
         "figure6": figure,
         "labels": len(labels),
-        "files": [str(cfg.run_dir / f) for f in [*files, degradations.FIGURE]],
+        "episodes_without_file": analysed["episodes_without_file"],
+        "report": str(html),
+        "files": [str(cfg.run_dir / f) for f in [*files, *analysed["files"], html.name]],
     }
 
 

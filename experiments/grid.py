@@ -92,6 +92,14 @@ class EvalConfig(Config):
     ./references when there is one)."""
     run_dir: Path = Field(default_factory=lambda: Path("runs") / time.strftime("%Y%m%d-%H%M%S-eval"))
     """Where every rollout's run directory and the report go; give the same one again to resume."""
+    delta_steps: int = Field(default=10, ge=1)
+    """Table III: nominal steps after each decision at which the change of q_local and q_global is
+    measured (10 = the quality window, so q_local's window then holds only later steps)."""
+    training: list[str] = Field(default_factory=list)
+    """Figure 5: training runs, LABEL=RUN[,RUN...] each (train run directories, one per seed), the
+    option repeated for several configurations; none: the report has no Figure 5."""
+    training_window: int = Field(default=1, ge=1)
+    """Figure 5: metrics rows (trainer updates or DAgger rounds) in each run's running mean."""
 
     def selection(self) -> dict[str, list[int]]:
         """Suite -> task indices (`parse_selection` of suites and tasks)."""
@@ -126,11 +134,35 @@ class EvalConfig(Config):
         sup_names = [supervisor_name(s) for s in self.supervisors]
         if len(set(sup_names)) != len(sup_names):
             problems.append(f"supervisor names must be unique (name checkpoints NAME=PATH): {sup_names}")
-        return problems
+        return problems + training_problems(self.training)
 
     def baseline(self) -> str | None:
         """The supervisor of the "w/o" column: always-execute when it runs."""
         return ALWAYS_EXECUTE if ALWAYS_EXECUTE in self.supervisors else None
+
+
+def training_runs(specs: list[str]) -> dict[str, list[Path]]:
+    """Figure 5's configurations: label -> train run directories (`learning_curves.parse_runs`)."""
+    from experiments.learning_curves import parse_runs
+
+    return dict(parse_runs(spec) for spec in specs)
+
+
+def training_problems(specs: list[str]) -> list[str]:
+    """What is wrong with `training`: a spec of another form, a run without checkpoints/metrics.jsonl."""
+    from experiments.learning_curves import parse_runs
+
+    problems = []
+    for spec in specs:
+        try:
+            label, runs = parse_runs(spec)
+        except ValueError as exc:
+            problems.append(f"training {exc}")
+            continue
+        missing = [str(r) for r in runs if not (r / "checkpoints" / "metrics.jsonl").is_file()]
+        if missing:
+            problems.append(f"training {label}: no checkpoints/metrics.jsonl in {', '.join(missing)} (train run dirs?)")
+    return problems
 
 
 #: One cell of the grid: (frozen policy, setting, supervisor spec, suite).
