@@ -62,13 +62,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
     parser = subparsers.add_parser(
         "eval",
-        help="Table I: success of frozen policies without and with each supervisor, on chosen suites and settings",
+        help="Table I and the analyses: frozen policies without and with each supervisor on chosen suites, settings",
         description="Run the same paired episodes (initial state, disturbance schedule, policy seed) for every "
         "frozen policy, setting and supervisor on the chosen suites, in parallel workers, then write into the run "
         "directory Table I (table1.md/.csv/.json: success without (always-execute) and with each supervisor, the "
         "paired difference with its 95% interval, per-task rows, the average difference per suite beside the "
-        "paper's), a degradation label for every non-EXECUTE decision (labels.jsonl) and Figure 6 "
-        "(figure6.png/.json). always-execute is added to --supervisors when missing: it is the 'w/o' column. "
+        "paper's), a degradation label for every non-EXECUTE decision (labels.jsonl), Figure 6 "
+        "(figure6.png/.json), the analyses (Tables III, IV and Figures 3, 7; Figure 5 with --training) and "
+        "report.html, which shows them all (`agentic-exec report RUN_DIR` rebuilds them without simulating). "
+        "always-execute is added to --supervisors when missing: it is the 'w/o' column. "
         "Stopped (Ctrl-C), the same command with the same --run-dir continues; finished episodes are never run "
         "again. docs/evaluation.md.",
         epilog="example: agentic-exec eval --suites libero_spatial --tasks 0-2 --episodes 10 --workers 2 "

@@ -13,7 +13,8 @@ episode seeds (disturbance schedule, the frozen policy's noise) follow from `see
 
 `run_rollout` resumes a directory that holds episodes (finished episodes are never run again),
 so the same command with the same `--run-dir` continues a stopped run. Everything the reports
-read comes from these files (`load_episodes`), so they can be rebuilt without simulating.
+read comes from these files (`load_episodes`, `quality_replay.replay_run`) and the training runs
+`training` names, so they can be rebuilt without simulating (`agentic-exec report`).
 """
 
 from __future__ import annotations
@@ -88,8 +89,8 @@ class EvalConfig(Config):
     max_steps: int | None = Field(default=None, gt=0)
     """Step budget override (smoke tests); None: the suites' budgets."""
     references_dir: Path | None = None
-    """Reference libraries for the threshold rule's q_global; None: q_global stays 1 (the command takes
-    ./references when there is one)."""
+    """Reference libraries for q_global (the threshold rule's, and the report's replayed scores); None:
+    q_global stays 1 (the command takes ./references when there is one)."""
     run_dir: Path = Field(default_factory=lambda: Path("runs") / time.strftime("%Y%m%d-%H%M%S-eval"))
     """Where every rollout's run directory and the report go; give the same one again to resume."""
     delta_steps: int = Field(default=10, ge=1)

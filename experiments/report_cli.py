@@ -56,6 +56,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace):
     """The run's EvalConfig with this command's overrides; ValueError (one line) when RUN_DIR is
     no eval run directory or the result is no valid config."""
+    from pydantic import ValidationError
+
+    from agentic_exec.settings_cli import describe_validation_error
     from experiments.grid import CONFIG_FILE, EvalConfig, read_config
 
     run_dir: Path = args.run_dir
@@ -67,8 +70,10 @@ def config_from_args(args: argparse.Namespace):
         raise ValueError(f"{run_dir} is not an agentic-exec eval run directory (it has no {CONFIG_FILE})")
     try:
         cfg = read_config(run_dir)
-    except ValueError as exc:  # bad JSON, or a config this version refuses
-        raise ValueError(f"{run_dir / CONFIG_FILE}: {str(exc).splitlines()[0]}") from exc
+    except ValidationError as exc:  # a config this version refuses
+        raise ValueError(f"{run_dir / CONFIG_FILE}: {describe_validation_error(exc)}") from exc
+    except ValueError as exc:  # not JSON
+        raise ValueError(f"{run_dir / CONFIG_FILE}: {exc}") from exc
     overrides = {k: getattr(args, k) for k in OVERRIDES if getattr(args, k) is not None}
     return EvalConfig(**{**cfg.model_dump(), **overrides}) if overrides else cfg
 

@@ -93,3 +93,68 @@ def scene_demo(n: int, shift: float = 0.0) -> Demo:
     obs = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
     actions = np.tanh(np.linspace(-1, 1, n * 7, dtype=np.float32).reshape(n, 7) + shift)
     return Demo(actions=actions, obs=obs, states=np.random.default_rng(n).normal(size=(n, 9)), attrs={"seed": n})
+
+
+class ScriptedModes:
+    """An agentic policy that answers its decisions with `modes` in turn (EXECUTE after them);
+    the episode counts its own decisions."""
+
+    kind, version, generation, reads_oracle_facts = "scripted-modes", 0, 0, False
+
+    def __init__(self, modes=()):
+        self.modes = list(modes)
+
+    def new_state(self):
+        return {"decisions": 0}
+
+    def act(self, obs, explore, rng, state=None, privileged=None, oracle=None):
+        from agentic_exec.contract import ExecutionMode
+
+        i = state["decisions"]
+        state["decisions"] += 1
+        return (self.modes[i] if i < len(self.modes) else ExecutionMode.EXECUTE), 0.0, 0.0
+
+
+class SessionLink:
+    """A supervisor in this process for the episode loop: each episode one real
+    `SupervisionSession` (its quality monitor, rollback targets) deciding with `policy`, no gRPC.
+    The sessions stay in `sessions` for a test to compare with."""
+
+    oracle_facts = False
+
+    def __init__(self, policy, references=None, decision_interval: int = 5):
+        self.policy, self.references, self.decision_interval = policy, references, decision_interval
+        self.sessions = []
+
+    def open(self, episode_id, task_id, low_level_policy, seed, explore=False):
+        from agentic_exec.method.policies import PolicyHolder
+        from services.supervisor.session import EpisodeInfo, SessionConfig, SupervisionSession
+
+        info = EpisodeInfo(episode_id, task_id, low_level_policy, explore, seed)
+        session = SupervisionSession(info, SessionConfig(), PolicyHolder(self.policy), self.references)
+        self.sessions.append(session)
+        return _SessionStream(session)
+
+
+class _SessionStream:
+    oracle_facts = False
+
+    def __init__(self, session):
+        self.session = session
+
+    def step(self, step, proprio, action, contact, recovery, privileged=None, oracle=None):
+        from services.supervisor.session import StepRecord
+        from sim_worker.supervision import Directive, reported_action
+
+        record = StepRecord(step, np.asarray(proprio), reported_action(action), bool(contact), bool(recovery))
+        d = self.session.step(record)
+        if d is None:
+            return None
+        target = d.target.pose if d.target is not None else None
+        return Directive(d.nominal_step, d.step, d.mode, target, d.q_local, d.q_global, d.policy_version)
+
+    def end(self, success, reason):
+        self.session.end("finished", success, reason)
+
+    def cancel(self):
+        self.session.end("cancelled")

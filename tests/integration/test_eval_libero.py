@@ -1,6 +1,7 @@
 """`agentic-exec eval` on real LIBERO episodes, tiny: one task, two episodes of 40 steps, both
 settings, always-execute and the oracle. It is stopped after three episodes and resumed: the
-finished episodes are not run again, and the tables and labels cover all of them.
+finished episodes are not run again, and the tables, labels and analyses cover all of them; the
+report rebuilt from the run directory is the same.
 
 Slow: each rollout builds a LIBERO env (~5 s) and runs its episodes (~1 s each at 40 steps).
 """
@@ -90,5 +91,17 @@ def test_eval_stops_resumes_and_writes_table_one_and_figure_six(tmp_path):
     from experiments.eval_report import write_report
     from experiments.grid import read_config
 
+    analyses = {
+        name: (cfg.run_dir / name).read_text()
+        for name in ("table3.json", "table4.json", "figure3.json", "figure7.json")
+    }
     rebuilt = write_report(read_config(cfg.run_dir))
     assert rebuilt["table"]["rows"] == table["rows"] and rebuilt["labels"] == len(labels)
+    assert {name: (cfg.run_dir / name).read_text() for name in analyses} == analyses
+    assert rebuilt["episodes_without_file"] == 0 and (cfg.run_dir / "report.html").stat().st_size > 0
+
+    # The q scores were replayed from the stored steps (checked against every recorded decision):
+    # every decision of every episode is in Figure 7, the oracle's recoveries among them.
+    figure7 = json.loads((cfg.run_dir / "figure7.json").read_text())["pooled"]
+    recoveries = sum(len(figure7["oracle"][m]) for m in ("RETRY", "REPAIR", "RESET"))
+    assert recoveries == decisions and len(figure7["always-execute"]["EXECUTE"]) > 0
