@@ -13,7 +13,8 @@ episode seeds (disturbance schedule, the frozen policy's noise) follow from `see
 
 `run_rollout` resumes a directory that holds episodes (finished episodes are never run again),
 so the same command with the same `--run-dir` continues a stopped run. Everything the reports
-read comes from these files (`load_episodes`), so they can be rebuilt without simulating.
+read comes from these files (`load_episodes`, `quality_replay.replay_run`) and the training runs
+`training` names, so they can be rebuilt without simulating (`agentic-exec report`).
 """
 
 from __future__ import annotations
@@ -88,10 +89,18 @@ class EvalConfig(Config):
     max_steps: int | None = Field(default=None, gt=0)
     """Step budget override (smoke tests); None: the suites' budgets."""
     references_dir: Path | None = None
-    """Reference libraries for the threshold rule's q_global; None: q_global stays 1 (the command takes
-    ./references when there is one)."""
+    """Reference libraries for q_global (the threshold rule's, and the report's replayed scores); None:
+    q_global stays 1 (the command takes ./references when there is one)."""
     run_dir: Path = Field(default_factory=lambda: Path("runs") / time.strftime("%Y%m%d-%H%M%S-eval"))
     """Where every rollout's run directory and the report go; give the same one again to resume."""
+    delta_steps: int = Field(default=10, ge=1)
+    """Table III: nominal steps after each decision at which the change of q_local and q_global is
+    measured (10 = the quality window, so q_local's window then holds only later steps)."""
+    training: list[str] = Field(default_factory=list)
+    """Figure 5: training runs, LABEL=RUN[,RUN...] each (train run directories, one per seed), the
+    option repeated for several configurations; none: the report has no Figure 5."""
+    training_window: int = Field(default=1, ge=1)
+    """Figure 5: metrics rows (trainer updates or DAgger rounds) in each run's running mean."""
 
     def selection(self) -> dict[str, list[int]]:
         """Suite -> task indices (`parse_selection` of suites and tasks)."""
@@ -126,11 +135,35 @@ class EvalConfig(Config):
         sup_names = [supervisor_name(s) for s in self.supervisors]
         if len(set(sup_names)) != len(sup_names):
             problems.append(f"supervisor names must be unique (name checkpoints NAME=PATH): {sup_names}")
-        return problems
+        return problems + training_problems(self.training)
 
     def baseline(self) -> str | None:
         """The supervisor of the "w/o" column: always-execute when it runs."""
         return ALWAYS_EXECUTE if ALWAYS_EXECUTE in self.supervisors else None
+
+
+def training_runs(specs: list[str]) -> dict[str, list[Path]]:
+    """Figure 5's configurations: label -> train run directories (`learning_curves.parse_runs`)."""
+    from experiments.learning_curves import parse_runs
+
+    return dict(parse_runs(spec) for spec in specs)
+
+
+def training_problems(specs: list[str]) -> list[str]:
+    """What is wrong with `training`: a spec of another form, a run without checkpoints/metrics.jsonl."""
+    from experiments.learning_curves import parse_runs
+
+    problems = []
+    for spec in specs:
+        try:
+            label, runs = parse_runs(spec)
+        except ValueError as exc:
+            problems.append(f"training {exc}")
+            continue
+        missing = [str(r) for r in runs if not (r / "checkpoints" / "metrics.jsonl").is_file()]
+        if missing:
+            problems.append(f"training {label}: no checkpoints/metrics.jsonl in {', '.join(missing)} (train run dirs?)")
+    return problems
 
 
 #: One cell of the grid: (frozen policy, setting, supervisor spec, suite).
