@@ -53,7 +53,7 @@ services:
     - --task-id
     - libero_spatial/0
     - --privileged-dim
-    - '167'
+    - '30'
     healthcheck:
       test:
       - CMD

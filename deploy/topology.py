@@ -41,7 +41,7 @@ class TopologyConfig(Config):
     suite: str = "libero_spatial"
     """LIBERO suite the workers run."""
     tasks: str = "0"
-    """Task indices the workers run ('0-9', '0,3' or 'all'); one agentic policy is trained per task."""
+    """Task indices the workers run ('0-9', '0,3' or 'all'); one agentic policy is trained for all of them."""
     backend: str = "scripted"
     """Frozen policy backend of the action server."""
     max_batch: int | None = None
@@ -56,8 +56,8 @@ class TopologyConfig(Config):
     max_steps: int | None = None
     """Step budget override for the workers (smoke runs); None: the suite's."""
     privileged_dim: int | None = None
-    """Size of the trainer's critic input (the workers' privileged vector); None: derived from the task, as
-    `agentic-exec train` does (sim_worker.env.critic_dim; builds the task's env once)."""
+    """Size of the trainer's critic input (the workers' privileged vector); None: the task-independent size
+    `agentic-exec train` uses too (sim_worker.env.critic_dim)."""
     publish_grpc: bool = False
     """Also publish the gRPC ports of the action server and the supervisor on the host (compose `ports`), for
     workers outside the compose network; off: only the supervisor's REST API and live page are published."""
@@ -70,23 +70,22 @@ class TopologyConfig(Config):
             problems.append(f"batch_wait_ms must be >= 0, got {self.batch_wait_ms}")
         if self.privileged_dim is not None and self.privileged_dim < 0:
             problems.append(f"privileged_dim must be >= 0, got {self.privileged_dim}")
+        from agentic_exec.suites import TaskSelectionError, parse_task_range
+
+        try:
+            parse_task_range(self.tasks)
+        except TaskSelectionError as exc:
+            problems.append(str(exc))
         return problems
 
     def critic_dim(self) -> int:
-        """The trainer's critic input size: `privileged_dim`, else the tasks' privileged vector size
-        (the same for every task trained, since one trainer serves them; ValueError otherwise)."""
+        """The trainer's critic input size: `privileged_dim`, else the workers' privileged vector size,
+        the same for every task (sim_worker.env.critic_dim; no env is built)."""
         if self.privileged_dim is not None:
             return self.privileged_dim
-        from agentic_exec.suites import parse_task_range
         from sim_worker.env import critic_dim
 
-        sizes = {task: critic_dim(self.suite, task) for task in parse_task_range(self.tasks)}
-        if len(set(sizes.values())) > 1:
-            raise ValueError(
-                f"the critic inputs of {self.suite} tasks {self.tasks} differ ({sizes}); one trainer takes one size: "
-                "deploy one topology per task (--tasks N)"
-            )
-        return next(iter(sizes.values()))
+        return critic_dim(self.suite)
 
 
 @dataclass(frozen=True)

@@ -200,12 +200,12 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         cfg = TopologyConfig(**model_overrides(args, TopologyConfig))
-        if cfg.training:  # the critic's input size, derived once (from the task unless given)
+        if cfg.training:  # the critic's input size, written into the trainer's command (unless given)
             cfg = cfg.replace(privileged_dim=cfg.critic_dim())
     except ValidationError as exc:
         print(f"agentic-exec up: error: {describe_validation_error(exc)}", file=sys.stderr)
         return 2
-    except ValueError as exc:  # e.g. a bad task selection, tasks whose critic inputs differ
+    except ValueError as exc:  # e.g. a bad task selection
         print(f"agentic-exec up: error: {exc}", file=sys.stderr)
         return 2
     if args.write_compose is not None:

@@ -9,7 +9,6 @@ so the CPU default path is state based.
 
 from __future__ import annotations
 
-import functools
 import logging
 import os
 import time
@@ -111,6 +110,10 @@ class LiberoEnv(gym.Env):
 
         #: Privileged facts of the current episode (oracle supervisor, failure classification).
         self.facts = FactTracker(self.task.task_id)
+        from sim_worker.critic import task_goal
+
+        self._goal = task_goal(self.task.task_id)
+        self._start: dict[str, np.ndarray] = {}
         self._privileged_fn = None
         if cfg.privileged:
             from sim_worker.privileged import privileged_state
@@ -140,6 +143,10 @@ class LiberoEnv(gym.Env):
             self.contact.sample_bias()
         self.contact.end_calibration()
         self.facts.reset(self.raw)
+        from sim_worker.critic import start_poses
+        from sim_worker.privileged import privileged_state
+
+        self._start = start_poses(privileged_state(self.raw))
         self.step_count = 0
         self.timings.update(reset_s=reset_s, settle_s=time.perf_counter() - t0 - reset_s)
         self._raw_obs = raw_obs
@@ -166,14 +173,23 @@ class LiberoEnv(gym.Env):
         return self.cfg.max_steps
 
     def critic_state(self) -> np.ndarray:
-        """The privileged vector the critic sees in training: object poses and articulated-joint
-        positions (sorted by key), the contact flag and the elapsed fraction of the step budget
-        (the actor cannot see the budget; the critic must, to value states near its end);
-        float32, fixed size per task."""
-        from sim_worker.privileged import critic_vector, privileged_state
+        """The privileged vector the critic sees in training (`sim_worker.critic`): task-agnostic
+        facts of this step (grasp facts, subgoal progress, the current target relative to the hand
+        and its goal, the nearest obstacle, contact, the elapsed fraction of the step budget: the
+        actor cannot see the budget, the critic must, to value states near its end); float32,
+        `CRITIC_DIM` entries for every task."""
+        from sim_worker.critic import critic_vector
+        from sim_worker.privileged import privileged_state
 
-        vector = critic_vector(privileged_state(self.raw), self.contact.in_contact()[0])
-        return np.append(vector, np.float32(self.step_count / self.cfg.max_steps))
+        return critic_vector(
+            privileged_state(self.raw),
+            self._goal,
+            self.facts.facts(),
+            self._raw_obs["robot0_eef_pos"],
+            self.contact.in_contact()[0],
+            self.step_count / self.cfg.max_steps,
+            self._start,
+        )
 
     def sim_state(self) -> np.ndarray:
         """The flattened MuJoCo state (time, qpos, qvel), as LIBERO's datasets store `states`."""
@@ -204,17 +220,14 @@ class LiberoEnv(gym.Env):
         )
 
 
-@functools.lru_cache(maxsize=64)
-def critic_dim(suite: str, task_index: int) -> int:
-    """Size of the critic's privileged vector (`LiberoEnv.critic_state`) for a task: fixed per
-    task, it sizes the trainer's critic input (`agentic-exec train`, `agentic-exec up`). Builds a
-    state-only env once per task (a few seconds)."""
-    env = LiberoEnv(LiberoEnvConfig(suite, task_index))
-    try:
-        env.reset(options={"init_state": 0})
-        return int(env.critic_state().shape[0])
-    finally:
-        env.close()
+def critic_dim(suite: str | None = None, task_index: int | None = None) -> int:
+    """Size of the critic's privileged vector (`LiberoEnv.critic_state`): the same for every
+    task (`sim_worker.critic.CRITIC_DIM`), so one trainer's critic takes episodes of any task;
+    it sizes the trainer's critic input (`agentic-exec train`, `agentic-exec up`). The arguments
+    are accepted for callers that name a task; no env is built."""
+    from sim_worker.critic import CRITIC_DIM
+
+    return CRITIC_DIM
 
 
 def _proprio(raw_obs: dict) -> np.ndarray:

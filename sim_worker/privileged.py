@@ -259,18 +259,3 @@ def _body_frame_bbox(model, data, root_id: int) -> np.ndarray:
         corners.append((world - root_pos) @ root_rot)  # into the body frame
     corners = np.concatenate(corners)
     return np.concatenate([corners.min(axis=0), corners.max(axis=0)]).astype(np.float32)
-
-
-#: Keys of `privileged_state` that change during an episode (poses and joints), not constants.
-_DYNAMIC_SUFFIXES = ("/pos", "/quat", "/joints")
-
-
-def critic_vector(privileged: dict[str, np.ndarray], contact: bool) -> np.ndarray:
-    """The asymmetric critic's extra input: every object's pose and articulated-joint positions
-    in sorted key order, then the contact flag; float32. Constant entries (bounding boxes, site
-    sizes, the robot base) carry no information about progress and are left out. The size is
-    fixed per task (the same objects every episode); the deployed actor never sees it."""
-    keys = sorted(k for k in privileged if k.endswith(_DYNAMIC_SUFFIXES) and not k.startswith("robot0_base"))
-    parts = [np.asarray(privileged[k], dtype=np.float32).reshape(-1) for k in keys]
-    parts.append(np.array([1.0 if contact else 0.0], dtype=np.float32))
-    return np.concatenate(parts)

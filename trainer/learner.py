@@ -40,8 +40,14 @@ class Learner:
         existing = checkpoint.checkpoints(settings.checkpoint_dir)
         if existing:
             network, meta, optimizer, state, rng = checkpoint.load(existing[-1], self.cfg.optimizer)
-            if network.config != settings.network_config():
-                wanted = settings.network_config()
+            wanted = settings.network_config()
+            if network.config.privileged_dim != wanted.privileged_dim:
+                raise ValueError(
+                    f"checkpoint {existing[-1]} has a critic input of {network.config.privileged_dim}, the settings "
+                    f"ask for {wanted.privileged_dim} (--privileged-dim): resume with its size or start on a fresh "
+                    "--checkpoint-dir"
+                )
+            if network.config != wanted:
                 raise ValueError(f"checkpoint {existing[-1]} has network {network.config}, settings ask for {wanted}")
             self.torch_rng.set_state(rng)
             state.generation += 1

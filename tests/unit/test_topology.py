@@ -107,24 +107,22 @@ def _trainer_arg(cfg: TopologyConfig, flag: str) -> str:
 
 
 def test_the_trainer_takes_the_critic_input_the_workers_send():
-    from sim_worker.env import critic_dim
+    from sim_worker.critic import CRITIC_DIM
 
-    # As `agentic-exec train` sizes it: the task's privileged vector (LiberoEnv.critic_state).
-    assert int(_trainer_arg(TopologyConfig(), "--privileged-dim")) == critic_dim("libero_spatial", 0) > 0
-    assert _compose()["services"]["trainer"]["command"][-1] == str(critic_dim("libero_spatial", 0))
+    # As `agentic-exec train` sizes it: the task-independent critic vector (LiberoEnv.critic_state).
+    assert int(_trainer_arg(TopologyConfig(), "--privileged-dim")) == CRITIC_DIM > 0
+    assert _compose()["services"]["trainer"]["command"][-1] == str(CRITIC_DIM)
     assert _trainer_arg(TopologyConfig(privileged_dim=12), "--privileged-dim") == "12"
 
 
-def test_tasks_whose_critic_inputs_differ_need_one_topology_each(monkeypatch, capsys):
-    import sim_worker.env
+def test_one_trainer_takes_every_task_and_a_bad_selection_is_one_line(capsys):
+    from sim_worker.critic import CRITIC_DIM
 
-    monkeypatch.setattr(sim_worker.env, "critic_dim", lambda suite, task: 100 + task)
-    with pytest.raises(ValueError, match="one trainer takes one size"):
-        TopologyConfig(tasks="0-1").critic_dim()
-    assert main(["up", "--tasks", "0-1", "--write-compose", "/dev/null"]) == 2
-    assert "deploy one topology per task" in capsys.readouterr().err
-    monkeypatch.setattr(sim_worker.env, "critic_dim", lambda suite, task: 7)
-    assert TopologyConfig(tasks="0-1").critic_dim() == 7
+    assert TopologyConfig(tasks="0-9").critic_dim() == TopologyConfig(suite="libero_10", tasks="3").critic_dim()
+    assert TopologyConfig(tasks="all").critic_dim() == CRITIC_DIM
+    assert main(["up", "--tasks", "0-12", "--write-compose", "/dev/null"]) == 2
+    err = capsys.readouterr().err
+    assert "tasks are 0-9" in err and len(err.strip().splitlines()) == 1
 
 
 def test_the_image_runs_as_an_unprivileged_user():

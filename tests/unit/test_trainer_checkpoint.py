@@ -59,3 +59,17 @@ def test_only_the_newest_k_are_kept_and_temporary_directories_are_ignored(tmp_pa
     (tmp_path / "v000005").mkdir()  # no state.json: incomplete
     assert [p.name for p in checkpoint.checkpoints(tmp_path)] == ["v000002", "v000003"]
     assert Learner(settings(tmp_path)).version == 3
+
+
+def test_resuming_with_another_critic_size_is_one_clear_line(tmp_path, capsys):
+    import pytest
+
+    from agentic_exec.cli import main
+
+    Learner(settings(tmp_path)).save({}, {})  # a critic input of 2, as an older task-sized run had
+    with pytest.raises(ValueError, match="has a critic input of 2, the settings ask for 3"):
+        Learner(TrainerSettings(checkpoint_dir=tmp_path, hidden=(8, 8), privileged_dim=3))
+    args = ["trainer", "--port", "0", "--checkpoint-dir", str(tmp_path), "--hidden", "[8, 8]", "--privileged-dim", "3"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "critic input of 2" in err[0] and "fresh --checkpoint-dir" in err[0]
