@@ -101,3 +101,14 @@ def parse_task_range(text: str, n_tasks: int = 10) -> list[int]:
             raise TaskSelectionError(f"bad task selection {text!r}: tasks are 0-{n_tasks - 1}")
         out.update(range(first, last + 1))
     return sorted(out)
+
+
+def format_task_range(indices: list[int]) -> str:
+    """The shortest text `parse_task_range` reads back as `indices`: [0, 1, 2, 5] -> "0-2,5"."""
+    runs: list[list[int]] = []
+    for index in sorted(set(indices)):
+        if runs and index == runs[-1][1] + 1:
+            runs[-1][1] = index
+        else:
+            runs.append([index, index])
+    return ",".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)

@@ -17,6 +17,8 @@ import numpy as np
 from agentic_exec.contract import ALWAYS_EXECUTE, RECOVERY_MODE_NAMES
 
 Z95 = 1.959963984540054
+#: The `task` of a row pooled over every evaluated task.
+POOLED = "all"
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -80,6 +82,35 @@ def compare(results: dict[str, dict[str, list[dict]]], baseline: str = ALWAYS_EX
     return rows
 
 
+def compare_tasks(
+    results: dict[str, dict[str, list[dict]]], tasks: list[int], baseline: str = ALWAYS_EXECUTE
+) -> list[dict]:
+    """`compare`'s rows with a `task` key: with one task its rows; with several, per setting the
+    rows of each task (its episodes only) and then the rows pooled over them (task `POOLED`): every
+    pooled difference is paired episode by episode, like a task's."""
+    if len(tasks) == 1:
+        return [{**row, "task": tasks[0]} for row in compare(results, baseline)]
+    rows = []
+    for setting, by_policy in results.items():
+        for task in [*tasks, POOLED]:
+            kept = {p: [r for r in eps if task == POOLED or r["task_index"] == task] for p, eps in by_policy.items()}
+            rows += [{**row, "task": task} for row in compare({setting: kept}, baseline)]
+    return rows
+
+
+def task_groups(rows: list[dict]) -> tuple[list[dict], tuple[float, float]]:
+    """`plot_comparison`'s rows and figure size for `compare_tasks` rows: a group per setting, or per
+    setting and task (the pooled one last) when the rows hold several tasks."""
+    if not any(r["task"] == POOLED for r in rows):
+        return rows, (7.0, 4.0)
+    labelled = [
+        {**r, "setting": f"{r['setting']}\n{'pooled' if r['task'] == POOLED else 'task ' + str(r['task'])}"}
+        for r in rows
+    ]
+    groups = len({r["setting"] for r in labelled})
+    return labelled, (max(7.0, 1.1 * groups), 4.5)
+
+
 def format_delta(row: dict, decimals: int) -> str:
     """A row's paired difference as "+d pts [lo, hi]" (percentage points), "-" for the baseline."""
     if "delta" not in row:
@@ -92,6 +123,9 @@ def comparison_table(rows: list[dict], title: str):
     from rich.table import Table
 
     table = Table(title=title)
+    by_task = any(r.get("task") == POOLED for r in rows)
+    if by_task:
+        table.add_column("task")
     for name in (
         "setting",
         "policy",
@@ -106,6 +140,7 @@ def comparison_table(rows: list[dict], title: str):
         delta = format_delta(r, 1)
         rec = r["recoveries"]
         table.add_row(
+            *(["pooled" if r["task"] == POOLED else str(r["task"])] if by_task else []),
             r["setting"],
             r["policy"],
             f"{r['successes']}/{r['episodes']}",
@@ -119,11 +154,14 @@ def comparison_table(rows: list[dict], title: str):
 
 def verdicts(rows: list[dict], policy: str = "learned") -> list[str]:
     """One plain sentence per setting: is `policy`'s paired difference to the baseline outside its
-    95% interval, and which modes did it choose."""
+    95% interval, and which modes did it choose; with `compare_tasks` rows of several tasks, one per
+    task and setting, then the pooled one."""
+    several = any(r.get("task") == POOLED for r in rows)
     lines = []
     for r in rows:
         if r["policy"] != policy or "delta" not in r:
             continue
+        where = "" if r.get("task") in (None, POOLED) or not several else f"task {r['task']}, "
         lo, hi = r["delta_ci"]
         gain = f"{r['delta'] * 100:+.1f} pts [{lo * 100:+.1f}, {hi * 100:+.1f}] over {r['episodes']} paired episodes"
         if lo > 0:
@@ -134,7 +172,8 @@ def verdicts(rows: list[dict], policy: str = "learned") -> list[str]:
             verdict = f"no difference shown ({gain}): the interval includes zero"
         rec = r["recoveries"]
         modes = ", ".join(f"{n} {m}" for m, n in rec.items() if n) or "EXECUTE only"
-        lines.append(f"{r['setting']}: {policy} vs. always-execute: {verdict}; it chose {modes}.")
+        pooled = " (pooled over the tasks)" if several and r.get("task") == POOLED else ""
+        lines.append(f"{where}{r['setting']}{pooled}: {policy} vs. always-execute: {verdict}; it chose {modes}.")
     return lines
 
 

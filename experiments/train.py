@@ -1,12 +1,14 @@
-"""`agentic-exec train`: the main job. Learn an agentic policy for one LIBERO task and compare it,
-on the same episodes, with always-execute and the threshold rule.
+"""`agentic-exec train`: the main job. Learn one agentic policy for one or several LIBERO tasks of
+a suite and compare it, on the same episodes, with always-execute and the threshold rule, per task
+and pooled.
 
-1. Reference libraries for q_global: collected (successful episodes of the frozen policy) when the
-   task has none.
+1. Reference libraries for q_global: collected (successful episodes of the frozen policy) for every
+   task that has none.
 2. A trainer process (`agentic-exec trainer`, so it can die and be restarted like in a deployment)
    on <run>/checkpoints, a supervisor that sends it training episodes and swaps in every new
    policy version, an action server, and simulation workers that run training episodes (modes
-   sampled) until the trainer has consumed `decisions` decisions.
+   sampled) until the trainer has consumed `decisions` decisions; with several tasks the episodes
+   are dealt round-robin over them in blocks of `TASK_BLOCK` (a uniform draw), one PPO learner.
 3. Paired evaluation of the newest checkpoint, always-execute and the threshold rule in the
    standard and the disturbance setting: the same initial states, disturbance seeds and frozen
    policy seeds for all three; a table with 95% intervals, success.png and training_curve.png.
@@ -28,11 +30,14 @@ from agentic_exec.config import Config
 from agentic_exec.contract import ALWAYS_EXECUTE, HIDDEN_SIZES, ORACLE, THRESHOLD
 from agentic_exec.logs import NOTICE
 from agentic_exec.method.rewards import TimeoutRule
+from agentic_exec.suites import TaskSelectionError, format_task_range, parse_task_range
 
 log = logging.getLogger(__name__)
 
 SETTINGS = ("standard", "disturbance")
 BASELINES = (ALWAYS_EXECUTE, THRESHOLD)
+#: Training episodes of one task in a row when training across tasks (one env built per block).
+TASK_BLOCK = 5
 
 
 class TrainConfig(Config):
@@ -40,8 +45,13 @@ class TrainConfig(Config):
 
     suite: Literal["libero_spatial", "libero_object", "libero_goal", "libero_10"] = "libero_spatial"
     """LIBERO suite."""
-    task: int = Field(default=0, ge=0, le=9)
-    """Task index within the suite (one agentic policy per task)."""
+    tasks: str = "0"
+    """Tasks of the suite the one agentic policy is trained on: "all", a range "0-4" or a list "0,3,7";
+    training episodes are dealt round-robin over them (docs/training.md)."""
+    task: int | None = Field(default=None, ge=0, le=9)
+    """One task to train on: the same as --tasks N."""
+    eval_tasks: str | None = None
+    """Tasks evaluated ("all", "5-9", "0,3"), e.g. tasks it never trained on; None: the training tasks."""
     decisions: int = Field(default=3000, ge=0)
     """Training budget: decisions consumed by the warm start and PPO updates together (the paper
     trains up to 1,000,000); PPO runs only while the warm start has left some of it, so 0 keeps
@@ -50,7 +60,7 @@ class TrainConfig(Config):
     """Setting of the training episodes; mix disturbs half of them (drawn per episode), so the policy
     learns both when to recover and when to leave a healthy episode alone."""
     eval_episodes: int = Field(default=10, ge=1)
-    """Evaluation episodes per setting and policy (initial states 0, 1, ...)."""
+    """Evaluation episodes per task, setting and policy (initial states 0, 1, ...)."""
     eval_settings: list[Literal["standard", "disturbance"]] = Field(
         default_factory=lambda: list(SETTINGS), min_length=1
     )
@@ -80,7 +90,8 @@ class TrainConfig(Config):
     imitates its decisions from its own inputs (docs/training.md, Warm start); their decisions count
     toward `decisions`."""
     warm_start_episodes: int = Field(default=40, ge=1)
-    """Teacher episodes of the warm start (and of each later round)."""
+    """Teacher episodes of the warm start (and of each later round), spread over the training tasks
+    (ceil(N / tasks) per task)."""
     warm_start_rounds: int = Field(default=1, ge=1)
     """Rounds of the warm start: 1 imitates the oracle's own episodes; each further round (DAgger)
     lets the newest student supervise `warm_start_episodes` episodes, which the oracle labels."""
@@ -92,8 +103,8 @@ class TrainConfig(Config):
     """With --dagger-labels oracle-pending: nominal steps an event the student did not recover from
     stays labelled (10: the decision after it too); None: the actor's history length."""
     round_eval_episodes: int = Field(default=0, ge=0)
-    """With --warm-start oracle: evaluate every round's student greedily on this many episodes of the
-    first --eval-settings setting (the first episodes of the final evaluation), for a learning
+    """With --warm-start oracle: evaluate every round's student greedily on this many episodes per
+    evaluated task of the first --eval-settings setting (the first episodes of the final evaluation), for a learning
     curve of the greedy students (metrics.jsonl eval/success_rate, training_curve.png); 0: none."""
     imitation: dict[str, Any] = Field(default_factory=dict)
     """ImitationConfig overrides for the warm start, e.g. {"class_weight_power": 0.0} (docs/training.md)."""
@@ -118,6 +129,13 @@ class TrainConfig(Config):
         from agentic_exec.method.imitation import ImitationConfig
 
         problems = []
+        if self.task is not None and "tasks" in self.model_fields_set and self.tasks != str(self.task):
+            problems.append(f"task={self.task} and tasks={self.tasks!r} disagree: give one of --task, --tasks")
+        for name, spec in (("tasks", self.tasks), ("eval_tasks", self.eval_tasks)):
+            try:
+                parse_task_range(spec) if spec is not None else None
+            except TaskSelectionError as error:
+                problems.append(f"{name}: {error}")
         if self.decisions == 0 and self.warm_start == "none":
             problems.append("decisions=0 trains nothing: give a budget, or a --warm-start whose student is kept")
         if self.round_eval_episodes and self.warm_start == "none":
@@ -130,14 +148,34 @@ class TrainConfig(Config):
             problems.append(f"imitation: {error}")
         return problems
 
+    @property
+    def train_tasks(self) -> list[int]:
+        """The task indices trained on (--task N is --tasks N)."""
+        return parse_task_range(str(self.task) if self.task is not None else self.tasks)
+
+    @property
+    def evaluated_tasks(self) -> list[int]:
+        """The task indices evaluated: --eval-tasks, else the training tasks."""
+        return parse_task_range(self.eval_tasks) if self.eval_tasks is not None else self.train_tasks
+
+    @property
+    def task_id(self) -> str:
+        """The trainer's task id, "<suite>/<tasks>" (it refuses episodes of other tasks)."""
+        return f"{self.suite}/{format_task_range(self.train_tasks)}"
+
 
 def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     from tqdm import tqdm
 
     import sim_worker.env  # noqa: F401 - quiets robosuite's import-time warnings before anything loads LIBERO
-    from agentic_exec.method.references import library_filename
-    from experiments.evaluation import compare, modes_by_outcome, plot_comparison, plot_training_curve
-    from sim_worker.collect import CollectConfig, collect_references
+    from experiments.evaluation import (
+        POOLED,
+        compare_tasks,
+        modes_by_outcome,
+        plot_comparison,
+        plot_training_curve,
+        task_groups,
+    )
     from sim_worker.disturbance import DisturbanceConfig
     from sim_worker.rollout import RolloutConfig, run_rollout
     from sim_worker.run_dir import RunDir, default_run_dir
@@ -147,10 +185,10 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     run = RunDir(cfg.run_dir or default_run_dir("train", cfg.suite)).create()
     run.write_json(run.config, cfg.model_dump(mode="json"))
     timings: dict[str, float] = {}
+    tasks, eval_tasks = cfg.train_tasks, cfg.evaluated_tasks
     common = dict(
         policy_server=cfg.policy_server,
         suite=cfg.suite,
-        tasks=[cfg.task],
         workers=cfg.workers,
         backend=cfg.backend,
         backend_options=cfg.backend_options,
@@ -159,7 +197,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     from sim_worker.env import critic_dim
 
-    privileged_dim = critic_dim(cfg.suite, cfg.task)
+    privileged_dim = critic_dim()  # one size for every task
     if cfg.trainer is not None:  # fail before minutes of reference collection
         _check_trainer(cfg, privileged_dim)
 
@@ -168,15 +206,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     from services.action_server.backend import create_backend
 
     backend_name = create_backend(cfg.backend, **cfg.backend_options).metadata().backend
-    if not (cfg.references / library_filename(backend_name, cfg.suite, cfg.task)).is_file():
-        what = f"{backend_name} / {cfg.suite} task {cfg.task}"
-        log.info("no reference library for %s: collecting one", what, extra=NOTICE)
-        rollout = RolloutConfig(**common, run_dir=run.path / "references", seed=cfg.seed + 2, save_episodes=True)
-        (row,) = collect_references(
-            CollectConfig(rollout=rollout, successes=cfg.reference_successes, out_dir=cfg.references), progress=progress
-        )
-        if not row["library"]:
-            raise RuntimeError(f"only {row['successes']} of {row['attempted']} reference episodes succeeded")
+    _collect_missing_references(cfg, backend_name, sorted({*tasks, *eval_tasks}), common, run, progress)
     timings["references_s"] = time.perf_counter() - t0
 
     # 2. training
@@ -195,7 +225,8 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
 
         teacher_cfg = RolloutConfig(
             **common,
-            episodes=cfg.warm_start_episodes,
+            tasks=tasks,
+            episodes=math.ceil(cfg.warm_start_episodes / len(tasks)),
             seed=_train_seed(cfg) + 3,
             explore=True,
             supervisor=ORACLE,
@@ -215,6 +246,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             window=cfg.dagger_window,
             round_eval=RolloutConfig(
                 **common,
+                tasks=eval_tasks,
                 episodes=cfg.round_eval_episodes,
                 seed=cfg.seed,
                 references_dir=cfg.references,
@@ -251,10 +283,12 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             return status.decisions - start >= cfg.decisions
 
         # Enough episodes for the budget at ~20 decisions an episode; the run stops when it is spent.
-        episodes = max(cfg.workers, 1, math.ceil(cfg.decisions / 10))
+        episodes = max(math.ceil(cfg.workers / len(tasks)), 1, math.ceil(cfg.decisions / 10 / len(tasks)))
         train_cfg = RolloutConfig(
             **common,
+            tasks=tasks,
             episodes=episodes,
+            round_robin=TASK_BLOCK if len(tasks) > 1 else 0,
             seed=_train_seed(cfg) + 1,
             explore=True,
             supervisor=ALWAYS_EXECUTE,
@@ -286,6 +320,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             out = run.sub(f"eval/{setting}/{policy_name}")
             eval_cfg = RolloutConfig(
                 **common,
+                tasks=eval_tasks,
                 episodes=cfg.eval_episodes,
                 seed=cfg.seed,
                 supervisor=policy,
@@ -296,21 +331,26 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             run_rollout(eval_cfg, progress=progress)
             results[setting][policy_name] = out.read_episodes()
     timings["evaluation_s"] = time.perf_counter() - t0
-    rows = compare(results)
+    rows = compare_tasks(results, eval_tasks)
+    pooled = [r for r in rows if r["task"] == (POOLED if len(eval_tasks) > 1 else eval_tasks[0])]
     by_outcome = modes_by_outcome(results)
-    title = f"{cfg.suite} task {cfg.task}, {status.decisions} training decisions"
-    plot_comparison(rows, run.success_plot, title)
+    held_out = "" if eval_tasks == tasks else f", evaluated on tasks {format_task_range(eval_tasks)}"
+    title = f"{cfg.suite} tasks {format_task_range(tasks)}{held_out}, {status.decisions} training decisions"
+    bars, figsize = task_groups(rows)
+    plot_comparison(bars, run.success_plot, title, figsize)
     train_setting = "standard" if cfg.train_setting == "standard" else "disturbance"
     references = {
         f"{r['policy']}, evaluated ({r['setting']})": r["rate"]
-        for r in rows
+        for r in pooled
         if r["policy"] == ALWAYS_EXECUTE and r["setting"] == train_setting
     }
     plot_training_curve(run.path / "checkpoints" / METRICS_FILE, run.path / "training_curve.png", title, references)
     timings["wall_s"] = time.perf_counter() - t_start
     summary = {
         "suite": cfg.suite,
-        "task": cfg.task,
+        "task": tasks[0] if len(tasks) == 1 else None,
+        "tasks": tasks,
+        "eval_tasks": eval_tasks,
         "decisions": status.decisions,
         "training_episodes": status.episodes,
         "policy_version": status.policy_version,
@@ -326,6 +366,30 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     return summary
 
 
+def _collect_missing_references(cfg: TrainConfig, backend_name: str, tasks: list[int], common, run, progress) -> None:
+    """A reference library for every task in `tasks` that has none in cfg.references."""
+    from agentic_exec.method.references import library_filename
+    from sim_worker.collect import CollectConfig, collect_references
+    from sim_worker.rollout import RolloutConfig
+
+    missing = [t for t in tasks if not (cfg.references / library_filename(backend_name, cfg.suite, t)).is_file()]
+    if not missing:
+        return
+    what = f"{backend_name} / {cfg.suite} tasks {format_task_range(missing)}"
+    log.info("no reference library for %s: collecting them", what, extra=NOTICE)
+    rollout = RolloutConfig(
+        **common, tasks=missing, run_dir=run.path / "references", seed=cfg.seed + 2, save_episodes=True
+    )
+    rows = collect_references(
+        CollectConfig(rollout=rollout, successes=cfg.reference_successes, out_dir=cfg.references), progress=progress
+    )
+    for row in rows:
+        if not row["library"]:
+            raise RuntimeError(
+                f"task {row['task']}: only {row['successes']} of {row['attempted']} reference episodes succeeded"
+            )
+
+
 def _train_seed(cfg: TrainConfig) -> int:
     return cfg.seed if cfg.train_seed is None else cfg.train_seed
 
@@ -338,7 +402,7 @@ def _next_round(cfg, episodes: int):
 
 @contextlib.contextmanager
 def _trainer(cfg: TrainConfig, run, privileged_dim: int):
-    """The trainer's address: cfg.trainer (checked to fit this task's critic input) or a trainer
+    """The trainer's address: cfg.trainer (checked to fit the critic input) or a trainer
     process started here on <run>/checkpoints, stopped on exit."""
     from agentic_exec.processes import started_process
 
@@ -363,7 +427,7 @@ def _trainer(cfg: TrainConfig, run, privileged_dim: int):
         "--hidden",
         json.dumps(list(cfg.hidden)),
         "--task-id",
-        f"{cfg.suite}/{cfg.task}",
+        cfg.task_id,
         "--seed",
         str(_train_seed(cfg)),
     ]
@@ -381,18 +445,20 @@ def _trainer_settings(cfg: TrainConfig, privileged_dim: int):
         ppo={**cfg.ppo, "batch_decisions": cfg.batch_decisions},
         hidden=cfg.hidden,
         timeout=cfg.timeout,
-        task_id=f"{cfg.suite}/{cfg.task}",
+        task_id=cfg.task_id,
         seed=_train_seed(cfg),
     )
 
 
 def _check_trainer(cfg: TrainConfig, privileged_dim: int) -> None:
-    """A joined trainer must train a critic of this task's input size; ValueError otherwise."""
+    """A joined trainer must train a critic of this input size (an older trainer's critic took a
+    task's own object poses); ValueError otherwise."""
     from trainer.client import TrainerClient
 
     with TrainerClient(cfg.trainer) as client:
         have = client.current_policy_meta().network.privileged_dim
     if have != privileged_dim:
         raise ValueError(
-            f"trainer {cfg.trainer} has a critic input of {have}; {cfg.suite} task {cfg.task} needs {privileged_dim}"
+            f"trainer {cfg.trainer} has a critic input of {have}; the task-independent critic vector "
+            f"(sim_worker.critic) has {privileged_dim}: start a new trainer on a fresh checkpoint directory"
         )

@@ -11,10 +11,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
     parser = subparsers.add_parser(
         "train",
-        help="train an agentic policy for one LIBERO task and compare it with always-execute and threshold",
+        help="train one agentic policy for LIBERO tasks of a suite and compare it with always-execute and threshold",
         description="Start the services as local processes (action server, supervisor, trainer), collect reference "
-        "libraries if missing, train the agentic policy with PPO for --decisions decisions, then evaluate it against "
-        "always-execute and the threshold rule on the same episodes in the standard and the disturbance setting. "
+        "libraries if missing, train one agentic policy with PPO for --decisions decisions on the --tasks of a suite "
+        "(episodes dealt round-robin over them), then evaluate it against always-execute and the threshold rule on the "
+        "same episodes in the standard and the disturbance setting, per task of --eval-tasks and pooled. "
         "Prints a table with 95% confidence intervals and writes success.png, training_curve.png, summary.json, "
         "checkpoints/ and tensorboard/ (tensorboard --logdir RUN/tensorboard) into the run directory.",
     )
@@ -31,7 +32,12 @@ def run(args: argparse.Namespace) -> int:
 
     def report(cfg, summary) -> None:
         out = report_console()
-        title = f"{summary['suite']} task {summary['task']}: learned vs. baselines ({summary['decisions']} decisions)"
+        from agentic_exec.suites import format_task_range
+
+        trained = f"tasks {format_task_range(summary['tasks'])}"
+        if summary["eval_tasks"] != summary["tasks"]:
+            trained += f", evaluated on tasks {format_task_range(summary['eval_tasks'])}"
+        title = f"{summary['suite']} {trained}: learned vs. baselines ({summary['decisions']} decisions)"
         out.print(comparison_table(summary["rows"], title))
         if summary.get("modes_by_outcome"):
             out.print(modes_table(summary["modes_by_outcome"], "where each supervisor intervened"))

@@ -67,6 +67,10 @@ class RolloutConfig(Config):
     """Step budget override (smoke tests); None = the suite's budget."""
     first_episode: int = 0
     """Index of the first episode of each task (later rounds go on from here)."""
+    round_robin: int = Field(default=0, ge=0)
+    """0: jobs of one task each, task after task. N > 0: jobs of N consecutive episodes of one task,
+    dealt round-robin over the tasks (the first N of every task, then the next N of every task),
+    so a run stopped early (training to a budget) has drawn every task alike."""
     supervisor: str | None = None
     """Agentic policy supervising execution: "always-execute", "threshold", a checkpoint path or "oracle" (a
     diagnostic on privileged simulator facts, docs/oracle.md);
@@ -128,8 +132,11 @@ class RolloutConfig(Config):
 def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
     """Group episodes into jobs of one task each, so a worker builds an env once per job.
 
-    A task is split into several jobs only when there are fewer tasks than workers.
+    A task is split into several jobs only when there are fewer tasks than workers, or into
+    blocks of `round_robin` episodes dealt over the tasks in turn.
     """
+    if cfg.round_robin:
+        return round_robin_jobs(cfg.suite, cfg.tasks, cfg.seed, cfg.first_episode, cfg.episodes, cfg.round_robin)
     splits = max(1, math.ceil(max(cfg.workers, 1) / len(cfg.tasks)))
     jobs = []
     for task in cfg.tasks:
@@ -137,6 +144,21 @@ def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
         size = math.ceil(len(specs) / splits)
         jobs.extend(specs[i : i + size] for i in range(0, len(specs), size))
     return jobs
+
+
+def round_robin_jobs(
+    suite: str, tasks: list[int], seed: int, first: int, episodes: int, block: int
+) -> list[list[EpisodeSpec]]:
+    """Episodes first .. first + episodes - 1 of every task, in jobs of `block` episodes of one
+    task, in turn over `tasks`: the task draw of training across tasks, uniform and fixed by the
+    plan (the episodes' seeds follow from `seed` as in any rollout)."""
+    per_task = [_task_specs(suite, task, seed, first, episodes) for task in tasks]
+    return [
+        specs[start : start + block]
+        for start in range(0, episodes, block)
+        for specs in per_task
+        if specs[start : start + block]
+    ]
 
 
 def in_plan_order(run_dir: Path, rows: list[dict]) -> list[dict]:

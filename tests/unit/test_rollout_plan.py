@@ -120,3 +120,24 @@ def test_a_fresh_run_directory_runs_everything(tmp_path):
 
     cfg = RolloutConfig(tasks=[0], episodes=2, workers=1, backend="constant", run_dir=tmp_path)
     assert resume(cfg, RunDir(tmp_path), plan_jobs(cfg)) == ([], plan_jobs(cfg))
+
+
+def test_training_across_tasks_deals_blocks_of_episodes_round_robin(tmp_path):
+    cfg = RolloutConfig(tasks=[0, 3, 7], episodes=5, round_robin=2, workers=2, seed=4, run_dir=tmp_path)
+    jobs = plan_jobs(cfg)
+    assert [(job[0].task_index, [s.init_state for s in job]) for job in jobs] == [
+        (0, [0, 1]), (3, [0, 1]), (7, [0, 1]),
+        (0, [2, 3]), (3, [2, 3]), (7, [2, 3]),
+        (0, [4]), (3, [4]), (7, [4]),
+    ]  # fmt: skip
+    # The same episodes as the grouped plan (seeds from the run seed), only dealt in turn.
+    grouped = plan_jobs(cfg.replace(round_robin=0))
+    assert sorted(s.episode_id for job in jobs for s in job) == sorted(s.episode_id for job in grouped for s in job)
+    assert {s.seed for job in jobs for s in job} == {s.seed for job in grouped for s in job}
+    assert plan_jobs(cfg) == jobs  # reproducible
+    # A run stopped after any number of jobs has drawn every task alike (to within one block).
+    for stop in range(1, len(jobs) + 1):
+        counts = [sum(len(j) for j in jobs[:stop] if j[0].task_index == t) for t in (0, 3, 7)]
+        assert max(counts) - min(counts) <= 2
+    later = plan_jobs(cfg.replace(first_episode=5, episodes=2))
+    assert [(j[0].task_index, [s.init_state for s in j]) for j in later] == [(0, [5, 6]), (3, [5, 6]), (7, [5, 6])]

@@ -42,3 +42,44 @@ def test_round_evaluations_need_a_warm_start():
     with pytest.raises(ValidationError, match="round_eval_episodes evaluates the warm start's students"):
         TrainConfig(round_eval_episodes=10)
     assert TrainConfig(warm_start="oracle", round_eval_episodes=10).round_eval_episodes == 10
+
+
+def test_task_specs_select_the_training_and_evaluated_tasks():
+    assert TrainConfig().train_tasks == [0] and TrainConfig().task_id == "libero_spatial/0"
+    assert TrainConfig(task=3).train_tasks == [3] == TrainConfig(tasks="3").train_tasks  # --task N is --tasks N
+    assert TrainConfig(tasks="all").train_tasks == list(range(10))
+    assert TrainConfig(tasks="0,3,7", suite="libero_object").task_id == "libero_object/0,3,7"
+    held_out = TrainConfig(tasks="0-4", eval_tasks="5-9")
+    assert held_out.train_tasks == [0, 1, 2, 3, 4] and held_out.evaluated_tasks == [5, 6, 7, 8, 9]
+    assert held_out.task_id == "libero_spatial/0-4" and TrainConfig(tasks="0-4").evaluated_tasks == [0, 1, 2, 3, 4]
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"tasks": "0-12"}, "tasks: bad task selection '0-12': tasks are 0-9"),
+        ({"eval_tasks": "x"}, "eval_tasks: bad task selection 'x'"),
+        ({"task": 1, "tasks": "0-4"}, "task=1 and tasks='0-4' disagree"),
+    ],
+)
+def test_bad_task_specs_are_refused_up_front(options, message):
+    with pytest.raises(ValidationError, match=message):
+        TrainConfig(**options)
+
+
+def test_a_bad_task_spec_is_one_line_and_exit_2_from_the_command(capsys):
+    from agentic_exec.cli import main
+
+    assert main(["train", "--tasks", "3-1", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "bad task selection '3-1'" in err and "--tasks" in err and len(err.splitlines()) == 1
+    assert "Traceback" not in err
+
+
+def test_the_trainer_is_told_every_training_task_and_the_one_critic_size():
+    from sim_worker.critic import CRITIC_DIM
+    from sim_worker.env import critic_dim
+
+    assert critic_dim() == critic_dim("libero_10", 7) == CRITIC_DIM  # no env built, the same for every task
+    settings = _trainer_settings(TrainConfig(tasks="0-4,7"), critic_dim())
+    assert settings.task_id == "libero_spatial/0-4,7" and settings.privileged_dim == CRITIC_DIM
