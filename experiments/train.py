@@ -8,7 +8,7 @@ and pooled.
    on <run>/checkpoints, a supervisor that sends it training episodes and swaps in every new
    policy version, an action server, and simulation workers that run training episodes (modes
    sampled) until the trainer has consumed `decisions` decisions; with several tasks the episodes
-   are dealt round-robin over them in blocks of `TASK_BLOCK` (a uniform draw), one PPO learner.
+   are dealt round-robin over them in blocks of `task_block` (a uniform draw), one PPO learner.
 3. Paired evaluation of the newest checkpoint, always-execute and the threshold rule in the
    standard and the disturbance setting: the same initial states, disturbance seeds and frozen
    policy seeds for all three; a table with 95% intervals, success.png and training_curve.png.
@@ -36,8 +36,6 @@ log = logging.getLogger(__name__)
 
 SETTINGS = ("standard", "disturbance")
 BASELINES = (ALWAYS_EXECUTE, THRESHOLD)
-#: Training episodes of one task in a row when training across tasks (one env built per block).
-TASK_BLOCK = 5
 
 
 class TrainConfig(Config):
@@ -52,6 +50,9 @@ class TrainConfig(Config):
     """One task to train on: the same as --tasks N."""
     eval_tasks: str | None = None
     """Tasks evaluated ("all", "5-9", "0,3"), e.g. tasks it never trained on; None: the training tasks."""
+    task_block: int = Field(default=5, ge=1)
+    """With several training tasks: training episodes of one task in a row before the next task's turn
+    (each block builds its task's env once, about a second)."""
     decisions: int = Field(default=3000, ge=0)
     """Training budget: decisions consumed by the warm start and PPO updates together (the paper
     trains up to 1,000,000); PPO runs only while the warm start has left some of it, so 0 keeps
@@ -288,7 +289,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             **common,
             tasks=tasks,
             episodes=episodes,
-            round_robin=TASK_BLOCK if len(tasks) > 1 else 0,
+            round_robin=cfg.task_block if len(tasks) > 1 else 0,
             seed=_train_seed(cfg) + 1,
             explore=True,
             supervisor=ALWAYS_EXECUTE,

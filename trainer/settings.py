@@ -53,9 +53,9 @@ class TrainerSettings(TlsServerSettings):
     log_dir: Path | None = None
     """TensorBoard event files; None: no TensorBoard logs."""
     task_id: str = ""
-    """The task this policy is for (one agentic policy per task), recorded in checkpoints: "<suite>/<tasks>" (tasks as
-    --tasks takes them, e.g. libero_spatial/0 or libero_spatial/0-9); an episode of another task is refused. "":
-    episodes of any task are taken."""
+    """The tasks this policy is for (one agentic policy for one or several tasks), recorded in checkpoints:
+    "<suite>/<tasks>" (tasks as --tasks takes them, e.g. libero_spatial/0 or libero_spatial/0-9); an episode of
+    another task is refused. "": episodes of any task are taken."""
     max_episode_decisions: int = Field(default=4096, ge=1)
     """Decisions an episode may hold; a longer one is refused as malformed (a LIBERO episode holds at most a few
     hundred)."""

@@ -1,6 +1,7 @@
 """`agentic-exec train` end to end on real LIBERO episodes: references collected, a trainer
-process trained from supervised episodes, the paired evaluation, its table and plots; and
-joining a running trainer whose critic does not fit the task is refused clearly."""
+process trained from supervised episodes, the paired evaluation, its table and plots; one policy
+for two tasks, evaluated per task and pooled; and joining a running trainer whose critic does
+not fit is refused clearly."""
 
 from __future__ import annotations
 
@@ -136,3 +137,51 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
         ("disturbance", "learned"),
         ("disturbance", "always-execute"),
     }
+
+
+def test_one_policy_for_two_tasks_with_a_warm_start_evaluated_per_task_and_pooled(tmp_path, references):
+    """Two libero_spatial tasks, one learner: a reference library per task, the oracle's teacher
+    episodes spread over both, training episodes dealt in turn, the same fixed-size critic vector
+    on both tasks, and per-task rows with a pooled one."""
+    import numpy as np
+
+    from sim_worker.critic import CRITIC_DIM
+    from sim_worker.run_dir import RunDir
+
+    cfg = TrainConfig(
+        tasks="0-1",
+        task_block=1,
+        decisions=55,
+        batch_decisions=15,
+        max_steps=150,
+        eval_episodes=1,
+        eval_settings=["disturbance"],
+        baselines=["always-execute"],
+        reference_successes=2,
+        workers=0,
+        hidden=(16, 16),
+        backend_options={"noise": 0.0},
+        train_setting="disturbance",
+        warm_start="oracle",
+        warm_start_episodes=2,
+        imitation={"epochs": 5},
+        references=references,
+        run_dir=tmp_path / "run",
+    )
+    summary = run_train(cfg, progress=False)
+    run = tmp_path / "run"
+    for task in (0, 1):
+        assert (references / f"scripted__libero_spatial__task{task:02d}.npz").is_file()
+    assert summary["tasks"] == summary["eval_tasks"] == [0, 1] and summary["task"] is None
+    teacher = [json.loads(line) for line in (run / "warm_start" / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["task_index"] for r in teacher) == [0, 1]  # ceil(2 / 2) per task
+    for row in teacher:  # the critic's vector has one size on every task
+        with np.load(RunDir(run / "warm_start").episode_file(row)) as z:
+            assert z["critic"].shape[1] == CRITIC_DIM
+    trained = [json.loads(line) for line in (run / "training" / "round00" / "episodes.jsonl").read_text().splitlines()]
+    assert [r["task_index"] for r in trained][:2] == [0, 1]  # dealt in turn
+    assert summary["warm_start"]["decisions"] < 55 <= summary["decisions"] and summary["policy_version"] >= 1
+    rows = {(r["task"], r["policy"]): r for r in summary["rows"]}
+    assert set(rows) == {(t, p) for t in (0, 1, "all") for p in ("learned", "always-execute")}
+    assert rows[("all", "learned")]["episodes"] == 2 and "delta_ci" in rows[("all", "learned")]
+    assert (run / "success.png").is_file() and json.loads((run / "config.json").read_text())["tasks"] == "0-1"

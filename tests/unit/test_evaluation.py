@@ -116,3 +116,30 @@ def test_modes_by_outcome_counts_interventions_and_wins_by_the_baselines_ending(
     assert misplaced == {"RETRY": 2, "REPAIR": 1, "RESET": 0, "won": 1, "lost": 0}
     assert rows[0]["policies"]["learned"] == {"RETRY": 1, "REPAIR": 0, "RESET": 0, "won": 0, "lost": 1}
     assert modes_table(rows, "t").row_count == 3
+
+
+def _task_row(task: int, i: int, success: bool) -> dict:
+    return {**_row(i, success), "episode_id": f"libero_spatial/{task}/{i}", "task_index": task}
+
+
+def test_several_tasks_give_a_row_per_task_and_a_pooled_one_paired_episode_by_episode():
+    from experiments.evaluation import POOLED, compare_tasks, comparison_table, task_groups, verdicts
+
+    learned = [_task_row(0, i, i < 6) for i in range(10)] + [_task_row(3, i, i < 2) for i in range(10)]
+    always = [_task_row(0, i, i < 3) for i in range(10)] + [_task_row(3, i, i < 2) for i in range(10)]
+    rows = compare_tasks({"disturbance": {"learned": learned, "always-execute": always}}, [0, 3])
+    by = {(r["task"], r["policy"]): r for r in rows}
+    assert [r["task"] for r in rows] == [0, 0, 3, 3, POOLED, POOLED]
+    assert by[(0, "learned")]["delta"] == pytest.approx(0.3) and by[(3, "learned")]["delta"] == 0.0
+    pooled = by[(POOLED, "learned")]
+    assert pooled["episodes"] == 20 and pooled["successes"] == 8 and pooled["delta"] == pytest.approx(0.15)
+    mean, lo, hi = paired_difference([r["success"] for r in learned], [r["success"] for r in always])
+    assert pooled["delta_ci"] == [lo, hi] and pooled["ci"] == list(wilson_interval(8, 20))
+    lines = verdicts(rows)
+    assert len(lines) == 3 and lines[0].startswith("task 0, disturbance:") and "pooled over the tasks" in lines[2]
+    assert comparison_table(rows, "t").columns[0].header == "task"
+    bars, (width, _) = task_groups(rows)
+    assert [b["setting"] for b in bars[::2]] == ["disturbance\ntask 0", "disturbance\ntask 3", "disturbance\npooled"]
+    # One task: the rows as before, with its index
+    (one,) = [r for r in compare_tasks({"standard": {"learned": learned[:10]}}, [0])]
+    assert one["task"] == 0 and task_groups([one])[0] == [one]
