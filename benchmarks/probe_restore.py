@@ -32,7 +32,7 @@ Before the episodes, `check_full_restore` verifies on the first episode that the
 is exact: the restored arrays equal the snapshot, and 30 steps of the same actions from the
 restored state give bit-identical states to 30 steps from the original.
 
-    python benchmarks/probe_restore.py --backend diffusion --option checkpoint=policies/spatial0 \
+    python benchmarks/probe_restore.py --backend diffusion --option checkpoint=policies/spatial0 --option threads=1 \
         --suite libero_spatial --task 0 --episodes 20 --out docs/results/data/restore_probe_spatial0.json
 
 Prints a table per push class; with --out writes every episode's row (JSON) and the table
@@ -318,12 +318,31 @@ def main() -> int:
     problems = check_full_restore(env, spec0)
     exact = "exact" if not problems else "NOT exact: " + "; ".join(problems[:3])
     print(f"full restore check (30 steps after a snapshot, bit for bit): {exact}", flush=True)
+    # Finished episodes are kept beside --out, so a stopped probe continues where it stopped.
+    partial = args.out.with_suffix(".partial.jsonl") if args.out else None
+    done = {}
+    if partial is not None and partial.exists():
+        for line in partial.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line torn by a kill
+            if set(variants) <= set(row):
+                done[row["episode"]] = row
+        print(f"resuming: {len(done)} episodes already probed", flush=True)
     episodes = []
     for e in range(args.episodes):
+        if e in done:
+            episodes.append(done[e])
+            continue
         spec = EpisodeSpec(args.suite, args.task, init_state_of(e), episode_seed(args.seed, args.suite, args.task, e))
         push_at = DisturbanceSchedule(DisturbanceConfig(enabled=True), env.max_steps, spec.seed).start
         rows = {v: run_variant(env, backend, spec, v) for v in variants}
         episodes.append({"episode": e, "init_state": spec.init_state, "seed": spec.seed, "push_at": push_at, **rows})
+        if partial is not None:
+            partial.parent.mkdir(parents=True, exist_ok=True)
+            with partial.open("a") as f:
+                f.write(json.dumps(episodes[-1]) + "\n")
         summary = " ".join(f"{v}={'S' if r['success'] else '.'}" for v, r in rows.items())
         where = ""
         if "push" in rows and "scene" in rows["push"]:
