@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 from pydantic import Field
 
@@ -88,6 +89,9 @@ class EvalConfig(Config):
     """Simulation worker processes per rollout; 0 runs in this process."""
     max_steps: int | None = Field(default=None, gt=0)
     """Step budget override (smoke tests); None: the suites' budgets."""
+    recovery: dict[str, Any] = Field(default_factory=dict)
+    """RecoveryConfig fields for every supervisor, e.g. {"gripper": "as-before"} (the gripper during a rollback
+    as the policy had it at the target step; default open, the paper's)."""
     references_dir: Path | None = None
     """Reference libraries for q_global (the threshold rule's, and the report's replayed scores); None:
     q_global stays 1 (the command takes ./references when there is one)."""
@@ -110,6 +114,9 @@ class EvalConfig(Config):
         problems = [f"unknown setting {s!r}: use {' or '.join(SETTINGS)}" for s in self.settings if s not in SETTINGS]
         if not self.settings:
             problems.append("need at least one setting")
+        from sim_worker.rollout import recovery_problems
+
+        problems += recovery_problems(self.recovery)
         try:
             if not self.selection():
                 problems.append("need at least one suite")
@@ -258,6 +265,7 @@ def run_grid(cfg: EvalConfig, progress: bool = True, until=None) -> bool:
                 seed=cfg.seed,
                 disturbance=DisturbanceConfig(enabled=setting == "disturbance"),
                 supervisor=supervisor_target(supervisor),
+                recovery=cfg.recovery,
                 references_dir=cfg.references_dir,
                 max_steps=cfg.max_steps,
                 save_episodes=True,

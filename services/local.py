@@ -39,10 +39,11 @@ def local_services(
     supervisor_server: str | None = None,
     references_dir: Path | None = None,
     trainer: str | None = None,
+    recovery: dict | None = None,
 ) -> Iterator[Endpoints]:
     """Start what is missing: an action server over `backend` unless `policy_server`; a
     supervisor with agentic policy `supervisor` unless `supervisor_server` (none when both are
-    None). Everything started here is stopped on exit."""
+    None), with `recovery`'s RecoveryConfig fields. Everything started here is stopped on exit."""
     with contextlib.ExitStack() as stack:
         if policy_server is None:
             from services.action_server.server import ServerConfig, start_server
@@ -56,7 +57,12 @@ def local_services(
 
             running = start_supervisor(
                 SupervisorSettings(
-                    port=0, rest_port=0, policy=supervisor, references_dir=references_dir, trainer=trainer
+                    port=0,
+                    rest_port=0,
+                    policy=supervisor,
+                    references_dir=references_dir,
+                    trainer=trainer,
+                    recovery=recovery or {},
                 )
             )
             stack.callback(running.stop)

@@ -277,7 +277,10 @@ def run_episode(
             queue.drop()
             attempt += 1
             policy.reset(spec.episode_id, spec.task_id, attempt_seed(spec.seed, attempt))
-            servo = Rollback(directive.target, rollback_cfg)
+            gripper = getattr(directive, "gripper", None)
+            servo = Rollback(
+                directive.target, rollback_cfg if gripper is None else rollback_cfg.replace(gripper=float(gripper))
+            )
     except BaseException:
         if stream is not None:
             stream.cancel()

@@ -77,6 +77,9 @@ class RolloutConfig(Config):
     None runs the frozen policy alone. A supervisor is started here unless supervisor_server."""
     supervisor_server: str | None = None
     """HOST:PORT of a running supervisor."""
+    recovery: dict[str, Any] = Field(default_factory=dict)
+    """RecoveryConfig fields for the supervisor started here, e.g. {"gripper": "as-before"} (the gripper
+    during a rollback as the policy had it at the target; default open); a supervisor_server has its own."""
     references_dir: Path | None = None
     """Reference libraries for q_global (collect-references writes them); None: q_global stays 1."""
     explore: bool = False
@@ -114,6 +117,7 @@ class RolloutConfig(Config):
             problems.append(f"max_steps must be > 0, got {self.max_steps}")
         if self.workers < 0:
             problems.append(f"workers must be >= 0, got {self.workers}")
+        problems += recovery_problems(self.recovery)
         if self.policy_server is None:
             try:
                 check_backend(self.backend)
@@ -127,6 +131,24 @@ class RolloutConfig(Config):
             except ValueError as exc:
                 problems.append(str(exc))
         return problems
+
+
+def recovery_problems(recovery: dict[str, Any]) -> list[str]:
+    """What is wrong with `recovery` as RecoveryConfig fields (one line each)."""
+    from pydantic import ValidationError
+
+    from agentic_exec.method.recovery import RecoveryConfig
+
+    try:
+        RecoveryConfig(**recovery)
+    except (ValidationError, ValueError, TypeError) as exc:
+        errors = exc.errors() if isinstance(exc, ValidationError) else [{"msg": str(exc), "loc": ()}]
+        lines = []
+        for e in errors:
+            where = ".".join(map(str, e["loc"]))
+            lines.append(f"recovery: {where + ': ' if where else ''}{e['msg'].removeprefix('Value error, ')}")
+        return lines
+    return []
 
 
 def plan_jobs(cfg: RolloutConfig) -> list[list[EpisodeSpec]]:
@@ -293,6 +315,7 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True, until=None) -> dict:
         supervisor_server=cfg.supervisor_server,
         references_dir=cfg.references_dir,
         trainer=cfg.trainer,
+        recovery=cfg.recovery,
     ) as endpoints:
         target, supervisor_target = endpoints.policy_server, endpoints.supervisor_server
         run_dir.write_json(
@@ -342,7 +365,9 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True, until=None) -> dict:
 
 
 #: Settings that decide which episodes a run holds and how they ran; a resumed run must match them.
-_RUN_IDENTITY = ("suite", "seed", "disturbance", "max_steps", "explore", "supervisor", "backend_options", "record")
+_RUN_IDENTITY = (
+    "suite", "seed", "disturbance", "max_steps", "explore", "supervisor", "backend_options", "record", "recovery",
+)  # fmt: skip
 
 
 def resume(cfg: RolloutConfig, run_dir: RunDir, jobs: list[list[EpisodeSpec]]) -> tuple[list[dict], list]:

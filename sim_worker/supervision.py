@@ -45,6 +45,8 @@ class Directive:
     q_global: float
     policy_version: int
     generation: int = 0
+    #: Gripper command to hold during the rollback; None: RollbackConfig.gripper (open).
+    gripper: float | None = None
 
 
 def directive_from_proto(message: supervisor_pb2.Directive) -> Directive:
@@ -62,7 +64,15 @@ def directive_from_proto(message: supervisor_pb2.Directive) -> Directive:
         message.q_global,
         message.policy_version,
         message.generation,
+        _gripper(message) if message.HasField("target_gripper") else None,
     )
+
+
+def _gripper(message: supervisor_pb2.Directive) -> float:
+    value = float(message.target_gripper)
+    if not -1.0 <= value <= 1.0:  # NaN fails this too
+        raise SupervisorError(f"directive.target_gripper is {value}, outside [-1, 1]")
+    return value
 
 
 class SupervisorLink:

@@ -6,6 +6,9 @@
   takes the oldest step of the N, the one nearest to before contact began; "none" returns None
   so the caller chooses. The returned target says which happened (`fallback`).
 - RESET and EXECUTE have no target.
+- The gripper during the rollback: open (`RecoveryConfig.gripper = "open"`, the paper's), or
+  "as-before": commanded as the policy commanded it at the target step, so an object held there
+  is still held when the policy takes over again.
 Ties in q_agg go to the most recent step (the shortest rollback).
 
 The servo that drives the arm to a target runs on the simulation worker (`sim_worker.rollback`).
@@ -23,12 +26,14 @@ from agentic_exec.contract import ExecutionMode, Pose
 
 @dataclass(frozen=True)
 class HistoryEntry:
-    """One nominal step as recovery sees it: the pose it reached, its q_agg, its contact flag."""
+    """One nominal step as recovery sees it: the pose it reached, its q_agg, its contact flag and
+    the gripper command executed at it (-1 open, +1 closed)."""
 
     step: int
     pose: Pose
     q_agg: float
     contact: bool
+    gripper: float = -1.0
 
 
 class RecoveryConfig(Config):
@@ -40,6 +45,8 @@ class RecoveryConfig(Config):
     """N: REPAIR looks at this many; also the history's capacity."""
     repair_fallback: str = "oldest"
     """When no step of the N is contact-free: "oldest" (the oldest step) or "none" (no target)."""
+    gripper: str = "open"
+    """The gripper during a rollback: "open" (the paper's) or "as-before" (as commanded at the target step)."""
 
     def check(self) -> list[str]:
         problems = []
@@ -47,6 +54,8 @@ class RecoveryConfig(Config):
             problems.append(f"need 1 <= retry_horizon ({self.retry_horizon}) <= repair_horizon ({self.repair_horizon})")
         if self.repair_fallback not in ("oldest", "none"):
             problems.append(f"repair_fallback={self.repair_fallback!r} must be 'oldest' or 'none'")
+        if self.gripper not in ("open", "as-before"):
+            problems.append(f"gripper={self.gripper!r} must be 'open' or 'as-before'")
         return problems
 
 
@@ -57,6 +66,8 @@ class RecoveryTarget:
     mode: ExecutionMode
     entry: HistoryEntry
     fallback: bool = False
+    #: The gripper command to hold during the rollback; None: the worker's default (open).
+    gripper: float | None = None
 
     @property
     def pose(self) -> Pose:
@@ -71,8 +82,9 @@ class NominalHistory:
             raise ValueError(f"capacity={capacity} must be >= 1")
         self._entries: deque[HistoryEntry] = deque(maxlen=capacity)
 
-    def append(self, step: int, eef_pos, eef_quat, q_agg: float, contact: bool) -> None:
-        self._entries.append(HistoryEntry(int(step), Pose.of(eef_pos, eef_quat), float(q_agg), bool(contact)))
+    def append(self, step: int, eef_pos, eef_quat, q_agg: float, contact: bool, gripper: float = -1.0) -> None:
+        entry = HistoryEntry(int(step), Pose.of(eef_pos, eef_quat), float(q_agg), bool(contact), float(gripper))
+        self._entries.append(entry)
 
     def clear(self) -> None:
         self._entries.clear()
@@ -95,15 +107,21 @@ def select_target(history: NominalHistory, mode: ExecutionMode, config: Recovery
     """The rollback target for `mode`, or None (EXECUTE, RESET, empty history, or REPAIR with
     no contact-free step under repair_fallback="none")."""
     mode = ExecutionMode(mode)
+    target = None
     if mode == ExecutionMode.RETRY:
         entries = history.last(config.retry_horizon)
-        return RecoveryTarget(mode, _best(entries)) if entries else None
-    if mode == ExecutionMode.REPAIR:
+        target = RecoveryTarget(mode, _best(entries)) if entries else None
+    elif mode == ExecutionMode.REPAIR:
         entries = history.last(config.repair_horizon)
         free = [e for e in entries if not e.contact]
         if free:
-            return RecoveryTarget(mode, _best(free))
-        if entries and config.repair_fallback == "oldest":
-            return RecoveryTarget(mode, entries[0], fallback=True)
-        return None
-    return None
+            target = RecoveryTarget(mode, _best(free))
+        elif entries and config.repair_fallback == "oldest":
+            target = RecoveryTarget(mode, entries[0], fallback=True)
+    return with_gripper(target, config) if target is not None else None
+
+
+def with_gripper(target: RecoveryTarget, config: RecoveryConfig) -> RecoveryTarget:
+    """`target` with the gripper command `config.gripper` asks for during its rollback."""
+    gripper = target.entry.gripper if config.gripper == "as-before" else None
+    return RecoveryTarget(target.mode, target.entry, target.fallback, gripper)

@@ -112,7 +112,7 @@ class EpisodeEnd(_message.Message):
     def __init__(self, success: _Optional[bool] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class Directive(_message.Message):
-    __slots__ = ("nominal_step", "step", "mode", "target_pos", "target_quat", "target_fallback", "q_local", "q_global", "policy_version", "generation", "actor_observation", "log_prob", "value")
+    __slots__ = ("nominal_step", "step", "mode", "target_pos", "target_quat", "target_fallback", "q_local", "q_global", "policy_version", "generation", "actor_observation", "log_prob", "value", "target_gripper")
     NOMINAL_STEP_FIELD_NUMBER: _ClassVar[int]
     STEP_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
@@ -126,6 +126,7 @@ class Directive(_message.Message):
     ACTOR_OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     LOG_PROB_FIELD_NUMBER: _ClassVar[int]
     VALUE_FIELD_NUMBER: _ClassVar[int]
+    TARGET_GRIPPER_FIELD_NUMBER: _ClassVar[int]
     nominal_step: int
     step: int
     mode: ExecutionMode
@@ -139,7 +140,8 @@ class Directive(_message.Message):
     actor_observation: _tensor_pb2.Tensor
     log_prob: float
     value: float
-    def __init__(self, nominal_step: _Optional[int] = ..., step: _Optional[int] = ..., mode: _Optional[_Union[ExecutionMode, str]] = ..., target_pos: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_quat: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_fallback: _Optional[bool] = ..., q_local: _Optional[float] = ..., q_global: _Optional[float] = ..., policy_version: _Optional[int] = ..., generation: _Optional[int] = ..., actor_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., log_prob: _Optional[float] = ..., value: _Optional[float] = ...) -> None: ...
+    target_gripper: float
+    def __init__(self, nominal_step: _Optional[int] = ..., step: _Optional[int] = ..., mode: _Optional[_Union[ExecutionMode, str]] = ..., target_pos: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_quat: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_fallback: _Optional[bool] = ..., q_local: _Optional[float] = ..., q_global: _Optional[float] = ..., policy_version: _Optional[int] = ..., generation: _Optional[int] = ..., actor_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., log_prob: _Optional[float] = ..., value: _Optional[float] = ..., target_gripper: _Optional[float] = ...) -> None: ...
 
 class GetConfigRequest(_message.Message):
     __slots__ = ()

@@ -70,6 +70,8 @@ def directive_from_decision(decision: Decision) -> supervisor_pb2.Directive:
         directive.target_pos.CopyFrom(encode_tensor(pose.pos.astype(np.float32)))
         directive.target_quat.CopyFrom(encode_tensor(pose.quat.astype(np.float32)))
         directive.target_fallback = decision.target.fallback
+        if decision.target.gripper is not None:
+            directive.target_gripper = decision.target.gripper
     return directive
 
 

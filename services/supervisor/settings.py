@@ -46,7 +46,8 @@ class SupervisorSettings(TlsServerSettings):
     c_without_library: float = Field(default=0.5, gt=0)
     """c used for tasks without a reference library (SessionConfig.c_without_library)."""
     recovery: dict[str, Any] = Field(default_factory=dict)
-    """RecoveryConfig fields to override (retry_horizon M, repair_horizon N, repair_fallback)."""
+    """RecoveryConfig fields to override (retry_horizon M, repair_horizon N, repair_fallback, gripper: "open" or
+    "as-before", the gripper during a rollback)."""
     threshold: dict[str, Any] = Field(default_factory=dict)
     """ThresholdConfig fields to override, for policy "threshold"."""
     max_workers: int = Field(default=64, ge=1, le=4096)

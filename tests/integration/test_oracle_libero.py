@@ -133,14 +133,15 @@ def test_the_oracle_rolls_back_where_always_execute_lets_the_miss_stand(tmp_path
 def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_it(tmp_path):
     """Pushed episodes under `oracle-push`: the first non-EXECUTE decision of each is a RETRY taken
     within one decision interval (5 nominal steps) of the push's end, and its target is a pose
-    the arm held before the push began."""
+    the arm held before the push began; with recovery gripper "as-before" the servo holds the
+    gripper command the policy gave at that step."""
     from sim_worker.disturbance import DisturbanceConfig
     from sim_worker.run_dir import RunDir
 
     cfg = RolloutConfig(
         suite=TASK[0], tasks=[TASK[1]], episodes=2, workers=0, backend_options={"recover": False},
         disturbance=DisturbanceConfig(enabled=True, window=(0.1, 0.3)), supervisor="oracle-push",
-        run_dir=tmp_path / "run",
+        recovery={"gripper": "as-before"}, run_dir=tmp_path / "run",
     )  # fmt: skip
     run_rollout(cfg, progress=False)
     rows = [json.loads(line) for line in (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()]
@@ -153,7 +154,12 @@ def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_
         # the target is the pose of a step before the push: its q_agg beats the pushed ones
         episode = np.load(RunDir(tmp_path / "run").episode_file(row))
         before = episode["proprio"][: start + 1, :3]
-        assert np.min(np.linalg.norm(before - np.array(first["target_pos"]), axis=1)) < 1e-3
+        distance = np.linalg.norm(before - np.array(first["target_pos"]), axis=1)
+        assert distance.min() < 1e-3
+        # proprio[k] is the state after step k - 1, the step whose command the target keeps
+        commanded = float(np.clip(episode["actions"][int(np.argmin(distance)) - 1, 6], -1, 1))
+        servo = episode["recovery"] & (np.arange(len(episode["recovery"])) >= start + 5)
+        assert servo.any() and np.allclose(episode["actions"][servo, 6], commanded)
 
 
 def test_headroom_end_to_end_on_a_tiny_configuration(tmp_path):

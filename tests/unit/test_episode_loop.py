@@ -3,6 +3,8 @@ Reset with a fresh attempt seed after a rollback (no LIBERO, no gRPC)."""
 
 from __future__ import annotations
 
+import numpy as np
+
 from agentic_exec.contract import ExecutionMode, Pose
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.episode import EpisodeSpec, attempt_seed, run_episode
@@ -44,7 +46,8 @@ class _Stream:
             return None
         mode = self.link.modes.pop(0) if self.link.modes else ExecutionMode.EXECUTE
         target = Pose.of([0.0, 0.0, 0.0], HOME) if mode in (ExecutionMode.RETRY, ExecutionMode.REPAIR) else None
-        return Directive(self.nominal, step, mode, target, 0.5, 0.5, 7)
+        gripper = getattr(self.link, "gripper", None) if target is not None else None
+        return Directive(self.nominal, step, mode, target, 0.5, 0.5, 7, gripper=gripper)
 
     def end(self, success, reason):
         self.ended = (success, reason)
@@ -61,6 +64,15 @@ def test_without_decisions_the_policy_runs_to_the_budget():
     record = run_episode(PointEnv(max_steps=20), policy, SPEC, DisturbanceConfig())
     assert record.steps == 20 and record.end_reason == "budget" and not record.recovery.any()
     assert policy.infers == 5 and policy.resets == [(SPEC.episode_id, SPEC.seed)]
+
+
+def test_the_servo_holds_the_gripper_a_directive_asks_for_else_opens_it():
+    for asked, held in ((None, -1.0), (0.75, 0.75)):
+        link = ScriptedLink([ExecutionMode.RETRY])
+        link.gripper = asked
+        record = run_episode(PointEnv(max_steps=40), ChunkPolicy(), SPEC, DisturbanceConfig(), supervisor=link)
+        assert record.recovery.any()
+        assert np.all(record.actions[record.recovery, 6] == held)
 
 
 def test_a_retry_rolls_back_drops_the_queue_and_restarts_the_policy_with_a_fresh_seed():

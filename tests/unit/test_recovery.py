@@ -86,6 +86,19 @@ def test_recovery_config_is_validated():
         RecoveryConfig(retry_horizon=31, repair_horizon=30)
     with pytest.raises(ValueError):
         RecoveryConfig(repair_fallback="newest")
+    with pytest.raises(ValueError, match="gripper"):
+        RecoveryConfig(gripper="closed")
+
+
+def test_the_gripper_is_open_during_a_rollback_unless_asked_for_as_before():
+    history = NominalHistory(30)
+    for step, (q, grip) in enumerate([(0.2, -1.0), (0.9, 1.0), (0.3, 1.0)]):
+        history.append(step, [0.01 * step, 0.0, 1.0], HOME, q, False, gripper=grip)
+    assert select_target(history, ExecutionMode.RETRY, RecoveryConfig()).gripper is None  # the worker's open
+    as_before = RecoveryConfig(gripper="as-before")
+    target = select_target(history, ExecutionMode.RETRY, as_before)
+    assert target.entry.step == 1 and target.gripper == 1.0  # closed, as the policy had it at step 1
+    assert select_target(history, ExecutionMode.REPAIR, as_before).gripper == 1.0
 
 
 # --- servo ----------------------------------------------------------------------------------

@@ -440,3 +440,28 @@ def test_settings_read_the_environment_once_and_validate():
         SupervisorSettings(quality={"lambda": 0.5})
     with pytest.raises(ValueError, match="retry_horizon"):
         SupervisorSettings(recovery={"retry_horizon": 40})
+
+
+def test_as_before_rollbacks_carry_the_targets_gripper_command_over_the_wire():
+    from agentic_exec.method.recovery import RecoveryConfig
+    from services.supervisor.servicer import directive_from_decision
+    from sim_worker.supervision import SupervisorError, directive_from_proto
+
+    proprio, actions = trajectory(10)
+    actions[:, 6] = np.linspace(-1.0, 1.0, 10)  # a gripper command that differs at every step
+    for gripper in ("open", "as-before"):
+        config = SessionConfig(recovery=RecoveryConfig(gripper=gripper))
+        sess = SupervisionSession(
+            EpisodeInfo("ep", "libero_spatial/0"), config, PolicyHolder(Scripted(ExecutionMode.RETRY))
+        )
+        (_, decision), *_ = feed(sess, proprio, actions)
+        wire = directive_from_proto(directive_from_decision(decision))
+        if gripper == "open":
+            assert decision.target.gripper is None and wire.gripper is None  # the worker opens it
+        else:
+            step = decision.target.entry.step
+            assert wire.gripper == pytest.approx(actions[step, 6]) and wire.gripper == decision.target.gripper
+    message = directive_from_decision(decision)
+    message.target_gripper = float("nan")
+    with pytest.raises(SupervisorError, match="target_gripper"):
+        directive_from_proto(message)
