@@ -265,8 +265,10 @@ def table(episodes: list[dict], variants: list[str], title: str) -> str:
     """One Markdown table: success per variant over all pushes, in the air, into the scene."""
     classes = {"all": episodes}
     if "push" in variants:
-        classes["in the air"] = [e for e in episodes if not e["push"].get("scene", False)]
-        classes["into the scene"] = [e for e in episodes if e["push"].get("scene", False)]
+        # An episode that succeeded before its push ended was never pushed: it has no class.
+        classes["in the air"] = [e for e in episodes if e["push"].get("scene") is False]
+        classes["into the scene"] = [e for e in episodes if e["push"].get("scene") is True]
+        classes["done before the push"] = [e for e in episodes if "scene" not in e["push"]]
     head = "| variant | " + " | ".join(f"{c} ({len(v)})" for c, v in classes.items()) + " |"
     lines = [f"### {title}", "", head, "|---|" + "---|" * len(classes)]
     for variant in variants:
@@ -302,7 +304,17 @@ def main() -> int:
     parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of the variants")
     parser.add_argument("--out", type=Path, help="JSON file of every episode's rows (a .md table is written beside it)")
+    parser.add_argument("--table", action="store_true", help="only write the table again from --out's JSON")
     args = parser.parse_args()
+    if args.table:
+        if args.out is None or not args.out.is_file():
+            parser.error("--table needs --out naming a probe's JSON file")
+        payload = json.loads(args.out.read_text())
+        text = table(payload["episodes"], payload["variants"], payload["title"])
+        text += f"\n\nFull restore: {payload['full_restore']}.\n"
+        args.out.with_suffix(".md").write_text(text)
+        print(text)
+        return 0
     logging.basicConfig(level=logging.WARNING)
     variants = [v for v in args.variants.split(",") if v]
     unknown = sorted(set(variants) - set(VARIANTS))
