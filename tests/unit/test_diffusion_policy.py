@@ -96,6 +96,11 @@ def test_windows_pad_observations_at_the_start_and_actions_at_the_end(tmp_path):
     np.testing.assert_array_equal(obs[1].numpy(), ee[[2, 10]])  # t=10: t-8 and t
     np.testing.assert_array_equal(actions[1].numpy(), demo.actions[np.minimum(np.arange(10, 26), 19)])
     np.testing.assert_array_equal(actions[2, -1].numpy(), demo.actions[-1])
+    # a restart window: the current observation in both slots, the same actions
+    restarted, same = sampler.gather(np.array([0, 10, 12]), np.array([False, True, False]))
+    np.testing.assert_array_equal(restarted[1].numpy(), ee[[10, 10]])
+    np.testing.assert_array_equal(restarted[[0, 2]].numpy(), obs[[0, 2]].numpy())
+    np.testing.assert_array_equal(same.numpy(), actions.numpy())
 
 
 def test_a_tiny_training_run_lowers_the_loss_and_writes_a_checkpoint(trained):

@@ -106,6 +106,10 @@ class TrainPolicyConfig(Config):
     """DDIM steps the saved policy samples with."""
     threads: int = Field(default=1, ge=1)
     """torch CPU threads; on shared cores more than one can be many times slower (docs/diffusion_policy.md)."""
+    restart_prob: float = Field(default=0.0, ge=0.0, le=1.0)
+    """Fraction of training windows whose earlier observations are all replaced by the current one: what
+    the backend gives the policy after a mid-episode Reset (every rollback restarts it with an empty
+    observation history), which plain windows show only at a demonstration's start. 0: none."""
     seed: int = 0
     save_every_s: float = Field(default=120.0, gt=0)
     """Seconds between checkpoints written during training (the last one is written at the end)."""

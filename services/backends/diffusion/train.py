@@ -54,12 +54,16 @@ class WindowSampler:
     def __len__(self) -> int:
         return len(self.index)
 
-    def gather(self, rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """(observation histories [B, obs_horizon, obs_dim], action sequences [B, pred_horizon, 7])."""
+    def gather(self, rows: np.ndarray, restart: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(observation histories [B, obs_horizon, obs_dim], action sequences [B, pred_horizon, 7]).
+        `restart` [B] bool: those windows see the current observation in every history slot, as
+        the policy does right after a mid-episode Reset."""
         c = self.config
         start, t, n = (self.index[rows, i][:, None] for i in range(3))
         back = np.arange(c.obs_horizon - 1, -1, -1)[None, :] * c.obs_stride
         obs_idx = start + np.maximum(t - back, 0)
+        if restart is not None:
+            obs_idx = np.where(restart[:, None], obs_idx[:, -1:], obs_idx)
         act_idx = start + np.minimum(t + np.arange(c.pred_horizon)[None, :], n - 1)
         return torch.from_numpy(self.obs[obs_idx]), torch.from_numpy(self.actions[act_idx])
 
@@ -126,7 +130,10 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
             lr = learning_rate(cfg, step, max(step / cfg.steps, elapsed / cfg.time_limit_s))
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            obs, actions = sampler.gather(rng.integers(0, len(sampler), cfg.batch_size))
+            rows = rng.integers(0, len(sampler), cfg.batch_size)
+            # drawn only when asked for, so runs without it keep their random stream
+            restart = rng.random(cfg.batch_size) < cfg.restart_prob if cfg.restart_prob > 0 else None
+            obs, actions = sampler.gather(rows, restart)
             loss = policy.loss(obs, actions)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
