@@ -27,7 +27,7 @@ from typing import Any, Literal
 from pydantic import Field
 
 from agentic_exec.config import Config
-from agentic_exec.contract import ALWAYS_EXECUTE, HIDDEN_SIZES, ORACLE, THRESHOLD
+from agentic_exec.contract import ALWAYS_EXECUTE, HIDDEN_SIZES, THRESHOLD
 from agentic_exec.logs import NOTICE
 from agentic_exec.method.rewards import TimeoutRule
 from agentic_exec.suites import TaskSelectionError, format_task_range, parse_task_range
@@ -72,6 +72,9 @@ class TrainConfig(Config):
     """Frozen low-level policy (an action-server backend)."""
     backend_options: dict[str, Any] = Field(default_factory=dict)
     """Its options, e.g. {"noise": 0.02}."""
+    recovery: dict[str, Any] = Field(default_factory=dict)
+    """RecoveryConfig fields for every supervisor of the run (teacher, training, evaluation), e.g.
+    {"gripper": "as-before"}: the gripper during a rollback as the policy had it at the target step."""
     references: Path = Path("references")
     """Directory of reference libraries; missing ones are collected."""
     reference_successes: int = Field(default=50, ge=2)
@@ -83,13 +86,16 @@ class TrainConfig(Config):
     timeout: TimeoutRule = "bootstrap"
     """How the trainer counts a training episode whose step budget ran out: truncation bootstrapped
     from the critic's value of its last state, or a terminal failure as evaluation counts it."""
-    baselines: list[Literal["always-execute", "threshold", "oracle"]] = Field(default_factory=lambda: list(BASELINES))
+    baselines: list[Literal["always-execute", "threshold", "oracle", "oracle-push"]] = Field(
+        default_factory=lambda: list(BASELINES)
+    )
     """Supervisors evaluated beside the learned policy on the same episodes; always-execute, the
     paired baseline, is always among them (oracle: the diagnostic bound, docs/oracle.md)."""
-    warm_start: Literal["none", "oracle"] = "none"
+    warm_start: Literal["none", "oracle", "oracle-push"] = "none"
     """oracle: before PPO, the oracle supervises `warm_start_episodes` training episodes and the actor
     imitates its decisions from its own inputs (docs/training.md, Warm start); their decisions count
-    toward `decisions`."""
+    toward `decisions`. oracle-push: the same with the oracle that also rolls back right after each
+    push (docs/oracle.md), the teacher for a frozen policy a push sends off its demonstrations."""
     warm_start_episodes: int = Field(default=40, ge=1)
     """Teacher episodes of the warm start (and of each later round), spread over the training tasks
     (ceil(N / tasks) per task)."""
@@ -128,8 +134,9 @@ class TrainConfig(Config):
 
     def check(self) -> list[str]:
         from agentic_exec.method.imitation import ImitationConfig
+        from sim_worker.rollout import recovery_problems
 
-        problems = []
+        problems = recovery_problems(self.recovery)
         if self.task is not None and "tasks" in self.model_fields_set and self.tasks != str(self.task):
             problems.append(f"task={self.task} and tasks={self.tasks!r} disagree: give one of --task, --tasks")
         for name, spec in (("tasks", self.tasks), ("eval_tasks", self.eval_tasks)):
@@ -194,6 +201,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         backend=cfg.backend,
         backend_options=cfg.backend_options,
         max_steps=cfg.max_steps,
+        recovery=cfg.recovery,
     )
 
     from sim_worker.env import critic_dim
@@ -218,7 +226,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         "mix": DisturbanceConfig(enabled=True, probability=0.5),
     }[cfg.train_setting]
     warm = None
-    if cfg.warm_start == "oracle":
+    if cfg.warm_start != "none":
         if cfg.trainer is not None:
             raise ValueError("--warm-start starts the trainer's first checkpoint; it cannot join a running --trainer")
         from agentic_exec.method.imitation import ImitationConfig
@@ -230,7 +238,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             episodes=math.ceil(cfg.warm_start_episodes / len(tasks)),
             seed=_train_seed(cfg) + 3,
             explore=True,
-            supervisor=ORACLE,
+            supervisor=cfg.warm_start,
             references_dir=cfg.references,
             disturbance=train_disturbance,
             run_dir=run.path / "warm_start",

@@ -43,9 +43,10 @@ def warm_start(
     v000000 in `checkpoint_dir` (the trainer resumes from it). With `round_eval` (a rollout config
     without supervisor) every round's student is also evaluated greedily on its episodes, one
     metrics.jsonl row each (phase "dagger-eval"). Returns what happened (JSON-able)."""
-    from agentic_exec.contract import ExecutionMode
+    from agentic_exec.contract import ORACLE_PUSH, ExecutionMode
     from agentic_exec.method.imitation import ImitationConfig, episode_returns, executed_modes, imitate
     from agentic_exec.method.network import ActorCritic, CheckpointMeta
+    from agentic_exec.method.oracle import OracleConfig
     from agentic_exec.method.policies import LearnedPolicy
     from agentic_exec.method.rewards import episode_outcome, episode_rewards
     from services.supervisor.settings import SupervisorSettings
@@ -56,7 +57,11 @@ def warm_start(
     if rounds < 1:
         raise ValueError(f"rounds={rounds} must be >= 1")
     imitation = imitation or ImitationConfig()
-    session = SupervisorSettings(references_dir=rollout_cfg.references_dir, rest_port=None).session_config()
+    session = SupervisorSettings(
+        references_dir=rollout_cfg.references_dir, rest_port=None, recovery=rollout_cfg.recovery
+    ).session_config()
+    # the later rounds' labels come from the same oracle as the teacher's episodes
+    oracle = OracleConfig(after_push=rollout_cfg.supervisor == ORACLE_PUSH)
     rewards, ppo = trainer_settings.reward_config(), trainer_settings.ppo_config()
     base_dir = Path(rollout_cfg.run_dir)
 
@@ -78,7 +83,7 @@ def warm_start(
             )
         run_rollout(cfg, progress=progress)
         new = teacher_episodes(
-            cfg.run_dir, low_level_policy, cfg.references_dir, session, "live" if r == 0 else labels, window
+            cfg.run_dir, low_level_policy, cfg.references_dir, session, "live" if r == 0 else labels, window, oracle
         )
         if not new and r == 0:
             raise RuntimeError(f"the teacher's rollout in {cfg.run_dir} left no decisions to imitate")

@@ -20,7 +20,7 @@ from typing import Literal
 import numpy as np
 
 from agentic_exec.contract import ExecutionMode, OracleFacts
-from agentic_exec.method.oracle import OraclePolicy
+from agentic_exec.method.oracle import OracleConfig, OraclePolicy
 from agentic_exec.method.policies import AlwaysExecutePolicy, PolicyHolder
 from services.supervisor.session import EpisodeInfo, ReferenceCache, SessionConfig, SupervisionSession
 from sim_worker.replay import ReplayMismatch, records_sent, replay_steps
@@ -64,8 +64,8 @@ class OracleLabeller:
       inputs do not yet tell a miss from a grasp; the next decision's do.
     """
 
-    def __init__(self, pending: bool, window: int):
-        self.policy = OraclePolicy()
+    def __init__(self, pending: bool, window: int, oracle: OracleConfig | None = None):
+        self.policy = OraclePolicy(oracle)
         self.state = self.policy.new_state()
         self.pending = pending
         self.window = window
@@ -94,6 +94,7 @@ def replay(
     references: ReferenceCache,
     labels: Labels = "live",
     window: int | None = None,
+    oracle: OracleConfig | None = None,
 ) -> TeacherEpisode | None:
     """Rebuild one episode's decisions (`row`: its episodes.jsonl line, `arrays`: its .npz). None
     when it has no decision. Raises ReplayMismatch when the replay disagrees with the live session.
@@ -101,13 +102,14 @@ def replay(
     labels "live": the modes the live supervisor chose (the teacher ran the episode); "oracle" or
     "oracle-pending": the modes the oracle would have chosen at each of these decisions, from the
     simulator facts the episode saved (`oracle_facts`), whoever ran it (`OracleLabeller`; an event
-    stays pending for `window` nominal steps, None: the actor's history)."""
+    stays pending for `window` nominal steps, None: the actor's history; `oracle`: the labelling
+    oracle's constants, e.g. `after_push` for a teacher that was `oracle-push`)."""
     if "critic" not in arrays:
         raise ValueError(f"episode {row['episode_id']} has no critic vectors: record the teacher with explore")
     if labels != "live" and "oracle_facts" not in arrays:
         raise ValueError(f"episode {row['episode_id']} saved no oracle facts: it was recorded without explore")
     labeller = (
-        OracleLabeller(pending=labels == "oracle-pending", window=window or config.history_length)
+        OracleLabeller(pending=labels == "oracle-pending", window=window or config.history_length, oracle=oracle)
         if labels != "live"
         else None
     )
@@ -151,6 +153,7 @@ def teacher_episodes(
     config: SessionConfig | None = None,
     labels: Labels = "live",
     window: int | None = None,
+    oracle: OracleConfig | None = None,
 ) -> list[TeacherEpisode]:
     """Every episode a rollout saved under `run_dir` (episodes.jsonl + episodes/*.npz), labelled
     as `replay` says."""
@@ -160,7 +163,7 @@ def teacher_episodes(
     episodes = []
     for row in in_plan_order(run_dir, run.read_episodes()):
         with np.load(run.episode_file(row)) as arrays:
-            episode = replay(row, arrays, low_level_policy, config, references, labels, window)
+            episode = replay(row, arrays, low_level_policy, config, references, labels, window, oracle)
         if episode is not None:
             episodes.append(episode)
     return episodes

@@ -44,3 +44,14 @@ def test_the_live_oracle_and_the_labeller_agree_on_the_oracles_own_choices():
     for i, facts in enumerate(sequence):
         mode, _, _ = live.act(None, False, None, state, oracle=facts)
         assert labeller.label(facts, mode, 5 * (i + 1)) is mode
+
+
+def test_a_teacher_that_rolls_back_after_pushes_labels_the_push_as_it_would_have():
+    from agentic_exec.method.oracle import OracleConfig
+
+    pushing, over = OracleFacts(disturbed_steps=3, disturbed=True), OracleFacts(disturbed_steps=5)
+    pushed = [OracleFacts(), pushing, over, over]
+    cases = {(False, False): [E, E, E, E], (True, False): [E, E, RETRY, E], (True, True): [E, E, RETRY, RETRY]}
+    for (after_push, pending), expected in cases.items():  # pending: the student never rolled back
+        labeller = OracleLabeller(pending=pending, window=20, oracle=OracleConfig(after_push=after_push))
+        assert [labeller.label(f, E, 5 * (i + 1)) for i, f in enumerate(pushed)] == expected

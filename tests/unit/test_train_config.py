@@ -83,3 +83,14 @@ def test_the_trainer_is_told_every_training_task_and_the_one_critic_size():
     assert critic_dim() == critic_dim("libero_10", 7) == CRITIC_DIM  # no env built, the same for every task
     settings = _trainer_settings(TrainConfig(tasks="0-4,7"), critic_dim())
     assert settings.task_id == "libero_spatial/0-4,7" and settings.privileged_dim == CRITIC_DIM
+
+
+def test_the_warm_start_teacher_and_the_recovery_settings_are_checked():
+    from experiments.train import TrainConfig
+
+    cfg = TrainConfig(warm_start="oracle-push", recovery={"gripper": "as-before"}, decisions=0)
+    assert cfg.warm_start == "oracle-push" and cfg.recovery == {"gripper": "as-before"}
+    with pytest.raises(ValueError, match="gripper"):
+        TrainConfig(recovery={"gripper": "shut"})
+    with pytest.raises(ValueError):
+        TrainConfig(warm_start="orakel")
