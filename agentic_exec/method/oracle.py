@@ -72,7 +72,8 @@ class OracleState:
     def see(self, facts: OracleFacts) -> None:
         """Remember the event counters of `facts`: events up to now count as handled."""
         self.misses, self.drops, self.misplaced = facts.misses, facts.drops, facts.misplaced
-        self.disturbed_steps = facts.disturbed_steps
+        if not facts.disturbed:  # a push still going on is handled once it is over
+            self.disturbed_steps = facts.disturbed_steps
 
 
 # The oracle's detectors, one implementation: its rules and the degradation labels of
