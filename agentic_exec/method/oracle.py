@@ -13,9 +13,10 @@ previous decision's counters:
 
 1. a goal object fell off the table: RESET (nothing can bring it back; end the episode now);
 2. `max_recoveries` rollbacks spent this episode: EXECUTE (do not burn the budget on loops);
-2a. with `after_push` (`--supervisor oracle-push`): a push of the disturbance setting ended since
-   the last decision: RETRY, at the first decision after it, while the RETRY horizon (15 nominal
-   steps) still holds the poses from before it;
+2a. with `after_push` (`--supervisor oracle-push`): while a push of the disturbance setting goes
+   on, EXECUTE (a rollback would be pushed too); once it ended since the last decision: RETRY, at
+   the first decision after it, while the RETRY horizon (15 nominal steps) still holds the poses
+   from before it;
 3. a grasp closed on nothing, or a held object was let go off its target, since the last
    decision: RETRY (back to just before, and a fresh attempt of the frozen policy);
 4. a held object slipped out of the closed fingers since the last decision: REPAIR (further
@@ -140,6 +141,8 @@ class OraclePolicy(AgenticPolicy):
             return ExecutionMode.RESET, "fallen"
         if state.recoveries >= cfg.max_recoveries:
             return ExecutionMode.EXECUTE, ""
+        if cfg.after_push and f.disturbed:
+            return ExecutionMode.EXECUTE, ""  # a rollback now would be pushed too; the push rule follows
         if cfg.after_push and push_ended(f, state):
             return ExecutionMode.RETRY, "push"
         event = grasp_event(f, state)

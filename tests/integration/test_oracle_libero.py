@@ -140,7 +140,8 @@ def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_
 
     cfg = RolloutConfig(
         suite=TASK[0], tasks=[TASK[1]], episodes=2, workers=0, backend_options={"recover": False},
-        disturbance=DisturbanceConfig(enabled=True, window=(0.1, 0.3)), supervisor="oracle-push",
+        # a push at step 55 of 220: its last step (59) is a decision step, the case that needs care
+        disturbance=DisturbanceConfig(enabled=True, window=(0.25, 0.25)), supervisor="oracle-push",
         recovery={"gripper": "as-before"}, run_dir=tmp_path / "run",
     )  # fmt: skip
     run_rollout(cfg, progress=False)
@@ -148,6 +149,7 @@ def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_
     assert len(rows) == 2
     for row in rows:
         start = row["disturbed_at"]
+        assert start == 55
         first = row["decisions"][0]
         assert first["mode"] == "RETRY" and start + 5 <= first["step"] < start + 5 + 5, (start, first)
         assert first["rollback"] in ("reached", "budget")

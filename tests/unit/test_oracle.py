@@ -78,8 +78,8 @@ def test_oracle_push_retries_once_at_the_first_decision_after_a_push_ends():
     assert decide(policy, state, disturbed_steps=5) is RETRY  # over: back while the horizon has the poses before it
     assert decide(policy, state, disturbed_steps=5) is E  # the same push does not trigger twice
     state = policy.new_state()  # a decision at the push's last step (a push starting at a multiple of K)
-    assert decide(policy, state, disturbed_steps=5, disturbed=True) is E
-    assert decide(policy, state, disturbed_steps=5) is RETRY
+    assert decide(policy, state, disturbed_steps=5, disturbed=True, misses=1) is E  # not even for a miss
+    assert decide(policy, state, disturbed_steps=5, misses=1) is RETRY
     plain = OraclePolicy()  # the headroom table's oracle has no such rule
     assert decide(plain, plain.new_state(), disturbed_steps=5) is E
     tracker = FactTracker("libero_spatial/0")
