@@ -110,9 +110,10 @@ def plot(data: dict, path: Path) -> None:
         ax.set_title(sup)
         ax.set_ylabel("decisions")
     handles, names = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, names, loc="upper right", fontsize=8, ncol=len(names), frameon=False)
+    # below the panels: above them it ran into the title when there is only one panel
+    fig.legend(handles, names, loc="lower center", fontsize=8, ncol=max(len(names), 1), frameon=False)
     fig.suptitle("Figure 6: decisions per degradation type", x=0.02, ha="left")
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
