@@ -115,8 +115,8 @@ def in_process(policy: str, decisions: int, warmup: int) -> list[float]:
     import torch
 
     from agentic_exec.method.policies import PolicyHolder, make_policy
+    from agentic_exec.method.session import EpisodeInfo, SessionConfig, SupervisionSession
     from services.supervisor.servicer import step_from_proto
-    from services.supervisor.session import EpisodeInfo, SessionConfig, SupervisionSession
 
     torch.set_num_threads(1)
     session = SupervisionSession(

@@ -93,7 +93,7 @@ def replay_run(cfg: EvalConfig) -> tuple[dict[Group, list[EpisodeScores]], int]:
     """Group -> its finished, planned episodes' scores (in plan order), and how many episodes had
     no episode file (left out)."""
     from agentic_exec.method.policies import AlwaysExecutePolicy, PolicyHolder
-    from services.supervisor.session import EpisodeInfo, ReferenceCache, SessionConfig, SupervisionSession
+    from agentic_exec.method.session import EpisodeInfo, ReferenceCache, SessionConfig, SupervisionSession
     from sim_worker.run_dir import RunDir
 
     config = SessionConfig(references_dir=cfg.references_dir)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.supervisor.session import Decision, StepRecord, SupervisionSession
+from agentic_exec.method.session import Decision, StepRecord, SupervisionSession
 from sim_worker.supervision import reported_action
 
 #: Rounding of the q scores in an episode's decision rows (`episode._decision_row`).

@@ -22,7 +22,7 @@ import numpy as np
 from agentic_exec.contract import ExecutionMode, OracleFacts
 from agentic_exec.method.oracle import OracleConfig, OraclePolicy
 from agentic_exec.method.policies import AlwaysExecutePolicy, PolicyHolder
-from services.supervisor.session import EpisodeInfo, ReferenceCache, SessionConfig, SupervisionSession
+from agentic_exec.method.session import EpisodeInfo, ReferenceCache, SessionConfig, SupervisionSession
 from sim_worker.replay import ReplayMismatch, records_sent, replay_steps
 from sim_worker.rollout import in_plan_order
 from sim_worker.run_dir import RunDir

@@ -128,7 +128,7 @@ class SessionLink:
 
     def open(self, episode_id, task_id, low_level_policy, seed, explore=False):
         from agentic_exec.method.policies import PolicyHolder
-        from services.supervisor.session import EpisodeInfo, SessionConfig, SupervisionSession
+        from agentic_exec.method.session import EpisodeInfo, SessionConfig, SupervisionSession
 
         info = EpisodeInfo(episode_id, task_id, low_level_policy, explore, seed)
         session = SupervisionSession(info, SessionConfig(), PolicyHolder(self.policy), self.references)
@@ -143,7 +143,7 @@ class _SessionStream:
         self.session = session
 
     def step(self, step, proprio, action, contact, recovery, privileged=None, oracle=None):
-        from services.supervisor.session import StepRecord
+        from agentic_exec.method.session import StepRecord
         from sim_worker.supervision import Directive, reported_action
 
         record = StepRecord(step, np.asarray(proprio), reported_action(action), bool(contact), bool(recovery))

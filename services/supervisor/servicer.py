@@ -22,9 +22,9 @@ import grpc
 import numpy as np
 
 from agentic_exec.contract import ACTION_DIM, PROPRIO_DIM, OracleFacts
+from agentic_exec.method.session import Decision, EpisodeInfo, SessionError, StepRecord, SupervisionSession
 from agentic_exec.tensor import TensorError, decode_tensor, encode_tensor
 from agentic_exec.v1 import supervisor_pb2, supervisor_pb2_grpc
-from services.supervisor.session import Decision, EpisodeInfo, SessionError, StepRecord, SupervisionSession
 from services.supervisor.sessions import SessionRegistry
 
 log = logging.getLogger(__name__)

@@ -14,7 +14,7 @@ import numpy as np
 
 from agentic_exec.contract import ExecutionMode
 from agentic_exec.method.policies import PolicyHolder
-from services.supervisor.session import EpisodeInfo, ReferenceCache, SessionConfig, SessionError, SupervisionSession
+from agentic_exec.method.session import EpisodeInfo, ReferenceCache, SessionConfig, SessionError, SupervisionSession
 
 RECOVERY_MODES = (ExecutionMode.RETRY, ExecutionMode.REPAIR, ExecutionMode.RESET)
 

@@ -120,7 +120,7 @@ class SupervisorSettings(TlsServerSettings):
         """The SessionConfig every session of this supervisor uses."""
         from agentic_exec.method.quality import QualityConfig
         from agentic_exec.method.recovery import RecoveryConfig
-        from services.supervisor.session import SessionConfig
+        from agentic_exec.method.session import SessionConfig
 
         return SessionConfig(
             decision_interval=self.decision_interval,

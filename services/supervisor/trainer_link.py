@@ -28,10 +28,10 @@ import numpy as np
 
 from agentic_exec.contract import EndReason
 from agentic_exec.method.policies import LearnedPolicy, PolicyHolder
+from agentic_exec.method.session import SupervisionSession
 from agentic_exec.tensor import encode_tensor
 from agentic_exec.v1 import trainer_pb2, trainer_pb2_grpc
 from services.grpc_serving import channel_options, open_channel
-from services.supervisor.session import SupervisionSession
 
 log = logging.getLogger(__name__)
 

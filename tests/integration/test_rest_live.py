@@ -19,9 +19,9 @@ import pytest
 from agentic_exec.contract import ExecutionMode
 from agentic_exec.method.network import NetworkConfig
 from agentic_exec.method.policies import LearnedPolicy, PolicyHolder, ThresholdConfig, ThresholdPolicy
+from agentic_exec.method.session import EpisodeInfo, SessionConfig, StepRecord, SupervisionSession
 from services.supervisor.rest import RestServer, create_app, start_rest_server
 from services.supervisor.server import SupervisorSettings
-from services.supervisor.session import EpisodeInfo, SessionConfig, StepRecord, SupervisionSession
 from services.supervisor.sessions import SessionRegistry
 
 TOKEN = "integration-token"

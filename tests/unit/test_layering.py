@@ -60,7 +60,7 @@ def _imports(name: str, path: Path) -> set[str]:
 
 def _package_of(module: str, modules: dict[str, Path]) -> str:
     """The package (directory) a module lives in: `services.supervisor` for
-    `services.supervisor.session`, `agentic_exec` for `agentic_exec.contract`."""
+    `services.supervisor.sessions`, `agentic_exec` for `agentic_exec.contract`."""
     path = modules[module]
     return ".".join(path.relative_to(ROOT).parent.parts)
 

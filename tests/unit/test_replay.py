@@ -12,7 +12,7 @@ import pytest
 
 from agentic_exec.contract import ExecutionMode
 from agentic_exec.method.policies import AlwaysExecutePolicy, PolicyHolder
-from services.supervisor.session import EpisodeInfo, SessionConfig, SupervisionSession
+from agentic_exec.method.session import EpisodeInfo, SessionConfig, SupervisionSession
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.episode import EpisodeSpec, run_episode
 from sim_worker.replay import ReplayMismatch
@@ -69,7 +69,7 @@ def test_a_decision_row_the_replay_does_not_reproduce_is_refused(tmp_path):
 def test_the_teacher_replays_through_the_same_steps(tmp_path):
     """sim_worker.teacher rebuilds imitation data with this replay: one actor observation per
     decision, the live modes as labels."""
-    from services.supervisor.session import ReferenceCache
+    from agentic_exec.method.session import ReferenceCache
     from sim_worker.teacher import replay
 
     link = SessionLink(ScriptedModes(MODES))

@@ -10,8 +10,8 @@ import schemathesis
 from hypothesis import HealthCheck, settings
 
 from agentic_exec.method.policies import PolicyHolder, ThresholdConfig, ThresholdPolicy
+from agentic_exec.method.session import SessionConfig
 from services.supervisor.rest import create_app
-from services.supervisor.session import SessionConfig
 from services.supervisor.sessions import SessionRegistry
 
 TOKEN = "fuzz-token"

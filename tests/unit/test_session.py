@@ -23,8 +23,8 @@ from agentic_exec.method.policies import (
     make_policy,
 )
 from agentic_exec.method.references import ReferenceLibrary, Trajectory
+from agentic_exec.method.session import EpisodeInfo, SessionConfig, SessionError, StepRecord, SupervisionSession
 from services.supervisor.server import SupervisorSettings
-from services.supervisor.session import EpisodeInfo, SessionConfig, SessionError, StepRecord, SupervisionSession
 from services.supervisor.sessions import SessionRegistry
 
 K, L = 5, 20
