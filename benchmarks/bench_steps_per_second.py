@@ -118,9 +118,7 @@ def main() -> int:
 
     backend = create_backend(args.backend)
     meta = backend.metadata()
-    env = LiberoEnv(
-        LiberoEnvConfig(args.suite, args.task, cameras=dict(meta.cameras), privileged=meta.requires_privileged_state)
-    )
+    env = LiberoEnv(LiberoEnvConfig.for_policy(meta, args.suite, args.task))
     with (
         tempfile.TemporaryDirectory() as tmp,
         server_process("serve", "--backend", args.backend, "--port", "0") as target,

@@ -66,9 +66,7 @@ def main() -> int:
 
     backend = create_backend(args.backend, **parse_options(args.option))
     meta = backend.metadata()
-    env = LiberoEnv(
-        LiberoEnvConfig(args.suite, args.task, cameras=dict(meta.cameras), privileged=meta.requires_privileged_state)
-    )
+    env = LiberoEnv(LiberoEnvConfig.for_policy(meta, args.suite, args.task))
     rng = np.random.default_rng(args.seed)
     outcomes: dict[str, list[bool]] = {"plain": [], "restarted": []}
     failures: dict[str, collections.Counter] = {k: collections.Counter() for k in outcomes}

@@ -323,9 +323,7 @@ def main() -> int:
 
     backend = create_backend(args.backend, **parse_options(args.option))
     meta = backend.metadata()
-    env = LiberoEnv(
-        LiberoEnvConfig(args.suite, args.task, cameras=dict(meta.cameras), privileged=meta.requires_privileged_state)
-    )
+    env = LiberoEnv(LiberoEnvConfig.for_policy(meta, args.suite, args.task))
     spec0 = EpisodeSpec(args.suite, args.task, 0, episode_seed(args.seed, args.suite, args.task, 0))
     problems = check_full_restore(env, spec0)
     exact = "exact" if not problems else "NOT exact: " + "; ".join(problems[:3])

@@ -72,6 +72,13 @@ class LiberoEnvConfig(Config):
         data["speedups"] = bool(data.get("speedups", True)) and speedups.enabled_by_environment()
         super().__init__(**data)
 
+    @classmethod
+    def for_policy(cls, meta, suite: str, task_index: int, /, **data: Any) -> LiberoEnvConfig:
+        """The env a policy with metadata `meta` (`agentic_exec.policy.PolicyMetadata`) needs: its
+        cameras on top of `data`'s, and the privileged state when it reads it."""
+        cameras = {**data.pop("cameras", {}), **meta.cameras}
+        return cls(suite, task_index, cameras=cameras, privileged=meta.requires_privileged_state, **data)
+
     def check(self) -> list[str]:
         problems = []
         unknown = set(self.cameras) - set(CAMERAS)

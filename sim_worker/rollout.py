@@ -251,12 +251,8 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, superv
                     if env is not None:
                         env.close()
                     env = LiberoEnv(
-                        LiberoEnvConfig(
-                            spec.suite,
-                            spec.task_index,
-                            cameras={**cfg.record_cameras, **meta.cameras},
-                            privileged=meta.requires_privileged_state,
-                            max_steps=cfg.max_steps,
+                        LiberoEnvConfig.for_policy(
+                            meta, spec.suite, spec.task_index, cameras=cfg.record_cameras, max_steps=cfg.max_steps
                         )
                     )
                     env_task = spec.task_index
