@@ -134,20 +134,16 @@ class RolloutConfig(Config):
 
 
 def recovery_problems(recovery: dict[str, Any]) -> list[str]:
-    """What is wrong with `recovery` as RecoveryConfig fields (one line each)."""
+    """What is wrong with `recovery` as RecoveryConfig fields (one line)."""
     from pydantic import ValidationError
 
     from agentic_exec.method.recovery import RecoveryConfig
+    from agentic_exec.settings_cli import describe_validation_error
 
     try:
         RecoveryConfig(**recovery)
-    except (ValidationError, ValueError, TypeError) as exc:
-        errors = exc.errors() if isinstance(exc, ValidationError) else [{"msg": str(exc), "loc": ()}]
-        lines = []
-        for e in errors:
-            where = ".".join(map(str, e["loc"]))
-            lines.append(f"recovery: {where + ': ' if where else ''}{e['msg'].removeprefix('Value error, ')}")
-        return lines
+    except ValidationError as exc:
+        return [f"recovery: {describe_validation_error(exc)}"]
     return []
 
 
