@@ -184,8 +184,8 @@ def run_episode(
 
     With a supervisor, every control step goes to it (a decision interval's steps in one
     message, `sim_worker.supervision`) and its directives are carried out: RETRY/REPAIR servo
-    the end-effector to the target pose with the gripper open (these recovery steps count
-    toward the budget but not as nominal steps), after which the queued
+    the end-effector to the target pose with the gripper open, or as the directive asks (these
+    recovery steps count toward the budget but not as nominal steps), after which the queued
     low-level actions are dropped and the frozen policy's episode is Reset with a fresh attempt
     seed (`attempt_seed`); RESET ends the episode as a failure. The disturbance applies at its
     control steps, whatever runs then. `explore` asks the supervisor to sample modes (training);
@@ -277,10 +277,8 @@ def run_episode(
             queue.drop()
             attempt += 1
             policy.reset(spec.episode_id, spec.task_id, attempt_seed(spec.seed, attempt))
-            gripper = getattr(directive, "gripper", None)
-            servo = Rollback(
-                directive.target, rollback_cfg if gripper is None else rollback_cfg.replace(gripper=float(gripper))
-            )
+            held = rollback_cfg if directive.gripper is None else rollback_cfg.replace(gripper=directive.gripper)
+            servo = Rollback(directive.target, held)
     except BaseException:
         if stream is not None:
             stream.cancel()
