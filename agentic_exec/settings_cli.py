@@ -4,7 +4,8 @@ one check and one help text: the model's field, its default and its docstring.
 `add_model_options(parser, Model)` adds `--field-name` for every field (help from the field's
 docstring, default from the model, shown but not applied: unset options stay None so that
 environment variables still apply); `model_overrides(args, Model)` collects the options given.
-Dict and tuple fields take JSON (`--ppo '{"batch_decisions": 512}'`, `--hidden '[64, 64]'`),
+Dict and tuple fields take JSON (`--ppo '{"batch_decisions": 512}'`, `--hidden '[64, 64]'`), lists
+of names also commas (`--eval-settings standard,disturbance`),
 unless a command gives a field a text form of its own (`TextOption`: `--tasks libero_object:0-2`).
 The model's own fields come first in `--help`; fields it inherits from a base settings model (the
 TLS options every server carries) follow, in a group titled by the base's `cli_group`.
@@ -31,6 +32,18 @@ def _json(text: str) -> Any:
         raise argparse.ArgumentTypeError(f"not JSON: {exc}") from exc
 
 
+def _of_text(annotation) -> bool:
+    """A list or tuple of strings (or of Literal strings): no item could need JSON's quoting."""
+    items = [a for a in typing.get_args(annotation) if a is not Ellipsis]
+    return bool(items) and all(a is str or typing.get_origin(a) is typing.Literal for a in items)
+
+
+def _json_or_commas(text: str) -> Any:
+    """A list of names as JSON (`["a", "b"]`) or, as every other list option of the CLI takes
+    them, comma-separated (`a,b`)."""
+    return _json(text) if text.lstrip().startswith("[") else comma_separated(text)
+
+
 def _kind(annotation) -> tuple[type | None, tuple | None]:
     """(argparse type, choices) for a field annotation."""
     origin = typing.get_origin(annotation)
@@ -39,6 +52,8 @@ def _kind(annotation) -> tuple[type | None, tuple | None]:
     if origin in (typing.Union, types.UnionType):
         inner = [a for a in typing.get_args(annotation) if a is not type(None)]
         return _kind(inner[0]) if len(inner) == 1 else (str, None)
+    if origin in (tuple, list) and _of_text(annotation):
+        return _json_or_commas, None
     if origin in (dict, tuple, list) or annotation in (dict, tuple, list):
         return _json, None
     if annotation in (int, float, str, Path):
