@@ -25,6 +25,7 @@ h5py is imported inside the functions that need it, so importing this module sta
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from collections.abc import Sequence
@@ -94,6 +95,24 @@ class DemoSet:
         proprio = [k for k in PROPRIO_KEYS if k in present]
         rest = sorted(k for k in present if k not in PROPRIO_KEYS and k not in DERIVED_KEYS)
         return proprio + rest
+
+
+def merge_demos(sets: Sequence[DemoSet]) -> DemoSet:
+    """The demonstrations of several files of one task as one set (e.g. clean and pushed
+    recordings): names become `<file stem>/<name>`, attributes and masks are the first file's.
+    Raises DemoError when the files are of different tasks (their `problem_info` differ)."""
+    if len(sets) == 1:
+        return sets[0]
+    tasks = {json.dumps(s.attrs.get("problem_info"), sort_keys=True) for s in sets}
+    if len(tasks) > 1:
+        listing = "; ".join(f"{s.path}: {s.attrs.get('problem_info')}" for s in sets)
+        raise DemoError(f"demonstration files of different tasks cannot be merged ({listing})")
+    demos = [
+        dataclasses.replace(d, name=f"{s.path.stem if s.path else i}/{d.name}")
+        for i, s in enumerate(sets)
+        for d in s.demos
+    ]
+    return DemoSet(demos=demos, attrs=sets[0].attrs, mask=sets[0].mask, path=sets[0].path)
 
 
 def object_key(privileged_key: str) -> str:

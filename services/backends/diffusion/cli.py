@@ -10,19 +10,26 @@ KINDS = ("diffusion",)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from agentic_exec.settings_cli import add_model_options
+    from pathlib import Path
+
+    from agentic_exec.settings_cli import TextOption, add_model_options
     from services.backends.diffusion.settings import TrainPolicyConfig
 
     parser = subparsers.add_parser(
         "train-policy",
         help="train a frozen low-level policy (a Diffusion Policy) on demonstrations",
-        description="Train a Diffusion Policy on the demonstrations of one task (record-demos output, or a LIBERO "
-        "HDF5 file), on the CPU, with a progress bar. Writes the checkpoint (config.json + model.safetensors), "
-        "loss_curve.png, losses.jsonl and train_summary.json into --out; serve it with "
+        description="Train a Diffusion Policy on the demonstrations of one task (record-demos output, or LIBERO "
+        "HDF5 files; repeat --demos for several), on the CPU, with a progress bar. Writes the checkpoint "
+        "(config.json + model.safetensors), loss_curve.png, losses.jsonl and train_summary.json into --out; "
+        "serve it with "
         "`agentic-exec serve --backend diffusion --option checkpoint=OUT` (docs/diffusion_policy.md).",
     )
     parser.add_argument("kind", choices=KINDS, help="policy to train")
-    add_model_options(parser, TrainPolicyConfig)
+    add_model_options(
+        parser,
+        TrainPolicyConfig,
+        text={"demos": TextOption(parse=Path, show=lambda v: " ".join(map(str, v)), metavar="FILE", repeated=True)},
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from agentic_exec.config import Config
 
@@ -76,10 +76,16 @@ class DiffusionConfig(Config):
 
 
 class TrainPolicyConfig(Config):
-    """A Diffusion Policy training run on one demonstration file."""
+    """A Diffusion Policy training run on the demonstrations of one task."""
 
-    demos: Path
-    """Demonstration file (record-demos output, or a LIBERO / robomimic low-dim HDF5 file)."""
+    @field_validator("demos", mode="before")
+    @classmethod
+    def _one_or_more(cls, value):
+        return [value] if isinstance(value, str | Path) else value
+
+    demos: list[Path] = Field(min_length=1)
+    """Demonstration files of the task (record-demos output, or LIBERO / robomimic low-dim HDF5 files);
+    repeat the option to train on several, e.g. clean and pushed recordings."""
     out: Path
     """Output directory: config.json + model.safetensors (the checkpoint), loss_curve.png, losses.jsonl."""
     steps: int = Field(default=20000, gt=0)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agentic_exec.demos import DemoSet, load_demos, observation_matrix
+from agentic_exec.demos import DemoSet, load_demos, merge_demos, observation_matrix
 from agentic_exec.logs import NOTICE
 from services.backends.diffusion.policy import DiffusionPolicy, MinMaxNormalizer, save_policy
 from services.backends.diffusion.settings import DiffusionConfig, TrainPolicyConfig
@@ -84,7 +84,7 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     t_start = time.perf_counter()
-    demos = load_demos(cfg.demos)
+    demos = merge_demos([load_demos(path) for path in cfg.demos])
     keys = list(cfg.obs_keys) if cfg.obs_keys else demos.default_policy_keys()
     obs_dim = int(observation_matrix(demos.demos[0], keys).shape[1])
     config = cfg.policy_config(keys, obs_dim)
@@ -97,7 +97,7 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
     )
     ours = demos.attrs.get("agentic_exec")
     notes = {
-        "demos": str(cfg.demos),
+        "demos": [str(path) for path in cfg.demos],
         "demonstrations": len(demos.demos),
         "samples": len(sampler),
         "task_id": ours.get("task_id") if isinstance(ours, dict) else None,
