@@ -29,15 +29,19 @@ setup: $(STAMP)
 DEMO_ARGS := --suite libero_spatial --task 1 --backend-options '{"recover": false}' \
 	--train-setting disturbance --timeout failure \
 	--warm-start oracle --warm-start-rounds 4 --warm-start-episodes 30 --decisions 0 \
-	--eval-settings '["disturbance"]' --eval-episodes 50 --baselines '["always-execute"]'
+	--eval-settings disturbance --eval-episodes 50 --baselines always-execute
 
 demo: setup
 	$(VENV)/bin/agentic-exec train $(DEMO_ARGS)
 
+# One pytest worker per core of the 2-core target machine; a test file runs whole in one worker, so
+# a module's shared fixtures (reference libraries, servers) are built once. TEST_WORKERS=0: serial.
+TEST_WORKERS ?= 2
+
 test: setup
 	$(PY) scripts/gen_protos.py --check
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -ra
+	$(PY) -m pytest -ra -n $(TEST_WORKERS) --dist loadfile
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -1,6 +1,10 @@
 """Action disturbances (docs/method.md, Evaluation): once per episode, at a uniformly random step, the
 low-level action is replaced by noise U(-magnitude, magnitude) on every dimension for
 `duration` consecutive steps. Seeded, so an episode's disturbance is reproducible.
+
+`jitter` is not part of any evaluation setting: Gaussian noise on the arm dimensions of every other
+executed action, for demonstrations in which the expert corrects its own small deviations
+(`record-demos --jitter`, in the manner of DART: the labels stay the expert's commands).
 """
 
 from __future__ import annotations
@@ -23,6 +27,9 @@ class DisturbanceConfig(Config):
     #: Fraction of episodes disturbed (drawn per episode from its seed): 1.0 is the disturbance
     #: setting; 0.5 a training mix of both settings.
     probability: float = 1.0
+    #: Standard deviation of N(0, jitter) noise added to the 6 arm dimensions of every executed
+    #: action outside the push (clipped to [-1, 1]); 0: none.
+    jitter: float = 0.0
 
     def check(self) -> list[str]:
         problems = []
@@ -33,6 +40,8 @@ class DisturbanceConfig(Config):
             problems.append(f"disturbance window must satisfy 0 <= start <= end <= 1, got {self.window}")
         if self.duration <= 0 or self.magnitude <= 0:
             problems.append("disturbance duration and magnitude must be > 0")
+        if not 0.0 <= self.jitter <= 1.0:
+            problems.append(f"jitter must be in [0, 1] (a standard deviation in action units), got {self.jitter}")
         return problems
 
 
@@ -54,13 +63,19 @@ class DisturbanceSchedule:
         ):
             self.start = None
         self._rng = rng
+        self._jitter = np.random.default_rng([seed, 2]) if cfg.jitter > 0 else None
 
     def active(self, step: int) -> bool:
         return self.start is not None and self.start <= step < self.start + self.cfg.duration
 
     def apply(self, step: int, action: np.ndarray) -> tuple[np.ndarray, bool]:
-        """The action to execute at `step`, and whether it was replaced by noise."""
+        """The action to execute at `step`, and whether it was replaced by noise (the push; jitter
+        does not count)."""
         if not self.active(step):
-            return action, False
+            if self._jitter is None:
+                return action, False
+            jittered = np.array(action, dtype=np.float32, copy=True)
+            jittered[:6] += self._jitter.normal(0.0, self.cfg.jitter, size=6).astype(np.float32)
+            return np.clip(jittered, -1.0, 1.0), False
         noise = self._rng.uniform(-self.cfg.magnitude, self.cfg.magnitude, size=np.shape(action))
         return noise.astype(np.float32), True

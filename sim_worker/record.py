@@ -95,7 +95,8 @@ def episode_demo(path: Path, row: dict):
         states = z["sim_states"] if "sim_states" in z.files else None
         executed = z["actions"]
         # The labels are what the expert commanded; under a push (--disturb) the robot executed
-        # noise instead for a few steps, and a policy must not learn to imitate the noise.
+        # noise instead for a few steps, under --jitter noisy commands, and a policy must not
+        # learn to imitate the noise.
         commanded = z["policy_actions"] if "policy_actions" in z.files else executed
     attrs = {"episode_id": row["episode_id"], "init_state_index": row["init_state"], "seed": row["seed"]}
     if row.get("disturbed_at") is not None:
@@ -148,6 +149,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     add_rollout_options(p, optional_episode_files=False)
     p.add_argument("--episodes", type=int, default=50, help="episodes per task; the successful ones are kept")
     p.add_argument("--out", type=Path, default=Path("demos"), help="directory of the demonstration files")
+    p.add_argument(
+        "--jitter",
+        type=float,
+        default=0.0,
+        metavar="STD",
+        help="Gaussian noise of this standard deviation on the arm dimensions of every executed action (DART-style: "
+        "the expert corrects the deviations and the labels stay its commands; the executed actions are kept)",
+    )
     p.add_argument(
         "--images",
         type=int,

@@ -94,16 +94,22 @@ def test_one_server_serves_a_library_of_two_tasks_policies(tmp_path):
     assert {t: r["episodes"] for t, r in result["per_task"].items()} == {"0": 1, "1": 1}
 
 
-def test_record_demos_command_writes_the_file(tmp_path):
+def test_record_demos_command_writes_the_file_with_jittered_execution(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "agentic_exec.cli", "record-demos", "--suite", "libero_object", "--tasks", "0",
          "--episodes", "1", "--workers", "0", "--no-progress", "--run-dir", str(tmp_path / "run"),
-         "--out", str(tmp_path / "demos")],
+         "--out", str(tmp_path / "demos"), "--jitter", "0.05"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     demos = load_demos(tmp_path / "demos" / "libero_object_t00_demo.hdf5")
     assert len(demos.demos) == 1 and demos.attrs["agentic_exec"]["policy"]["backend"] == "scripted"
+    (demo,) = demos.demos
+    # Every executed arm command carries the jitter, the gripper's never; the labels are the commands.
+    assert demo.executed_actions is not None
+    assert np.all(np.any(demo.executed_actions[:, :6] != demo.actions[:, :6], axis=1))
+    assert np.array_equal(demo.executed_actions[:, 6], demo.actions[:, 6])
+    assert 0.02 < np.std(demo.executed_actions[:, :6] - demo.actions[:, :6]) < 0.08
 
 
 def test_pushed_demonstrations_keep_the_experts_commands_as_labels(tmp_path):

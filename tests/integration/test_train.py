@@ -1,7 +1,7 @@
-"""`agentic-exec train` end to end on real LIBERO episodes: references collected, a trainer
-process trained from supervised episodes, the paired evaluation, its table and plots; one policy
-for two tasks, evaluated per task and pooled; and joining a running trainer whose critic does
-not fit is refused clearly."""
+"""`agentic-exec train` end to end on real LIBERO episodes: the oracle's warm start and a DAgger
+round; one policy for two tasks (references collected, PPO in a trainer process, the paired
+evaluation per task and pooled, its table and plots); and joining a running trainer whose critic
+does not fit is refused clearly."""
 
 from __future__ import annotations
 
@@ -23,37 +23,6 @@ def references(tmp_path_factory):
     """One reference directory for the module: a library the first run collects serves the later
     runs of the same task (the library is per low-level policy, suite and task)."""
     return tmp_path_factory.mktemp("references")
-
-
-def test_train_collects_references_trains_and_evaluates_paired(tmp_path, references):
-    cfg = TrainConfig(
-        decisions=30,
-        batch_decisions=15,
-        eval_episodes=1,
-        reference_successes=2,
-        workers=0,
-        hidden=(16, 16),
-        backend_options={"noise": 0.0},
-        references=references,
-        run_dir=tmp_path / "run",
-    )
-    summary = run_train(cfg, progress=False)
-    run = tmp_path / "run"
-    assert (references / "scripted__libero_spatial__task00.npz").is_file()
-    assert summary["decisions"] >= 30 and summary["policy_version"] >= 2 and summary["dropped"]["generation"] == 0
-    rows = {(r["setting"], r["policy"]): r for r in summary["rows"]}
-    assert set(rows) == {
-        (s, p) for s in ("standard", "disturbance") for p in ("learned", "always-execute", "threshold")
-    }
-    assert all(r["episodes"] == 1 for r in rows.values())  # the same episode for every policy
-    assert "delta" in rows[("standard", "learned")] and "delta" not in rows[("standard", "always-execute")]
-    for name in ("success.png", "training_curve.png", "policy.safetensors", "summary.json", "trainer.log"):
-        assert (run / name).is_file(), name
-    metrics = (run / "checkpoints" / "metrics.jsonl").read_text().splitlines()
-    assert len(metrics) == summary["policy_version"] and "losses/policy_loss" in json.loads(metrics[-1])
-    assert any((run / "tensorboard").iterdir())
-    # the learned policy evaluated is the one the trainer published last
-    assert json.loads((run / "summary.json").read_text())["checkpoint"].endswith("policy.safetensors")
 
 
 def test_joining_a_trainer_with_another_critic_size_is_refused(tmp_path):
@@ -140,9 +109,10 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
 
 
 def test_one_policy_for_two_tasks_with_a_warm_start_evaluated_per_task_and_pooled(tmp_path, references):
-    """Two libero_spatial tasks, one learner: a reference library per task, the oracle's teacher
-    episodes spread over both, training episodes dealt in turn, the same fixed-size critic vector
-    on both tasks, and per-task rows with a pooled one."""
+    """Two libero_spatial tasks, one learner: a reference library collected per task, the oracle's
+    teacher episodes spread over both, training episodes dealt in turn, the same fixed-size critic
+    vector on both tasks, PPO updates published by the trainer process, the paired evaluation of
+    the policy it published last, per task and pooled, with the run directory's files."""
     import numpy as np
 
     from sim_worker.critic import CRITIC_DIM
@@ -184,4 +154,13 @@ def test_one_policy_for_two_tasks_with_a_warm_start_evaluated_per_task_and_poole
     rows = {(r["task"], r["policy"]): r for r in summary["rows"]}
     assert set(rows) == {(t, p) for t in (0, 1, "all") for p in ("learned", "always-execute")}
     assert rows[("all", "learned")]["episodes"] == 2 and "delta_ci" in rows[("all", "learned")]
-    assert (run / "success.png").is_file() and json.loads((run / "config.json").read_text())["tasks"] == "0-1"
+    assert "delta" in rows[(0, "learned")] and "delta" not in rows[(0, "always-execute")]
+    assert all(r["episodes"] == 1 for (task, _), r in rows.items() if task != "all")  # the same episode for each
+    assert json.loads((run / "config.json").read_text())["tasks"] == "0-1"
+    assert summary["dropped"]["generation"] == 0
+    for name in ("success.png", "training_curve.png", "policy.safetensors", "summary.json", "trainer.log"):
+        assert (run / name).is_file(), name
+    metrics = (run / "checkpoints" / "metrics.jsonl").read_text().splitlines()
+    assert "losses/policy_loss" in json.loads(metrics[-1]) and json.loads(metrics[-1])["generation"] == 2
+    assert any((run / "tensorboard").iterdir())
+    assert json.loads((run / "summary.json").read_text())["checkpoint"].endswith("policy.safetensors")

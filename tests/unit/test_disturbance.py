@@ -50,3 +50,29 @@ def test_window_never_runs_past_the_budget():
 def test_bad_config_is_refused(kwargs):
     with pytest.raises(ValueError):
         DisturbanceConfig(enabled=True, **kwargs)
+
+
+def test_jitter_perturbs_the_arm_outside_the_push_and_leaves_the_push_and_gripper_alone():
+    plain = DisturbanceSchedule(DisturbanceConfig(enabled=True), budget=100, seed=3)
+    jittered = DisturbanceSchedule(DisturbanceConfig(enabled=True, jitter=0.1), budget=100, seed=3)
+    again = DisturbanceSchedule(DisturbanceConfig(enabled=True, jitter=0.1), budget=100, seed=3)
+    assert jittered.start == plain.start
+    action = np.array([0.0, 0.5, -0.5, 0.0, 0.0, 0.99, -1.0], dtype=np.float32)
+    offsets = []
+    for step in range(100):
+        a, pushed = plain.apply(step, action)
+        b, pushed_too = jittered.apply(step, action)
+        c, _ = again.apply(step, action)
+        assert pushed == pushed_too and np.array_equal(b, c)  # seeded
+        if pushed:
+            assert np.array_equal(a, b)  # the push's noise is the same draw with or without jitter
+        else:
+            assert b[6] == -1.0 and np.abs(b).max() <= 1.0 and not np.array_equal(b[:6], action[:6])
+            offsets.append(b[:5] - action[:5])
+    assert 0.08 < np.std(offsets) < 0.12
+    assert np.array_equal(plain.apply(0, action)[0], action)  # no jitter, untouched
+
+
+def test_jitter_out_of_range_is_refused():
+    with pytest.raises(ValueError, match="jitter"):
+        DisturbanceConfig(jitter=2.0)
