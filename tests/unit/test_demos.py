@@ -15,6 +15,7 @@ from agentic_exec.demos import (
     DemoError,
     demo_observation,
     load_demos,
+    merge_demos,
     observation_matrix,
     observation_vector,
     save_demos,
@@ -139,3 +140,17 @@ def test_unreadable_files_are_clear_errors(tmp_path):
         f.create_group("data")
     with pytest.raises(DemoError, match="no demonstrations"):
         load_demos(tmp_path / "empty.hdf5")
+
+
+def test_files_of_one_task_merge_and_files_of_two_tasks_do_not(tmp_path):
+    task = {"problem_info": {"problem_name": "p", "language_instruction": "put the bowl on the plate"}}
+    clean = load_demos(save_demos(tmp_path / "clean.hdf5", [scene_demo(5), scene_demo(6)], task))
+    pushed = load_demos(save_demos(tmp_path / "pushed.hdf5", [scene_demo(7, shift=0.2)], task))
+    merged = merge_demos([clean, pushed])
+    assert [d.name for d in merged.demos] == ["clean/demo_0", "clean/demo_1", "pushed/demo_0"]
+    np.testing.assert_array_equal(merged.demos[2].actions, pushed.demos[0].actions)
+    assert merged.attrs == clean.attrs and merge_demos([clean]) is clean
+    other = {"problem_info": {"problem_name": "p", "language_instruction": "open the drawer"}}
+    elsewhere = load_demos(save_demos(tmp_path / "other.hdf5", [scene_demo(5)], other))
+    with pytest.raises(DemoError, match="different tasks"):
+        merge_demos([clean, elsewhere])

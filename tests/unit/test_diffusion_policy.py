@@ -4,6 +4,7 @@ checkpoints, and the `diffusion` backend's observation history and errors."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,12 +36,19 @@ def tiny_policy(obs_dim=5, **kw) -> DiffusionPolicy:
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    """A tiny policy trained for a few steps on two synthetic demonstrations."""
+    """A tiny policy trained for a few steps on two synthetic demonstrations, one per file (as
+    `train-policy --demos A --demos B` gives them)."""
+    from agentic_exec.cli import build_parser
+    from agentic_exec.settings_cli import model_overrides
+
     root = tmp_path_factory.mktemp("dp")
-    demos = [scene_demo(30), scene_demo(26, shift=0.2)]
-    path = save_demos(root / "demos.hdf5", demos, {"agentic_exec": {"task_id": "libero_spatial/0"}})
+    attrs = {"agentic_exec": {"task_id": "libero_spatial/0"}}
+    paths = [save_demos(root / "clean.hdf5", [scene_demo(30)], attrs)]
+    paths.append(save_demos(root / "pushed.hdf5", [scene_demo(26, shift=0.2)], attrs))
+    command = ["train-policy", "diffusion", "--demos", str(paths[0]), "--demos", str(paths[1]), "--out", "unused"]
+    args = build_parser().parse_args(command)
     cfg = TrainPolicyConfig(
-        demos=path,
+        demos=model_overrides(args, TrainPolicyConfig)["demos"],
         out=root / "policy",
         steps=150,
         batch_size=64,
@@ -113,6 +121,10 @@ def test_a_tiny_training_run_lowers_the_loss_and_writes_a_checkpoint(trained):
     header = json.loads((cfg.out / "config.json").read_text())
     assert header["policy"]["obs_keys"][:4] == ["ee_pos", "ee_ori", "gripper_states", "joint_states"]
     assert header["notes"]["task_id"] == "libero_spatial/0" and header["notes"]["steps_done"] == 150
+    assert summary["demonstrations"] == 2 and [Path(p).name for p in header["notes"]["demos"]] == [
+        "clean.hdf5",
+        "pushed.hdf5",
+    ]
 
 
 def test_checkpoints_load_to_the_same_samples(tmp_path):
