@@ -159,13 +159,19 @@ def observation_vector(features: dict[str, np.ndarray], keys: Sequence[str]) -> 
     return np.concatenate([np.asarray(features[k], dtype=np.float32).reshape(-1) for k in keys])
 
 
-def observation_matrix(demo: Demo, keys: Sequence[str]) -> np.ndarray:
-    """[T, D] of a demonstration: `observation_vector` of every step, in one go."""
-    missing = [k for k in keys if k not in demo.obs]
+def observation_matrix(demo: Demo, keys: Sequence[str], zeros: dict[str, int] | None = None) -> np.ndarray:
+    """[T, D] of a demonstration: `observation_vector` of every step, in one go. `zeros`: keys
+    (-> size) that are zeros instead (objects a task's scene lacks, in a policy of several tasks)."""
+    zeros = zeros or {}
+    missing = [k for k in keys if k not in demo.obs and k not in zeros]
     if missing:
         raise KeyError(f"demonstration {demo.name or '?'} lacks observation keys {missing} (has {sorted(demo.obs)})")
     n = len(demo)
-    return np.concatenate([np.asarray(demo.obs[k], dtype=np.float32).reshape(n, -1) for k in keys], axis=1)
+    parts = [
+        np.zeros((n, zeros[k]), np.float32) if k in zeros else np.asarray(demo.obs[k], dtype=np.float32).reshape(n, -1)
+        for k in keys
+    ]
+    return np.concatenate(parts, axis=1)
 
 
 def save_demos(path: str | Path, demos: Sequence[Demo], attrs: dict, mask: dict[str, list[str]] | None = None) -> Path:

@@ -1,7 +1,7 @@
 """The Diffusion Policy end to end on real LIBERO: record two demonstrations with the scripted
 expert, train a tiny policy for a few steps, serve it through the real gRPC action server and
-run one LIBERO episode with it (it need not succeed); a policy library of two tasks' policies
-behind one server."""
+run one LIBERO episode with it (it need not succeed); two tasks behind one server, as a policy
+library of two checkpoints or as one task-conditioned policy."""
 
 from __future__ import annotations
 
@@ -65,33 +65,34 @@ def test_record_train_serve_and_run_an_episode(tmp_path):
     assert len(episode["actions"]) > 0 and np.abs(episode["actions"]).max() <= 1.0
 
 
-def test_one_server_serves_a_library_of_two_tasks_policies(tmp_path):
+def test_one_server_serves_two_tasks_from_a_library_or_one_task_conditioned_policy(tmp_path):
     rollout = RolloutConfig(
         tasks=[0, 1], episodes=1, workers=0, backend_options={"noise": 0.0}, run_dir=tmp_path / "record"
     )
     rows = record_demos(RecordConfig(rollout=rollout, out_dir=tmp_path / "demos"), progress=False)
+    tiny = {"batch_size": 8, "channels": (16, 32), "step_embed_dim": 16, "threads": 1}
     for row in rows:
-        cfg = TrainPolicyConfig(
-            demos=row["file"], out=tmp_path / "lib" / f"task{row['task']}", steps=2, batch_size=8,
-            channels=(16, 32), step_embed_dim=16, threads=1,
-        )  # fmt: skip
-        train_policy(cfg, progress=False)
-    options = {"checkpoint": str(tmp_path / "lib")}
-    server = start_server(ServerConfig(port=0, backend="diffusion", backend_options=options))
-    try:
-        result = run_rollout(
-            RolloutConfig(
-                tasks=[0, 1], episodes=1, workers=0, max_steps=24, policy_server=f"127.0.0.1:{server.port}",
-                run_dir=tmp_path / "run",
-            ),
-            progress=False,
-        )  # fmt: skip
-    finally:
-        server.stop()
-    # One server, two tasks: each episode's Reset picked its own task's checkpoint (the unit tests
-    # check that the actions are that checkpoint's).
-    assert result["episodes"] == 2 and result["policy"]["backend"] == "diffusion"
-    assert {t: r["episodes"] for t, r in result["per_task"].items()} == {"0": 1, "1": 1}
+        train_policy(TrainPolicyConfig(demos=row["file"], out=tmp_path / "lib" / f"task{row['task']}", steps=2, **tiny))
+    # the suite's directory of demonstration files: one policy conditioned on the task
+    suite = train_policy(TrainPolicyConfig(demos=tmp_path / "demos", out=tmp_path / "suite", steps=2, **tiny))
+    assert suite["tasks"] == ["libero_spatial/0", "libero_spatial/1"]
+    for checkpoint in ("lib", "suite"):
+        options = {"checkpoint": str(tmp_path / checkpoint)}
+        server = start_server(ServerConfig(port=0, backend="diffusion", backend_options=options))
+        try:
+            result = run_rollout(
+                RolloutConfig(
+                    tasks=[0, 1], episodes=1, workers=0, max_steps=24, policy_server=f"127.0.0.1:{server.port}",
+                    run_dir=tmp_path / f"run-{checkpoint}",
+                ),
+                progress=False,
+            )  # fmt: skip
+        finally:
+            server.stop()
+        # One server, two tasks: each episode's Reset picked its own task's checkpoint, or its
+        # task's index in the one policy (the unit tests check the actions are conditioned so).
+        assert result["episodes"] == 2 and result["policy"]["backend"] == "diffusion"
+        assert {t: r["episodes"] for t, r in result["per_task"].items()} == {"0": 1, "1": 1}, checkpoint
 
 
 def test_record_demos_command_writes_the_file_with_jittered_execution(tmp_path):

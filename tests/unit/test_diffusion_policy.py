@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from agentic_exec.demos import demo_observation, save_demos
+from agentic_exec.demos import DemoError, demo_observation, load_demos, save_demos
 from services.action_server.backend import BackendError, create_backend
 from services.backends.diffusion.network import ConditionalUnet1D, UNetConfig, parameter_count
 from services.backends.diffusion.policy import (
@@ -192,7 +192,9 @@ def test_backend_serves_chunks_conditioned_on_the_training_windows(trained, monk
     seen = []
     real_sample = backend.policy.sample
     monkeypatch.setattr(
-        backend.policy, "sample", lambda obs, generator=None: seen.append(obs) or real_sample(obs, generator)
+        backend.policy,
+        "sample",
+        lambda obs, generator=None, **kw: seen.append(obs) or real_sample(obs, generator, **kw),
     )
     # The worker asks at steps 0, 8, 16: the backend must condition as training windows do.
     demo = scene_demo(30)
@@ -331,3 +333,90 @@ def test_batch_invariant_layers_compute_what_the_library_layers_do():
         library = net(x, torch.tensor([3, 50, 90]), cond)
         invariant = net.set_batch_invariant(True)(x, torch.tensor([3, 50, 90]), cond)
     torch.testing.assert_close(invariant, library, rtol=1e-4, atol=1e-5)
+
+
+def _with_cup(demo):
+    """`demo` in a scene with a second object, cup_1 (the keys demo_observation writes for it)."""
+    n = len(demo)
+    demo.obs["cup_1_pos"] = np.tile(np.array([0.4, -0.1, 0.9], np.float32), (n, 1))
+    demo.obs["cup_1_quat"] = np.tile(np.array([0, 0, 0, 1], np.float32), (n, 1))
+    return demo
+
+
+def test_one_task_conditioned_policy_for_the_demonstrations_of_two_tasks(tmp_path):
+    """Files of two tasks (one of them in two files) train one policy: the union of the scenes'
+    keys, zeros where a scene lacks an object, a task index per window; the backend serves both
+    tasks from the one checkpoint, each episode conditioned on its task, in one batch as alone."""
+    from services.backends.diffusion.train import task_sets
+
+    def attrs(task: int) -> dict:
+        return {
+            "agentic_exec": {"task_id": f"libero_spatial/{task}"},
+            "problem_info": {"language_instruction": f"task {task}"},
+        }
+
+    root = tmp_path / "suite"
+    save_demos(root / "a_clean.hdf5", [scene_demo(20)], attrs(0))
+    save_demos(root / "a_pushed.hdf5", [scene_demo(18, shift=0.1)], attrs(0))
+    save_demos(root / "b.hdf5", [_with_cup(scene_demo(22, shift=0.3))], attrs(1))
+    cfg = TrainPolicyConfig(demos=root, out=tmp_path / "policy", steps=20, warmup_steps=2, **TINY, threads=1)
+    summary = train_policy(cfg, progress=False)
+    assert summary["tasks"] == ["libero_spatial/0", "libero_spatial/1"] and summary["demonstrations"] == 3
+    config = json.loads((cfg.out / "config.json").read_text())["policy"]
+    assert config["obs_keys"][-4:] == ["bowl_1_pos", "bowl_1_quat", "cup_1_pos", "cup_1_quat"]
+    assert "cup_1_pos" not in config["task_keys"]["libero_spatial/0"]
+    assert "cup_1_pos" in config["task_keys"]["libero_spatial/1"]
+
+    # The windows of task 0 hold zeros where its scene has no cup; task 1's hold the cup.
+    tasks = task_sets([load_demos(p) for p in sorted(root.glob("*.hdf5"))])
+    policy_config = DiffusionConfig(**config)
+    sampler = WindowSampler([one for _, one in tasks], policy_config.obs_keys, policy_config)
+    cup = slice(policy_config.obs_dim - 7, policy_config.obs_dim)
+    rows = np.arange(len(sampler))
+    obs, _ = sampler.gather(rows)
+    task = sampler.tasks(rows).numpy()
+    assert set(task.tolist()) == {0, 1}
+    assert np.all(obs[task == 0][..., cup].numpy() == 0) and np.all(obs[task == 1][..., cup].numpy()[..., 0] == 0.4)
+
+    backend = create_backend("diffusion", checkpoint=str(cfg.out), batch_invariant=True)
+    assert backend.metadata().settings["tasks"] == "libero_spatial/0,libero_spatial/1"
+    with pytest.raises(BackendError, match="no policy for 'libero_object/0'"):
+        backend.reset("x", "libero_object/0")
+
+    def observation(episode: str, task: int, step: int):
+        obs = scene_observation(step, 0.1 + step / 100)
+        obs.privileged.update(
+            {
+                "cup_1/pos": np.array([0.4, -0.1, 0.9], np.float32),
+                "cup_1/quat": np.array([0, 0, 0, 1], np.float32),
+                "cup_1/bbox": np.array([-0.03, -0.03, 0, 0.03, 0.03, 0.1], np.float32),
+            }
+        )
+        obs.episode_id, obs.task_id = episode, f"libero_spatial/{task}"
+        return obs
+
+    def run(batched: bool) -> list[np.ndarray]:
+        for e, t in (("e0", 0), ("e1", 1)):
+            backend.reset(e, f"libero_spatial/{t}", seed=7)  # the same noise: only the task differs
+        out = []
+        for step in (0, 8):
+            pair = [observation("e0", 0, step), observation("e1", 1, step)]
+            out += backend.infer_batch(pair) if batched else [backend.infer(o) for o in pair]
+        return out
+
+    alone = run(batched=False)
+    assert all(np.array_equal(a, b) for a, b in zip(alone, run(batched=True), strict=True))
+    assert not np.array_equal(alone[0], alone[1])  # the same observation and noise, another task
+
+
+def test_a_file_without_a_task_id_cannot_join_other_tasks(tmp_path):
+    save_demos(tmp_path / "a.hdf5", [scene_demo(12)], {"problem_info": {"language_instruction": "a"}})
+    tagged = {"agentic_exec": {"task_id": "libero_spatial/1"}, "problem_info": {"language_instruction": "b"}}
+    save_demos(tmp_path / "b.hdf5", [scene_demo(12)], tagged)
+    cfg = TrainPolicyConfig(demos=tmp_path, out=tmp_path / "p", steps=2, **TINY, threads=1)
+    with pytest.raises(DemoError, match="names no task id"):
+        train_policy(cfg, progress=False)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DemoError, match="without demonstration files"):
+        train_policy(cfg.replace(demos=[empty]), progress=False)

@@ -57,6 +57,9 @@ class _Episode:
     generator: object
     history: deque = field(default_factory=deque)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    #: For a task-conditioned policy: the episode's task index, and the keys its task lacks (zeros).
+    task_index: int | None = None
+    zeros: dict = field(default_factory=dict)
 
 
 def checkpoint_dirs(path: Path) -> list[Path]:
@@ -74,7 +77,8 @@ class DiffusionBackend(PolicyBackend):
 
     Options: `checkpoint` (a directory written by `train-policy diffusion`, or its
     model.safetensors; or a *policy library*, a directory of such directories, one per task,
-    each serving the task its config names), `inference_steps` (override the DDIM steps of the
+    each serving the task its config names; a task-conditioned checkpoint serves every task it
+    was trained on, alone or in a library), `inference_steps` (override the DDIM steps of the
     checkpoints), `threads` (torch CPU threads for this process; default: leave torch's
     setting; with `batch_invariant` the network itself runs on one). `batch_invariant` (default
     false): true runs the network batch-invariant on one thread, so an episode's actions do not
@@ -109,10 +113,10 @@ class DiffusionBackend(PolicyBackend):
                 f"diffusion backend: {checkpoint} holds neither a checkpoint nor checkpoint directories "
                 "(each with config.json and model.safetensors)"
             )
-        loaded = [_load(d, inference_steps) for d in dirs]
+        loaded = [entry for d in dirs for entry in _load(d, inference_steps)]
         self.batch_invariant = bool(batch_invariant)
         self.max_batch = 8 if self.batch_invariant else 1
-        for _, task in loaded:
+        for task in {id(t): t for _, t in loaded}.values():
             task.policy.network.set_batch_invariant(self.batch_invariant)
         self._torch = torch
         self._episodes: EpisodeTable[_Episode] = EpisodeTable()
@@ -189,7 +193,14 @@ class DiffusionBackend(PolicyBackend):
                 f"(it has {', '.join(self.tasks)})"
             )
         generator = self._torch.Generator().manual_seed(int(seed) % (2**63))
-        self._episodes.start(episode_id, task_id, _Episode(task, generator, deque(maxlen=task.keep)))
+        episode = _Episode(task, generator, deque(maxlen=task.keep))
+        config = task.config
+        if config.tasks:
+            episode.task_index = config.tasks.index(task_id)
+            present = set(config.task_keys[task_id])
+            sizes = zip(config.obs_keys, config.obs_sizes, strict=True)
+            episode.zeros = {k: n for k, n in sizes if k not in present}
+        self._episodes.start(episode_id, task_id, episode)
 
     def infer(self, obs: Observation) -> np.ndarray:
         episode, vector = self._prepare(obs)
@@ -228,7 +239,10 @@ class DiffusionBackend(PolicyBackend):
             raise BackendError(f"diffusion backend: {error}") from None
         config = episode.task.config
         try:
-            vector = observation_vector(demo_observation(obs), config.obs_keys)
+            features = demo_observation(obs)
+            for key, size in episode.zeros.items():  # what the policy saw of this task's scene in training
+                features[key] = np.zeros(size, np.float32)
+            vector = observation_vector(features, config.obs_keys)
         except KeyError as error:
             hint = "" if obs.privileged else " (Observation.privileged is empty: the policy needs object poses)"
             raise BackendError(f"diffusion backend: {error.args[0]}{hint}") from None
@@ -254,8 +268,9 @@ class DiffusionBackend(PolicyBackend):
                 history.append((step, vector))
                 windows.append(np.stack(_window(config, history, step)))
             generators = [episode.generator for episode, _, _ in items]
+            tasks = [episode.task_index for episode, _, _ in items] if config.tasks else None
             with _one_thread(self._torch) if self.batch_invariant else contextlib.nullcontext():
-                actions = task.policy.sample(np.stack(windows), generator=generators)
+                actions = task.policy.sample(np.stack(windows), generator=generators, task=tasks)
         return [np.clip(a[: config.action_horizon], -1.0, 1.0).astype(np.float32) for a in actions]
 
 
@@ -275,8 +290,9 @@ def _one_thread(torch):
             torch.set_num_threads(before)
 
 
-def _load(directory: Path, inference_steps: int | None) -> tuple[str, _Task]:
-    """(task_id or "", the task's policy) of one checkpoint; BackendError when it cannot load."""
+def _load(directory: Path, inference_steps: int | None) -> list[tuple[str, _Task]]:
+    """[(task_id or "", the task's policy)] of one checkpoint, one entry per task of a
+    task-conditioned one (all sharing its policy); BackendError when it cannot load."""
     from services.backends.diffusion.policy import CheckpointError, load_policy
 
     try:
@@ -288,8 +304,10 @@ def _load(directory: Path, inference_steps: int | None) -> tuple[str, _Task]:
         if not 1 <= int(inference_steps) <= limit:
             raise BackendError(f"diffusion backend: inference_steps must be 1-{limit}, got {inference_steps!r}")
         policy.config = policy.config.replace(inference_steps=int(inference_steps))
-    task_id = (header.get("notes") or {}).get("task_id") or ""
-    return task_id, _Task(policy, str(directory))
+    task = _Task(policy, str(directory))
+    if policy.config.tasks:
+        return [(task_id, task) for task_id in policy.config.tasks]
+    return [((header.get("notes") or {}).get("task_id") or "", task)]
 
 
 def _library(loaded: list[tuple[str, _Task]], root: str) -> dict[str, _Task]:

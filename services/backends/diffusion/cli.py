@@ -19,7 +19,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "train-policy",
         help="train a frozen low-level policy (a Diffusion Policy) on demonstrations",
         description="Train a Diffusion Policy on the demonstrations of one task (record-demos output, or LIBERO "
-        "HDF5 files; repeat --demos for several), on the CPU, with a progress bar. Writes the checkpoint "
+        "HDF5 files; repeat --demos for several), or one task-conditioned policy on those of several tasks (e.g. "
+        "--demos DIR, a directory of a suite's files), on the CPU, with a progress bar. Writes the checkpoint "
         "(config.json + model.safetensors), loss_curve.png, losses.jsonl and train_summary.json into --out; "
         "serve it with "
         "`agentic-exec serve --backend diffusion --option checkpoint=OUT` (docs/diffusion_policy.md).",
@@ -47,7 +48,9 @@ def run(args: argparse.Namespace) -> int:
     def report(cfg, summary) -> None:
         print(
             f"trained {summary['steps']} steps in {summary['train_s']:.0f} s ({summary['s_per_step']:.3f} s/step) on "
-            f"{summary['demonstrations']} demonstrations ({summary['samples']} windows, obs_dim {summary['obs_dim']}, "
+            f"{summary['demonstrations']} demonstrations"
+            + (f" of {len(summary['tasks'])} tasks (one task-conditioned policy)" if summary["tasks"] else "")
+            + f" ({summary['samples']} windows, obs_dim {summary['obs_dim']}, "
             f"{summary['parameters'] / 1e6:.2f}M parameters); loss {summary['first_loss']:.4f} -> "
             f"{summary['final_loss']:.4f}"
         )

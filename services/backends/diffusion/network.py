@@ -3,7 +3,8 @@ conditioning (Chi et al., RSS 2023, "CNN-based" variant), written from the paper
 
 Input: a noisy action sequence [B, horizon, action_dim], the diffusion timestep [B] and the
 global condition [B, cond_dim] (the normalised observations of the observation horizon,
-flattened). Output: the predicted noise, same shape as the input sequence. Convolutions run
+flattened), and for a network of several tasks each sample's task index, whose learned
+embedding joins the condition. Output: the predicted noise, same shape as the input sequence. Convolutions run
 over time (channels = action dimensions). Every residual block modulates its features with a
 per-channel scale and bias computed from [timestep embedding, condition] (FiLM). The horizon
 must be divisible by 2 ** (len(channels) - 1): each level but the last halves it.
@@ -42,6 +43,10 @@ class UNetConfig:
     kernel_size: int = 5
     groups: int = 8
     """GroupNorm groups (must divide every channel count)."""
+    tasks: int = 0
+    """Tasks the network is conditioned on: a learned embedding per task index joins the
+    condition (one network for a suite); 0: none."""
+    task_embed_dim: int = 0
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -187,6 +192,10 @@ class ConditionalUnet1D(nn.Module):
             _Linear(4 * c.step_embed_dim, c.step_embed_dim),
         )
         cond = c.step_embed_dim + c.cond_dim
+        if c.tasks:
+            # A table lookup: the same for a sample whatever shares its batch.
+            self.task_embedding = nn.Embedding(c.tasks, c.task_embed_dim)
+            cond += c.task_embed_dim
         dims = [c.action_dim, *c.channels]
         self.down = nn.ModuleList()
         for i, (cin, cout) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
@@ -227,11 +236,19 @@ class ConditionalUnet1D(nn.Module):
                 module.batch_invariant = on
         return self
 
-    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """sample [B, T, action_dim], timestep [B] (or a scalar), cond [B, cond_dim] -> [B, T, action_dim]."""
+    def forward(
+        self, sample: torch.Tensor, timestep: torch.Tensor, cond: torch.Tensor, task: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """sample [B, T, action_dim], timestep [B] (or a scalar), cond [B, cond_dim], and for a
+        task-conditioned network task indices [B] -> [B, T, action_dim]."""
         if not torch.is_tensor(timestep) or timestep.ndim == 0:
             timestep = torch.full((sample.shape[0],), int(timestep), dtype=torch.long, device=sample.device)
-        features = torch.cat([self.step_embedding(timestep), cond], dim=-1)
+        parts = [self.step_embedding(timestep), cond]
+        if self.config.tasks:
+            if task is None:
+                raise ValueError(f"this network is conditioned on {self.config.tasks} tasks: pass their indices")
+            parts.append(self.task_embedding(torch.as_tensor(task, dtype=torch.long, device=sample.device)))
+        features = torch.cat(parts, dim=-1)
         x = sample.transpose(1, 2)
         skips = []
         for first, second, downsample in self.down:

@@ -66,7 +66,8 @@ class DiffusionPolicy:
     `sample(obs_history)` takes raw observation vectors [B, obs_horizon, obs_dim] (oldest first)
     and returns raw actions [B, pred_horizon, action_dim], denoised from Gaussian noise with DDIM
     in `config.inference_steps` steps; `generator` makes it reproducible, and a list of B
-    generators draws each sample's noise from its own (one noise stream per episode)."""
+    generators draws each sample's noise from its own (one noise stream per episode). A
+    task-conditioned policy (`config.tasks`) also takes each sample's task index."""
 
     def __init__(self, config: DiffusionConfig, obs_norm: MinMaxNormalizer, action_norm: MinMaxNormalizer):
         from diffusers import DDIMScheduler, DDPMScheduler
@@ -83,7 +84,9 @@ class DiffusionPolicy:
         return self.obs_norm.normalize(obs_history).flatten(start_dim=1)
 
     @torch.no_grad()
-    def sample(self, obs_history, generator: torch.Generator | list[torch.Generator] | None = None) -> np.ndarray:
+    def sample(
+        self, obs_history, generator: torch.Generator | list[torch.Generator] | None = None, task=None
+    ) -> np.ndarray:
         c = self.config
         obs = torch.as_tensor(np.asarray(obs_history, dtype=np.float32))
         if obs.ndim != 3 or obs.shape[1:] != (c.obs_horizon, c.obs_dim):
@@ -91,6 +94,7 @@ class DiffusionPolicy:
                 f"observation history has shape {tuple(obs.shape)}; expected [B, {c.obs_horizon}, {c.obs_dim}]"
             )
         cond = self.condition(obs)
+        task = self._task_indices(task, obs.shape[0])
         self.network.eval()
         if isinstance(generator, list):
             if len(generator) != obs.shape[0]:
@@ -103,19 +107,31 @@ class DiffusionPolicy:
         sampler = type(self.sampler).from_config(self.sampler.config)
         sampler.set_timesteps(c.inference_steps)
         for t in sampler.timesteps:
-            eps = self.network(x, t, cond)
+            eps = self.network(x, t, cond, task)
             x = sampler.step(eps, t, x, generator=generator).prev_sample
         return self.action_norm.unnormalize(x).numpy()
 
-    def loss(self, obs_history: torch.Tensor, actions: torch.Tensor, generator=None) -> torch.Tensor:
-        """The DDPM objective on a batch of raw observation histories and action sequences:
-        MSE between the noise added at a uniformly drawn step and the network's prediction."""
+    def _task_indices(self, task, batch: int) -> torch.Tensor | None:
+        if not self.config.tasks:
+            return None
+        if task is None:
+            raise ValueError(f"a policy of {len(self.config.tasks)} tasks needs each sample's task index")
+        task = torch.as_tensor(np.asarray(task), dtype=torch.long).reshape(-1)
+        if task.shape[0] != batch or int(task.min()) < 0 or int(task.max()) >= len(self.config.tasks):
+            raise ValueError(f"task indices {task.tolist()} for a batch of {batch} and {len(self.config.tasks)} tasks")
+        return task
+
+    def loss(self, obs_history: torch.Tensor, actions: torch.Tensor, generator=None, task=None) -> torch.Tensor:
+        """The DDPM objective on a batch of raw observation histories and action sequences (and,
+        for a task-conditioned policy, their task indices): MSE between the noise added at a
+        uniformly drawn step and the network's prediction."""
         cond = self.condition(obs_history)
+        task = self._task_indices(task, obs_history.shape[0])
         target = self.action_norm.normalize(actions)
         noise = torch.randn(target.shape, generator=generator)
         steps = torch.randint(0, self.config.train_timesteps, (target.shape[0],), generator=generator)
         noisy = self.train_scheduler.add_noise(target, noise, steps)
-        return torch.nn.functional.mse_loss(self.network(noisy, steps, cond), noise)
+        return torch.nn.functional.mse_loss(self.network(noisy, steps, cond, task), noise)
 
 
 def save_policy(policy: DiffusionPolicy, directory: str | Path, notes: dict | None = None) -> Path:

@@ -39,9 +39,26 @@ class DiffusionConfig(Config):
     inference_steps: int = Field(default=10, ge=1)
     """DDIM denoising steps when sampling."""
     beta_schedule: str = "squaredcos_cap_v2"
+    tasks: list[str] = []
+    """Task ids (suite/index) of a task-conditioned policy, in the order of their embeddings; empty:
+    a policy of one task, without a task input."""
+    task_keys: dict[str, list[str]] = {}
+    """Per task of `tasks`: the obs_keys its demonstrations had (objects of its scene); the others
+    are zeros in its observation vector."""
+    obs_sizes: list[int] = []
+    """Per obs_key of a task-conditioned policy: its size (to fill a key a task lacks with zeros)."""
+    task_embed_dim: int = Field(default=16, ge=1)
+    """Size of the learned task embedding of a task-conditioned policy."""
 
     def check(self) -> list[str]:
         problems = []
+        if self.tasks:
+            if sorted(self.task_keys) != sorted(self.tasks):
+                problems.append("task_keys must name exactly the tasks")
+            elif any(set(keys) - set(self.obs_keys) for keys in self.task_keys.values()):
+                problems.append("task_keys may name only obs_keys")
+            if len(self.obs_sizes) != len(self.obs_keys) or sum(self.obs_sizes) != self.obs_dim:
+                problems.append("obs_sizes must give one size per obs_key, summing to obs_dim")
         if self.action_horizon > self.pred_horizon:
             problems.append(f"action_horizon ({self.action_horizon}) must be <= pred_horizon ({self.pred_horizon})")
         levels = 2 ** (len(self.channels) - 1)
@@ -63,6 +80,8 @@ class DiffusionConfig(Config):
             channels=tuple(self.channels),
             step_embed_dim=self.step_embed_dim,
             kernel_size=self.kernel_size,
+            tasks=len(self.tasks),
+            task_embed_dim=self.task_embed_dim if self.tasks else 0,
         )
 
     def scheduler_config(self) -> dict:
@@ -76,7 +95,8 @@ class DiffusionConfig(Config):
 
 
 class TrainPolicyConfig(Config):
-    """A Diffusion Policy training run on the demonstrations of one task."""
+    """A Diffusion Policy training run: on the demonstrations of one task, or of several tasks for one
+    task-conditioned policy."""
 
     @field_validator("demos", mode="before")
     @classmethod
@@ -84,8 +104,10 @@ class TrainPolicyConfig(Config):
         return [value] if isinstance(value, str | Path) else value
 
     demos: list[Path] = Field(min_length=1)
-    """Demonstration files of the task (record-demos output, or LIBERO / robomimic low-dim HDF5 files);
-    repeat the option to train on several, e.g. clean and pushed recordings."""
+    """Demonstration files (record-demos output, or LIBERO / robomimic low-dim HDF5 files) or directories of
+    them; repeat the option for several. Files of one task train a policy of that task (e.g. clean and pushed
+    recordings together); files of several tasks (a suite's directory) train one task-conditioned policy
+    for all of them."""
     out: Path
     """Output directory: config.json + model.safetensors (the checkpoint), loss_curve.png, losses.jsonl."""
     steps: int = Field(default=20000, gt=0)
@@ -116,14 +138,20 @@ class TrainPolicyConfig(Config):
     """Fraction of training windows whose earlier observations are all replaced by the current one: what
     the backend gives the policy after a mid-episode Reset (every rollback restarts it with an empty
     observation history), which plain windows show only at a demonstration's start. 0: none."""
+    task_embed_dim: int = Field(default=16, ge=1)
+    """Size of the learned task embedding when the demonstrations are of several tasks."""
     seed: int = 0
     save_every_s: float = Field(default=120.0, gt=0)
     """Seconds between checkpoints written during training (the last one is written at the end)."""
 
-    def policy_config(self, obs_keys: list[str], obs_dim: int) -> DiffusionConfig:
+    def policy_config(self, obs_keys: list[str], obs_dim: int, **tasks) -> DiffusionConfig:
+        """The policy's settings; `tasks`: the task fields of a task-conditioned one (tasks,
+        task_keys, obs_sizes)."""
         return DiffusionConfig(
             obs_keys=obs_keys,
             obs_dim=obs_dim,
+            task_embed_dim=self.task_embed_dim,
+            **tasks,
             obs_horizon=self.obs_horizon,
             obs_stride=self.action_horizon,
             pred_horizon=self.pred_horizon,

@@ -1,4 +1,5 @@
-"""Training a Diffusion Policy on one task's demonstrations (`agentic-exec train-policy diffusion`).
+"""Training a Diffusion Policy (`agentic-exec train-policy diffusion`) on one task's demonstrations,
+or one task-conditioned policy on the demonstrations of several tasks (a suite's).
 
 Samples are windows of a demonstration: at step t, the observations at t - k * obs_stride
 (k = obs_horizon - 1 ... 0; before the start, the first one) and the actions t ... t +
@@ -8,6 +9,11 @@ padding). The objective is DDPM's (`DiffusionPolicy.loss`); AdamW with warm-up a
 learning rate; EMA weights (`diffusers.training_utils.EMAModel`, warm-up power 0.75 as in the
 reference) are the ones saved. The schedule's progress is the larger of steps done / `steps`
 and time spent / `time_limit_s`, so a slow machine still anneals and ends within the limit.
+
+Several tasks: the observation vector is the union of the tasks' keys (proprioception, then
+every object key in sorted order), a key a task's scene lacks zero for that task; each window
+carries its task's index, whose learned embedding conditions the network; windows are drawn
+uniformly over all tasks' windows (a task with longer or more demonstrations gets more).
 """
 
 from __future__ import annotations
@@ -16,12 +22,13 @@ import json
 import logging
 import math
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from agentic_exec.demos import DemoSet, load_demos, merge_demos, observation_matrix
+from agentic_exec.demos import PROPRIO_KEYS, DemoError, DemoSet, load_demos, merge_demos, observation_matrix
 from agentic_exec.logs import NOTICE
 from services.backends.diffusion.policy import DiffusionPolicy, MinMaxNormalizer, save_policy
 from services.backends.diffusion.settings import DiffusionConfig, TrainPolicyConfig
@@ -30,26 +37,36 @@ log = logging.getLogger(__name__)
 
 
 class WindowSampler:
-    """Training windows of a demonstration set (see the module docstring), gathered by index."""
+    """Training windows of a demonstration set (see the module docstring), gathered by index;
+    for a task-conditioned config, of one set per task of `config.tasks`, in that order."""
 
-    def __init__(self, demos: DemoSet, keys: list[str], config: DiffusionConfig):
+    def __init__(self, demos: DemoSet | Sequence[DemoSet], keys: list[str], config: DiffusionConfig):
         self.config = config
-        obs = [observation_matrix(d, keys) for d in demos.demos]
-        actions = [np.asarray(d.actions, dtype=np.float32) for d in demos.demos]
+        sets = [demos] if isinstance(demos, DemoSet) else list(demos)
+        if len(sets) != max(len(config.tasks), 1):
+            raise ValueError(f"{len(sets)} demonstration sets for the {len(config.tasks) or 1} tasks of the config")
+        items = [(i, d) for i, one in enumerate(sets) for d in one.demos]
+        if config.tasks:
+            fill = [_filler(config, task) for task in config.tasks]
+            obs = [observation_matrix(d, keys, fill[i]) for i, d in items]
+        else:
+            obs = [observation_matrix(d, keys) for _, d in items]
+        actions = [np.asarray(d.actions, dtype=np.float32) for _, d in items]
         bad = [
-            d.name for d, a in zip(demos.demos, actions, strict=True) if a.ndim != 2 or a.shape[1] != config.action_dim
+            d.name for (_, d), a in zip(items, actions, strict=True) if a.ndim != 2 or a.shape[1] != config.action_dim
         ]
         if bad:
             raise ValueError(f"demonstrations {bad} do not have actions of shape [T, {config.action_dim}]")
         self.obs = np.concatenate(obs)
         self.actions = np.concatenate(actions)
         index, offset = [], 0
-        for a in actions:
+        for (task, _), a in zip(items, actions, strict=True):
             n = len(a)
             last = max(n - config.action_horizon, 0)
-            index.append(np.stack([np.full(last + 1, offset), np.arange(last + 1), np.full(last + 1, n)], axis=1))
+            rows = [np.full(last + 1, offset), np.arange(last + 1), np.full(last + 1, n), np.full(last + 1, task)]
+            index.append(np.stack(rows, axis=1))
             offset += n
-        self.index = np.concatenate(index)  # rows (demo start, t, demo length)
+        self.index = np.concatenate(index)  # rows (demo start, t, demo length, task index)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -57,7 +74,7 @@ class WindowSampler:
     def gather(self, rows: np.ndarray, restart: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(observation histories [B, obs_horizon, obs_dim], action sequences [B, pred_horizon, 7]).
         `restart` [B] bool: those windows see the current observation in every history slot, as
-        the policy does right after a mid-episode Reset."""
+        the policy does right after a mid-episode Reset. Their task indices: `tasks(rows)`."""
         c = self.config
         start, t, n = (self.index[rows, i][:, None] for i in range(3))
         back = np.arange(c.obs_horizon - 1, -1, -1)[None, :] * c.obs_stride
@@ -66,6 +83,66 @@ class WindowSampler:
             obs_idx = np.where(restart[:, None], obs_idx[:, -1:], obs_idx)
         act_idx = start + np.minimum(t + np.arange(c.pred_horizon)[None, :], n - 1)
         return torch.from_numpy(self.obs[obs_idx]), torch.from_numpy(self.actions[act_idx])
+
+    def tasks(self, rows: np.ndarray) -> torch.Tensor | None:
+        """The windows' task indices [B], or None for a policy of one task."""
+        return torch.from_numpy(self.index[rows, 3]) if self.config.tasks else None
+
+
+def _filler(config: DiffusionConfig, task: str) -> dict[str, int]:
+    """key -> size of the obs_keys `task` lacks (zeros in its vectors)."""
+    present = set(config.task_keys[task])
+    return {k: n for k, n in zip(config.obs_keys, config.obs_sizes, strict=True) if k not in present}
+
+
+def demo_files(paths: Sequence[Path]) -> list[Path]:
+    """The files `--demos` names: each file itself, each directory's *.hdf5 files in sorted order."""
+    files = []
+    for path in paths:
+        if path.is_dir():
+            found = sorted(path.glob("*.hdf5"))
+            if not found:
+                raise DemoError(f"{path}: a directory without demonstration files (*.hdf5)")
+            files.extend(found)
+        else:
+            files.append(path)
+    return files
+
+
+def task_sets(sets: Sequence[DemoSet]) -> list[tuple[str, DemoSet]]:
+    """(task id, its demonstrations) per task among `sets`, in order of first appearance; files
+    of one task (the same problem_info) merge. Several tasks need each file's task id, which
+    record-demos writes; a LIBERO dataset does not carry one."""
+    groups: dict[str, list[DemoSet]] = {}
+    for one in sets:
+        groups.setdefault(json.dumps(one.attrs.get("problem_info"), sort_keys=True), []).append(one)
+    out = []
+    for members in groups.values():
+        ours = members[0].attrs.get("agentic_exec")
+        task_id = ours.get("task_id") if isinstance(ours, dict) else None
+        if len(groups) > 1 and not task_id:
+            raise DemoError(
+                f"{members[0].path}: names no task id (record-demos files do): a policy of several tasks needs "
+                "each file's task"
+            )
+        out.append((task_id or "", merge_demos(members)))
+    ids = [task_id for task_id, _ in out]
+    if len(set(ids)) < len(ids):
+        raise DemoError(f"files of different tasks name the same task id: {ids}")
+    return out
+
+
+def union_keys(sets: Sequence[DemoSet]) -> tuple[list[str], list[int]]:
+    """The observation keys of a task-conditioned policy over `sets` (each set's default policy
+    keys: proprioception first, then every other key in sorted order) and their sizes."""
+    sizes: dict[str, int] = {}
+    for one in sets:
+        first = one.demos[0]
+        for key in one.default_policy_keys():
+            sizes.setdefault(key, int(np.asarray(first.obs[key]).reshape(len(first), -1).shape[1]))
+    proprio = [k for k in PROPRIO_KEYS if k in sizes]
+    keys = proprio + sorted(k for k in sizes if k not in proprio)
+    return keys, [sizes[k] for k in keys]
 
 
 def learning_rate(cfg: TrainPolicyConfig, step: int, progress: float) -> float:
@@ -84,24 +161,40 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     t_start = time.perf_counter()
-    demos = merge_demos([load_demos(path) for path in cfg.demos])
-    keys = list(cfg.obs_keys) if cfg.obs_keys else demos.default_policy_keys()
-    obs_dim = int(observation_matrix(demos.demos[0], keys).shape[1])
-    config = cfg.policy_config(keys, obs_dim)
-    sampler = WindowSampler(demos, keys, config)
+    files = demo_files(cfg.demos)
+    tasks = task_sets([load_demos(path) for path in files])
+    sets = [one for _, one in tasks]
+    if len(tasks) == 1:
+        demos = sets[0]
+        keys = list(cfg.obs_keys) if cfg.obs_keys else demos.default_policy_keys()
+        obs_dim = int(observation_matrix(demos.demos[0], keys).shape[1])
+        config = cfg.policy_config(keys, obs_dim)
+    else:
+        keys, sizes = union_keys(sets)
+        if cfg.obs_keys:
+            unknown = sorted(set(cfg.obs_keys) - set(keys))
+            if unknown:
+                raise DemoError(f"obs_keys {unknown} are in none of the demonstration files")
+            sizes = [sizes[keys.index(k)] for k in cfg.obs_keys]
+            keys = list(cfg.obs_keys)
+        task_keys = {task_id: [k for k in keys if k in one.obs_keys] for task_id, one in tasks}
+        ids = [task_id for task_id, _ in tasks]
+        config = cfg.policy_config(keys, sum(sizes), tasks=ids, task_keys=task_keys, obs_sizes=sizes)
+        obs_dim = config.obs_dim
+    sampler = WindowSampler(sets, keys, config)
     policy = DiffusionPolicy(config, MinMaxNormalizer.fit(sampler.obs), MinMaxNormalizer.fit(sampler.actions))
     network = policy.network.train()
     optimizer = torch.optim.AdamW(network.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=1e-6)
     ema = EMAModel(
         network.parameters(), decay=0.9999, use_ema_warmup=True, inv_gamma=1.0, power=cfg.ema_power, foreach=True
     )
-    ours = demos.attrs.get("agentic_exec")
     notes = {
-        "demos": [str(path) for path in cfg.demos],
-        "demonstrations": len(demos.demos),
+        "demos": [str(path) for path in files],
+        "demonstrations": sum(len(one.demos) for one in sets),
         "samples": len(sampler),
-        "task_id": ours.get("task_id") if isinstance(ours, dict) else None,
-        "problem_info": demos.attrs.get("problem_info"),
+        # a policy of one task serves that task; a task-conditioned one those of config.tasks
+        "task_id": tasks[0][0] or None if len(tasks) == 1 else None,
+        "problem_info": sets[0].attrs.get("problem_info") if len(tasks) == 1 else None,
         "train": cfg.to_dict(),
     }
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -134,7 +227,7 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
             # drawn only when asked for, so runs without it keep their random stream
             restart = rng.random(cfg.batch_size) < cfg.restart_prob if cfg.restart_prob > 0 else None
             obs, actions = sampler.gather(rows, restart)
-            loss = policy.loss(obs, actions)
+            loss = policy.loss(obs, actions, task=sampler.tasks(rows))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -161,7 +254,8 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
         "train_s": train_s,
         "s_per_step": train_s / max(step, 1),
         "load_s": load_s,
-        "demonstrations": len(demos.demos),
+        "demonstrations": notes["demonstrations"],
+        "tasks": list(config.tasks),
         "samples": len(sampler),
         "obs_dim": obs_dim,
         "obs_keys": keys,
