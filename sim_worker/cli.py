@@ -91,7 +91,10 @@ def rollout_config_from_args(args, default_name: str = "rollout"):
         tasks=parse_task_range(args.tasks),
         episodes=getattr(args, "episodes", 1),
         disturbance=DisturbanceConfig(
-            enabled=args.disturb, window=(float(start), float(end or 1.0)), jitter=getattr(args, "jitter", 0.0)
+            enabled=args.disturb,
+            window=(float(start), float(end or 1.0)),
+            jitter=getattr(args, "jitter", 0.0),
+            placement=getattr(args, "placement_jitter", 0.0),
         ),
         workers=args.workers,
         policy_server=args.policy_server,

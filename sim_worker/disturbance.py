@@ -2,7 +2,8 @@
 low-level action is replaced by noise U(-magnitude, magnitude) on every dimension for
 `duration` consecutive steps. Seeded, so an episode's disturbance is reproducible.
 
-`jitter` is not part of any evaluation setting: Gaussian noise on the arm dimensions of every other
+`jitter` and `placement` are not part of any evaluation setting. `placement` shifts the objects at
+the episode's start (`sim_worker.placement`); `jitter`: Gaussian noise on the arm dimensions of every other
 executed action, for demonstrations in which the expert corrects its own small deviations
 (`record-demos --jitter`, in the manner of DART: the labels stay the expert's commands).
 """
@@ -30,6 +31,10 @@ class DisturbanceConfig(Config):
     #: Standard deviation of N(0, jitter) noise added to the 6 arm dimensions of every executed
     #: action outside the push (clipped to [-1, 1]); 0: none.
     jitter: float = 0.0
+    #: Standard deviation, metres, of N(0, placement) shifts of every movable object in the table
+    #: plane at the episode's start (`sim_worker.placement`, record-demos --placement-jitter); 0: the
+    #: benchmark's initial state as it is.
+    placement: float = 0.0
 
     def check(self) -> list[str]:
         problems = []
@@ -40,6 +45,8 @@ class DisturbanceConfig(Config):
             problems.append(f"disturbance window must satisfy 0 <= start <= end <= 1, got {self.window}")
         if self.duration <= 0 or self.magnitude <= 0:
             problems.append("disturbance duration and magnitude must be > 0")
+        if not 0.0 <= self.placement <= 0.1:
+            problems.append(f"placement jitter must be in [0, 0.1] m, got {self.placement}")
         if not 0.0 <= self.jitter <= 1.0:
             problems.append(f"jitter must be in [0, 1] (a standard deviation in action units), got {self.jitter}")
         return problems

@@ -131,7 +131,8 @@ class LiberoEnv(gym.Env):
         self.init_state_index = 0
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Restore an initial state and settle. options: init_state (int), episode_id (str)."""
+        """Restore an initial state and settle. options: init_state (int), episode_id (str),
+        placement_jitter (metres: shift the movable objects, `sim_worker.placement`, drawn from `seed`)."""
         super().reset(seed=seed)
         options = options or {}
         index = int(options.get("init_state", 0))
@@ -143,6 +144,12 @@ class LiberoEnv(gym.Env):
         self.episode_id = str(options.get("episode_id", f"{self.task.task_id}/{index}"))
         t0 = time.perf_counter()
         raw_obs = soft_reset(self._env, self.task.task_id, index, self._init_states[index])
+        jitter = float(options.get("placement_jitter", 0.0))
+        if jitter > 0:
+            from sim_worker.placement import shift_objects
+
+            shift_objects(self.raw, np.random.default_rng([0 if seed is None else seed, 3]), jitter)
+            raw_obs = self.raw._get_observations(force_update=True)
         reset_s = time.perf_counter() - t0
         self.contact.begin_calibration()
         for _ in range(self.cfg.settle_steps):

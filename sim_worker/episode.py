@@ -197,7 +197,10 @@ def run_episode(
     simulator, so the episode runs the same with and without them.
     """
     t_start = time.perf_counter()
-    obs, info = env.reset(seed=spec.seed, options={"init_state": spec.init_state, "episode_id": spec.episode_id})
+    options = {"init_state": spec.init_state, "episode_id": spec.episode_id}
+    if disturbance.placement > 0:
+        options["placement_jitter"] = disturbance.placement
+    obs, info = env.reset(seed=spec.seed, options=options)
     policy.reset(spec.episode_id, spec.task_id, attempt_seed(spec.seed, 0))
     schedule = DisturbanceSchedule(disturbance, env.max_steps, spec.seed)
     queue = ActionQueue(policy)

@@ -158,6 +158,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "the expert corrects the deviations and the labels stay its commands; the executed actions are kept)",
     )
     p.add_argument(
+        "--placement-jitter",
+        type=float,
+        default=0.0,
+        metavar="METRES",
+        help="shift every movable object in the table plane by N(0, METRES) per axis (clipped at 2x) at each "
+        "episode's start, before settling: demonstrations from more varied placements than the benchmark's 50",
+    )
+    p.add_argument(
         "--images",
         type=int,
         nargs="?",

@@ -5,6 +5,7 @@ library of two checkpoints or as one task-conditioned policy."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -95,11 +96,11 @@ def test_one_server_serves_two_tasks_from_a_library_or_one_task_conditioned_poli
         assert {t: r["episodes"] for t, r in result["per_task"].items()} == {"0": 1, "1": 1}, checkpoint
 
 
-def test_record_demos_command_writes_the_file_with_jittered_execution(tmp_path):
+def test_record_demos_command_writes_the_file_with_jittered_execution_and_placements(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "agentic_exec.cli", "record-demos", "--suite", "libero_object", "--tasks", "0",
          "--episodes", "1", "--workers", "0", "--no-progress", "--run-dir", str(tmp_path / "run"),
-         "--out", str(tmp_path / "demos"), "--jitter", "0.05"],
+         "--out", str(tmp_path / "demos"), "--jitter", "0.05", "--placement-jitter", "0.01"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
@@ -111,6 +112,7 @@ def test_record_demos_command_writes_the_file_with_jittered_execution(tmp_path):
     assert np.all(np.any(demo.executed_actions[:, :6] != demo.actions[:, :6], axis=1))
     assert np.array_equal(demo.executed_actions[:, 6], demo.actions[:, 6])
     assert 0.02 < np.std(demo.executed_actions[:, :6] - demo.actions[:, :6]) < 0.08
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["disturbance"]["placement"] == 0.01
 
 
 def test_pushed_demonstrations_keep_the_experts_commands_as_labels(tmp_path):

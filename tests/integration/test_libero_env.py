@@ -86,3 +86,23 @@ def test_bad_selection_is_refused(env):
         LiberoEnvConfig("libero_spatial", 0, cameras={"top": (128, 128)})
     with pytest.raises(ValueError, match="7 finite"):
         env.step(np.zeros(6))
+
+
+def test_placement_jitter_shifts_the_movable_objects_from_the_episode_seed(env):
+    from sim_worker.privileged import privileged_state
+
+    def positions(**options) -> dict[str, np.ndarray]:
+        env.reset(seed=options.pop("seed", None), options={"init_state": 2, **options})
+        state = privileged_state(env.raw)
+        return {name: state[f"{name}/pos"].copy() for name in env.raw.objects_dict}
+
+    plain, again = positions(), positions()
+    shifted = positions(placement_jitter=0.03, seed=5)
+    assert all(np.array_equal(plain[n], again[n]) for n in plain)  # no jitter: the initial state as it was
+    assert positions(placement_jitter=0.03, seed=5).keys() == shifted.keys()
+    assert all(np.array_equal(shifted[n], v) for n, v in positions(placement_jitter=0.03, seed=5).items())
+    other = positions(placement_jitter=0.03, seed=6)
+    moved = {n: float(np.linalg.norm(shifted[n][:2] - plain[n][:2])) for n in plain}
+    assert max(moved.values()) > 0.005, moved
+    assert max(moved.values()) < 0.12, moved  # within the 2-sigma clip per axis, plus settling
+    assert any(not np.allclose(shifted[n], other[n]) for n in plain)  # another seed, other shifts

@@ -76,3 +76,5 @@ def test_jitter_perturbs_the_arm_outside_the_push_and_leaves_the_push_and_grippe
 def test_jitter_out_of_range_is_refused():
     with pytest.raises(ValueError, match="jitter"):
         DisturbanceConfig(jitter=2.0)
+    with pytest.raises(ValueError, match="placement jitter"):
+        DisturbanceConfig(placement=0.5)
