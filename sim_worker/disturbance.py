@@ -3,8 +3,8 @@ low-level action is replaced by noise U(-magnitude, magnitude) on every dimensio
 `duration` consecutive steps. Seeded, so an episode's disturbance is reproducible.
 
 `jitter` and `placement` are not part of any evaluation setting. `placement` shifts the objects at
-the episode's start (`sim_worker.placement`); `jitter`: Gaussian noise on the arm dimensions of every other
-executed action, for demonstrations in which the expert corrects its own small deviations
+the episode's start (`sim_worker.placement`); `jitter` adds Gaussian noise to the arm dimensions of
+every executed action outside the push, for demonstrations in which the expert corrects its own small deviations
 (`record-demos --jitter`, in the manner of DART: the labels stay the expert's commands).
 """
 

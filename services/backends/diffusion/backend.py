@@ -197,9 +197,7 @@ class DiffusionBackend(PolicyBackend):
         config = task.config
         if config.tasks:
             episode.task_index = config.tasks.index(task_id)
-            present = set(config.task_keys[task_id])
-            sizes = zip(config.obs_keys, config.obs_sizes, strict=True)
-            episode.zeros = {k: n for k, n in sizes if k not in present}
+            episode.zeros = config.zero_keys(task_id)
         self._episodes.start(episode_id, task_id, episode)
 
     def infer(self, obs: Observation) -> np.ndarray:

@@ -70,6 +70,14 @@ class DiffusionConfig(Config):
             problems.append(f"inference_steps must be <= train_timesteps ({self.train_timesteps})")
         return problems
 
+    def zero_keys(self, task_id: str) -> dict[str, int]:
+        """key -> size of the obs_keys the demonstrations of `task_id` lacked: zeros in its
+        observation vectors, in training and when served (empty for a policy of one task)."""
+        if not self.tasks:
+            return {}
+        present = set(self.task_keys[task_id])
+        return {k: n for k, n in zip(self.obs_keys, self.obs_sizes, strict=True) if k not in present}
+
     def unet(self):
         """The network's `UNetConfig`."""
         from services.backends.diffusion.network import UNetConfig

@@ -46,11 +46,8 @@ class WindowSampler:
         if len(sets) != max(len(config.tasks), 1):
             raise ValueError(f"{len(sets)} demonstration sets for the {len(config.tasks) or 1} tasks of the config")
         items = [(i, d) for i, one in enumerate(sets) for d in one.demos]
-        if config.tasks:
-            fill = [_filler(config, task) for task in config.tasks]
-            obs = [observation_matrix(d, keys, fill[i]) for i, d in items]
-        else:
-            obs = [observation_matrix(d, keys) for _, d in items]
+        zeros = [config.zero_keys(task) for task in config.tasks] or [{}]
+        obs = [observation_matrix(d, keys, zeros[i]) for i, d in items]
         actions = [np.asarray(d.actions, dtype=np.float32) for _, d in items]
         bad = [
             d.name for (_, d), a in zip(items, actions, strict=True) if a.ndim != 2 or a.shape[1] != config.action_dim
@@ -87,12 +84,6 @@ class WindowSampler:
     def tasks(self, rows: np.ndarray) -> torch.Tensor | None:
         """The windows' task indices [B], or None for a policy of one task."""
         return torch.from_numpy(self.index[rows, 3]) if self.config.tasks else None
-
-
-def _filler(config: DiffusionConfig, task: str) -> dict[str, int]:
-    """key -> size of the obs_keys `task` lacks (zeros in its vectors)."""
-    present = set(config.task_keys[task])
-    return {k: n for k, n in zip(config.obs_keys, config.obs_sizes, strict=True) if k not in present}
 
 
 def demo_files(paths: Sequence[Path]) -> list[Path]:
