@@ -63,5 +63,5 @@ def run(args: argparse.Namespace) -> int:
         report,
         models=(TrainPolicyConfig,),
         failures=(KeyError, ValueError),  # DemoError is a ValueError
-        interrupted=lambda cfg: f"the last checkpoint written is in {cfg.out}",
+        interrupted=lambda cfg: f"the last checkpoint written is in {cfg.out}; the same command resumes from it",
     )

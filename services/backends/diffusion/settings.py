@@ -121,7 +121,8 @@ class TrainPolicyConfig(Config):
     steps: int = Field(default=20000, gt=0)
     """Gradient steps (fewer when time_limit_s runs out first; about 0.07 s each on 2 quiet cores with the defaults)."""
     time_limit_s: float = Field(default=1680.0, gt=0)
-    """Wall-clock limit of the training loop, seconds (default 28 min: the whole command within 30 on 2 cores)."""
+    """Wall-clock limit of the training loop, seconds, over all parts of a resumed run (default 28 min: the whole
+    command within 30 on 2 cores)."""
     batch_size: int = Field(default=64, gt=0)
     """Windows per step."""
     lr: float = Field(default=3e-4, gt=0)
@@ -150,7 +151,11 @@ class TrainPolicyConfig(Config):
     """Size of the learned task embedding when the demonstrations are of several tasks."""
     seed: int = 0
     save_every_s: float = Field(default=120.0, gt=0)
-    """Seconds between checkpoints written during training (the last one is written at the end)."""
+    """Seconds between checkpoints written during training (the last one is written at the end); each comes
+    with the state an interrupted run resumes from."""
+    resume: bool = True
+    """Continue the interrupted training that `out` holds (the same command, run again, goes on from its last
+    checkpoint, with the same batches an uninterrupted run would have drawn); --no-resume starts over."""
 
     def policy_config(self, obs_keys: list[str], obs_dim: int, **tasks) -> DiffusionConfig:
         """The policy's settings; `tasks`: the task fields of a task-conditioned one (tasks,

@@ -9,6 +9,7 @@ padding). The objective is DDPM's (`DiffusionPolicy.loss`); AdamW with warm-up a
 learning rate; EMA weights (`diffusers.training_utils.EMAModel`, warm-up power 0.75 as in the
 reference) are the ones saved. The schedule's progress is the larger of steps done / `steps`
 and time spent / `time_limit_s`, so a slow machine still anneals and ends within the limit.
+An interrupted run resumes where its last checkpoint left it (`resume.py`).
 
 Several tasks: the observation vector is the union of the tasks' keys (proprioception, then
 every object key in sorted order), a key a task's scene lacks zero for that task; each window
@@ -31,6 +32,15 @@ import torch
 from agentic_exec.demos import PROPRIO_KEYS, DemoError, DemoSet, load_demos, merge_demos, observation_matrix
 from agentic_exec.logs import NOTICE
 from services.backends.diffusion.policy import DiffusionPolicy, MinMaxNormalizer, save_policy
+from services.backends.diffusion.resume import (
+    RESUME_FILE,
+    TrainingState,
+    generator_state,
+    kept_losses,
+    load_state,
+    restore_generator,
+    save_state,
+)
 from services.backends.diffusion.settings import DiffusionConfig, TrainPolicyConfig
 
 log = logging.getLogger(__name__)
@@ -189,24 +199,48 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
         "train": cfg.to_dict(),
     }
     cfg.out.mkdir(parents=True, exist_ok=True)
-    log_file = (cfg.out / "losses.jsonl").open("w")
-    losses: list[float] = []
+    settings = cfg.to_dict()
+    state = load_state(cfg.out, settings) if cfg.resume else None
+    step, spent = 0, 0.0  # steps done and training seconds spent before this process
+    if state is not None:
+        network.load_state_dict(state.network)
+        optimizer.load_state_dict(state.optimizer)
+        ema.load_state_dict(state.ema)
+        restore_generator(rng, state.rng)
+        torch.set_rng_state(state.torch_rng)
+        step, spent = state.step, state.elapsed_s
+        log.info("resuming %s at step %d of %d (%.0f s trained)", cfg.out, step, cfg.steps, spent, extra=NOTICE)
+    losses = kept_losses(cfg.out / "losses.jsonl", step)
+    log_file = (cfg.out / "losses.jsonl").open("a" if step else "w")
     load_s = time.perf_counter() - t_start
     t_loop = time.perf_counter()
     last_save = t_loop
-    step = 0
 
-    def save(done: int) -> None:
+    def trained_s() -> float:
+        return spent + time.perf_counter() - t_loop
+
+    def save(done: int, resumable: bool = True) -> None:
         # The EMA weights go into the checkpoint; training continues on the raw ones.
         ema.store(network.parameters())
         ema.copy_to(network.parameters())
-        save_policy(policy, cfg.out, {**notes, "steps_done": done, "train_s": time.perf_counter() - t_loop})
+        save_policy(policy, cfg.out, {**notes, "steps_done": done, "train_s": trained_s()})
         ema.restore(network.parameters())
+        if resumable:
+            log_file.flush()
+            raw = TrainingState(
+                done, trained_s(), network.state_dict(), optimizer.state_dict(), ema.state_dict(),
+                generator_state(rng), torch.get_rng_state(), settings,
+            )  # fmt: skip
+            save_state(cfg.out, raw)
 
-    bar = tqdm(total=cfg.steps, desc="train diffusion policy", unit="step", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.steps, initial=step, desc="train diffusion policy", unit="step", disable=not progress,
+        dynamic_ncols=True,
+    )  # fmt: skip
+    between_steps = True  # a Ctrl-C inside a step leaves weights and step count apart: not saved then
     try:
         while step < cfg.steps:
-            elapsed = time.perf_counter() - t_loop
+            elapsed = trained_s()
             if elapsed >= cfg.time_limit_s:
                 limit = cfg.time_limit_s
                 log.info("time limit %.0f s reached after %d of %d steps", limit, step, cfg.steps, extra=NOTICE)
@@ -214,6 +248,7 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
             lr = learning_rate(cfg, step, max(step / cfg.steps, elapsed / cfg.time_limit_s))
             for group in optimizer.param_groups:
                 group["lr"] = lr
+            between_steps = False
             rows = rng.integers(0, len(sampler), cfg.batch_size)
             # drawn only when asked for, so runs without it keep their random stream
             restart = rng.random(cfg.batch_size) < cfg.restart_prob if cfg.restart_prob > 0 else None
@@ -224,6 +259,7 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
             optimizer.step()
             ema.step(network.parameters())
             step += 1
+            between_steps = True
             losses.append(loss.item())
             log_file.write(json.dumps({"step": step, "loss": losses[-1], "lr": lr, "t": round(elapsed, 2)}) + "\n")
             bar.update(1)
@@ -233,11 +269,16 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
             if time.perf_counter() - last_save >= cfg.save_every_s:
                 save(step)
                 last_save = time.perf_counter()
+    except KeyboardInterrupt:
+        if between_steps:
+            save(step)  # Ctrl-C: the same command resumes from here
+        raise
     finally:
         bar.close()
         log_file.close()
-    train_s = time.perf_counter() - t_loop
-    save(step)
+    train_s = trained_s()
+    save(step, resumable=False)
+    (cfg.out / RESUME_FILE).unlink(missing_ok=True)
     plot_losses(losses, cfg.out / "loss_curve.png")
     summary = {
         "out": str(cfg.out),
