@@ -12,6 +12,10 @@ and pooled.
 3. Paired evaluation of the newest checkpoint, always-execute and the threshold rule in the
    standard and the disturbance setting: the same initial states, disturbance seeds and frozen
    policy seeds for all three; a table with 95% intervals, success.png and training_curve.png.
+
+Run again on its --run-dir with the same settings, an interrupted run goes on where it stopped:
+collected libraries, finished warm-start rounds, training and evaluation episodes are kept, and
+the trainer resumes from its newest checkpoint (the decisions since it are trained again).
 """
 
 from __future__ import annotations
@@ -124,7 +128,8 @@ class TrainConfig(Config):
     initialisation and the trainer's sampling; None: `seed`. Vary it alone to repeat a training
     over seeds that are all evaluated on the same episodes."""
     run_dir: Path | None = None
-    """Output directory (default runs/<time>-train-<suite>)."""
+    """Output directory (default runs/<time>-train-<suite>); one that holds an interrupted run with the same
+    settings resumes it."""
     max_steps: int | None = Field(default=None, ge=1)
     """Step budget override (smoke tests); None: the suite's."""
     trainer: str | None = None
@@ -191,6 +196,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     t_start = time.perf_counter()
     run = RunDir(cfg.run_dir or default_run_dir("train", cfg.suite)).create()
+    resumed = _check_resumable(run, cfg)
     run.write_json(run.config, cfg.model_dump(mode="json"))
     timings: dict[str, float] = {}
     tasks, eval_tasks = cfg.train_tasks, cfg.evaluated_tasks
@@ -232,6 +238,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         from agentic_exec.method.imitation import ImitationConfig
         from experiments.warm_start import warm_start
 
+        warm_file = run.path / "warm_start.json"
         teacher_cfg = RolloutConfig(
             **common,
             tasks=tasks,
@@ -244,34 +251,41 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
             run_dir=run.path / "warm_start",
             save_episodes=True,
         )
-        warm = warm_start(
-            teacher_cfg,
-            run.path / "checkpoints",
-            low_level_policy=backend_name,
-            trainer_settings=_trainer_settings(cfg, privileged_dim),
-            imitation=ImitationConfig(**cfg.imitation),
-            rounds=cfg.warm_start_rounds,
-            labels=cfg.dagger_labels,
-            window=cfg.dagger_window,
-            round_eval=RolloutConfig(
-                **common,
-                tasks=eval_tasks,
-                episodes=cfg.round_eval_episodes,
-                seed=cfg.seed,
-                references_dir=cfg.references,
-                disturbance=DisturbanceConfig(enabled=cfg.eval_settings[0] == "disturbance"),
-                run_dir=run.path / "warm_start",
+        if warm_file.is_file():  # written after its student became the trainer's first checkpoint
+            warm = json.loads(warm_file.read_text())
+            log.info("the warm start was done before (%s): going on from its student", warm_file, extra=NOTICE)
+        else:
+            # its rounds' rollouts resume by themselves; metrics rows of a cut-off one would come twice
+            (run.path / "checkpoints" / METRICS_FILE).unlink(missing_ok=True)
+            warm = warm_start(
+                teacher_cfg,
+                run.path / "checkpoints",
+                low_level_policy=backend_name,
+                trainer_settings=_trainer_settings(cfg, privileged_dim),
+                imitation=ImitationConfig(**cfg.imitation),
+                rounds=cfg.warm_start_rounds,
+                labels=cfg.dagger_labels,
+                window=cfg.dagger_window,
+                round_eval=RolloutConfig(
+                    **common,
+                    tasks=eval_tasks,
+                    episodes=cfg.round_eval_episodes,
+                    seed=cfg.seed,
+                    references_dir=cfg.references,
+                    disturbance=DisturbanceConfig(enabled=cfg.eval_settings[0] == "disturbance"),
+                    run_dir=run.path / "warm_start",
+                )
+                if cfg.round_eval_episodes
+                else None,
+                progress=progress,
             )
-            if cfg.round_eval_episodes
-            else None,
-            progress=progress,
-        )
     with _trainer(cfg, run, privileged_dim) as trainer:
         from trainer.client import TrainerClient
 
         client = TrainerClient(trainer)
-        # a joined trainer may have trained before; the warm start's decisions count
-        start = client.status().decisions - (warm["decisions"] if warm else 0)
+        # A joined trainer may have trained before this run. Ours holds only this run's decisions (the
+        # warm start's count, and those of an interrupted earlier part it resumed from).
+        start = client.status().decisions if cfg.trainer is not None else 0
         spent = warm is not None and warm["decisions"] >= cfg.decisions
         if spent:
             log.info(
@@ -370,9 +384,36 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         "modes_by_outcome": by_outcome,
         "timings": timings,
         "run_dir": str(run.path),
+        "resumed": resumed,
     }
     run.write_json(run.summary, summary)
     return summary
+
+
+#: TrainConfig fields a resumed run may change: where things run, not what is learned or measured.
+RESUME_FREE = ("workers", "policy_server", "run_dir")
+
+
+def _check_resumable(run, cfg: TrainConfig) -> bool:
+    """Whether `run` holds an earlier part of this run (its config.json): then finished work is
+    not done again (references, warm-start rounds, training episodes, evaluation episodes) and
+    the trainer resumes from its newest checkpoint. ValueError when that part had other settings."""
+    if not run.config.is_file():
+        return False
+    try:
+        before = json.loads(run.config.read_text())
+    except json.JSONDecodeError:
+        return False  # cut off while being written: nothing ran after it
+    now = cfg.model_dump(mode="json")
+    changed = sorted(k for k in {*before, *now} if k not in RESUME_FREE and before.get(k) != now.get(k))
+    if changed:
+        detail = ", ".join(f"{k}: {before.get(k)!r} then, {now.get(k)!r} now" for k in changed)
+        raise ValueError(
+            f"{run.path} holds a train run with other settings ({detail}): run it with those settings to resume "
+            "it, or choose another --run-dir"
+        )
+    log.info("resuming the train run in %s: finished work is not done again", run.path, extra=NOTICE)
+    return True
 
 
 def _collect_missing_references(cfg: TrainConfig, backend_name: str, tasks: list[int], common, run, progress) -> None:

@@ -6,6 +6,7 @@ does not fit is refused clearly."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
@@ -43,13 +44,9 @@ def test_joining_a_trainer_with_another_critic_size_is_refused(tmp_path):
         trainer.stop(0)
 
 
-def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path, references):
-    """The oracle supervises the teacher episodes of the expert without self-recovery, their
-    decisions are replayed into the actor's own observations (the replay checks its q scores
-    against the live session's); a DAgger round lets the student supervise and the oracle label
-    its decisions from the saved simulator facts; the last student becomes the trainer's first
-    checkpoint, and PPO goes on from it (generation 2) within the same decision budget."""
-    cfg = TrainConfig(
+def warm_start_config(references, run_dir, **changes) -> TrainConfig:
+    """The expert without self-recovery, an oracle warm start of two rounds, then PPO."""
+    values = dict(
         decisions=120,
         batch_decisions=20,
         max_steps=150,
@@ -68,9 +65,25 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
         baselines=["always-execute"],
         timeout="failure",
         references=references,
-        run_dir=tmp_path / "run",
+        run_dir=run_dir,
     )
-    summary = run_train(cfg, progress=False)
+    return TrainConfig(**{**values, **changes})
+
+
+@pytest.fixture(scope="module")
+def warm_run(references, tmp_path_factory):
+    """(summary, run directory) of one run of `warm_start_config`, uninterrupted."""
+    run_dir = tmp_path_factory.mktemp("warm") / "run"
+    return run_train(warm_start_config(references, run_dir), progress=False), run_dir
+
+
+def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(warm_run, references):
+    """The oracle supervises the teacher episodes of the expert without self-recovery, their
+    decisions are replayed into the actor's own observations (the replay checks its q scores
+    against the live session's); a DAgger round lets the student supervise and the oracle label
+    its decisions from the saved simulator facts; the last student becomes the trainer's first
+    checkpoint, and PPO goes on from it (generation 2) within the same decision budget."""
+    summary, run_dir = warm_run
     warm = summary["warm_start"]
     assert warm["teacher_episodes"] == 2 and warm["episodes"] == 4
     assert warm["decisions"] == sum(warm["teacher_modes"].values()) == sum(r["decisions"] for r in warm["rounds"])
@@ -78,21 +91,19 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
     assert warm["rounds"][0]["agreement"] == 1.0  # the teacher's labels are what it carried out
     assert warm["decisions"] > 2 and 0.0 <= warm["metrics"]["imitation/accuracy"] <= 1.0
     assert warm["decisions"] < 120 <= summary["decisions"]  # the teacher's decisions are part of the budget
-    teacher = (tmp_path / "run" / "warm_start" / "episodes.jsonl").read_text().splitlines()
+    teacher = (run_dir / "warm_start" / "episodes.jsonl").read_text().splitlines()
     assert len(teacher) == 2
-    student_run = tmp_path / "run" / "warm_start" / "round01"
+    student_run = run_dir / "warm_start" / "round01"
     assert len((student_run / "episodes.jsonl").read_text().splitlines()) == 2
-    assert (tmp_path / "run" / "warm_start" / "student_round00.safetensors").is_file()
+    assert (run_dir / "warm_start" / "student_round00.safetensors").is_file()
     # The oracle's labels rebuilt from the saved facts are the decisions it took live.
     session = SupervisorSettings(references_dir=references, rest_port=None).session_config()
-    live = teacher_episodes(tmp_path / "run" / "warm_start", "scripted", references, session, "live")
-    relabelled = teacher_episodes(tmp_path / "run" / "warm_start", "scripted", references, session, "oracle")
+    live = teacher_episodes(run_dir / "warm_start", "scripted", references, session, "live")
+    relabelled = teacher_episodes(run_dir / "warm_start", "scripted", references, session, "oracle")
     assert [e.modes.tolist() for e in live] == [e.modes.tolist() for e in relabelled]
-    pending = teacher_episodes(tmp_path / "run" / "warm_start", "scripted", references, session, "oracle-pending", 10)
+    pending = teacher_episodes(run_dir / "warm_start", "scripted", references, session, "oracle-pending", 10)
     assert [e.modes.tolist() for e in live] == [e.modes.tolist() for e in pending]  # following its own labels
-    metrics = [
-        json.loads(line) for line in (tmp_path / "run" / "checkpoints" / "metrics.jsonl").read_text().splitlines()
-    ]
+    metrics = [json.loads(line) for line in (run_dir / "checkpoints" / "metrics.jsonl").read_text().splitlines()]
     (dagger,) = [m for m in metrics if m.get("phase") == "dagger"]  # the round the student supervised,
     assert dagger["decisions"] == warm["rounds"][0]["decisions"]  # at the decisions it was fitted on
     # each round's student evaluated greedily on the evaluation's first episode
@@ -106,6 +117,56 @@ def test_warm_start_imitates_the_oracle_and_the_trainer_goes_on_from_it(tmp_path
         ("disturbance", "learned"),
         ("disturbance", "always-execute"),
     }
+
+
+def test_an_interrupted_run_resumes_without_doing_finished_work_again(warm_run, tmp_path, references):
+    """A run cut off in its second DAgger round, run again: the teacher's episodes and the first
+    student episode are kept (their logged rows, wall times included, are unchanged), only the
+    missing episode runs, and the warm start's outcome is the one an uninterrupted run had. Run
+    again once finished, it simulates nothing. Other settings are refused, naming them."""
+    first, whole = warm_run
+    run = tmp_path / "run"
+    # the run as a kill in its second DAgger round leaves it, here in another directory
+    shutil.copytree(whole / "warm_start", run / "warm_start")
+    shutil.copy(whole / "config.json", run / "config.json")
+    for config in run.rglob("config.json"):  # the students' paths name the run's directory
+        config.write_text(config.read_text().replace(str(whole), str(run)))
+    for name in ("warm_start.json", "student_round01.safetensors"):
+        (run / "warm_start" / name).unlink(missing_ok=True)
+    shutil.rmtree(run / "warm_start" / "eval_round01", ignore_errors=True)
+    student_log = run / "warm_start" / "round01" / "episodes.jsonl"
+    kept = student_log.read_text().splitlines()[0]
+    student_log.write_text(kept + '\n{"episode_id": "torn')  # a kill while the second row was written
+    (run / "warm_start" / "round01" / "summary.json").unlink()
+    teacher_before = (run / "warm_start" / "episodes.jsonl").read_text()
+    # the metrics the cut-off run had written: its first student's evaluation
+    (run / "checkpoints").mkdir()
+    written = (whole / "checkpoints" / "metrics.jsonl").read_text().splitlines()
+    (run / "checkpoints" / "metrics.jsonl").write_text(
+        "".join(line + "\n" for line in written if json.loads(line).get("round") == 0)
+    )
+
+    resumed = run_train(warm_start_config(references, run, workers=1), progress=False)  # workers may change
+    assert resumed["resumed"] and not first["resumed"]
+    assert (run / "warm_start" / "episodes.jsonl").read_text() == teacher_before
+    rows = student_log.read_text().splitlines()
+    assert rows[0] == kept and len(rows) == 2
+    assert rows == (whole / "warm_start" / "round01" / "episodes.jsonl").read_text().splitlines()[:1] + rows[1:]
+    for key in ("decisions", "episodes", "teacher_modes"):
+        assert resumed["warm_start"][key] == first["warm_start"][key], key
+    outcomes = [(r["successes"], r["labels"]) for r in first["warm_start"]["rounds"]]
+    assert [(r["successes"], r["labels"]) for r in resumed["warm_start"]["rounds"]] == outcomes
+    metrics = [json.loads(line) for line in (run / "checkpoints" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["round"] for m in metrics if m.get("phase") == "dagger-eval"] == [0, 1]  # not twice
+
+    evaluated = (run / "eval" / "disturbance" / "learned" / "episodes.jsonl").read_text()
+    again = run_train(warm_start_config(references, run), progress=False)
+    assert again["decisions"] == resumed["decisions"] and again["rows"] == resumed["rows"]
+    assert (run / "eval" / "disturbance" / "learned" / "episodes.jsonl").read_text() == evaluated
+    assert (run / "warm_start" / "episodes.jsonl").read_text() == teacher_before
+
+    with pytest.raises(ValueError, match=r"other settings \(decisions: 120 then, 200 now\).*another --run-dir"):
+        run_train(warm_start_config(references, run, decisions=200), progress=False)
 
 
 def test_one_policy_for_two_tasks_with_a_warm_start_evaluated_per_task_and_pooled(tmp_path, references):
