@@ -138,6 +138,15 @@ class BackendMetadata:
     def state_dim(self) -> int:
         return sum(size for _, size in self.state_layout)
 
+    @property
+    def policy_name(self) -> str:
+        """The frozen policy as the supervisor knows it, which picks its reference libraries: the
+        backend's name, followed for a backend of trained weights by the first 8 hex digits of
+        their digest (settings["weights"]), so that two checkpoints of one backend never share a
+        library (each has its own successful trajectories)."""
+        weights = self.settings.get("weights", "")
+        return f"{self.backend}-{weights[:8]}" if weights else self.backend
+
 
 @dataclass(frozen=True)
 class OracleFacts:

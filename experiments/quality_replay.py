@@ -49,7 +49,7 @@ def low_level_policy(directory: Path, default: str) -> str:
     summary = directory / "summary.json"
     if summary.is_file():
         policy = json.loads(summary.read_text()).get("policy") or {}
-        return policy.get("backend") or default
+        return policy.get("name") or policy.get("backend") or default
     return default
 
 

@@ -220,7 +220,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     from services.action_server.backend import create_backend
 
-    backend_name = create_backend(cfg.backend, **cfg.backend_options).metadata().backend
+    backend_name = create_backend(cfg.backend, **cfg.backend_options).metadata().policy_name
     _collect_missing_references(cfg, backend_name, sorted({*tasks, *eval_tasks}), common, run, progress)
     timings["references_s"] = time.perf_counter() - t0
 

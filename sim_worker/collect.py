@@ -107,7 +107,7 @@ def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
             if len(episodes) >= cfg.successes:
                 lib = ReferenceLibrary.build(
                     episodes,
-                    policy=meta.backend,
+                    policy=meta.policy_name,
                     suite=base.suite,
                     task_index=t,
                     policy_version=meta.version,

@@ -206,7 +206,7 @@ def run_episode(
     queue = ActionQueue(policy)
     stream = None
     if supervisor is not None:
-        stream = supervisor.open(spec.episode_id, spec.task_id, policy.metadata().backend, spec.seed, explore)
+        stream = supervisor.open(spec.episode_id, spec.task_id, policy.metadata().policy_name, spec.seed, explore)
     tracker = getattr(env, "facts", None)
     send_facts = stream is not None and stream.oracle_facts
     if send_facts and tracker is None:

@@ -62,6 +62,8 @@ def test_record_train_serve_and_run_an_episode(tmp_path):
     finally:
         server.stop()
     assert result["episodes"] == 1 and result["policy"]["backend"] == "diffusion"
+    # the name the supervisor picks reference libraries by, over gRPC: this checkpoint's own
+    assert result["policy"]["name"].startswith("diffusion-") and len(result["policy"]["name"]) == len("diffusion-") + 8
     episode = np.load(next((tmp_path / "run" / "episodes").glob("*.npz")))
     assert len(episode["actions"]) > 0 and np.abs(episode["actions"]).max() <= 1.0
 

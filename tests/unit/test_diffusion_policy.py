@@ -4,6 +4,7 @@ checkpoints, and the `diffusion` backend's observation history and errors."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -166,6 +167,31 @@ def test_backend_refuses_missing_and_bad_checkpoints(tmp_path):
         create_backend("diffusion")
     with pytest.raises(BackendError, match="no diffusion policy checkpoint"):
         create_backend("diffusion", checkpoint=str(tmp_path / "nothing"))
+
+
+def test_each_checkpoint_has_its_own_policy_name_and_reference_libraries(trained, tmp_path):
+    """The supervisor keys reference libraries on the policy's name: the same weights anywhere give
+    the same name (also after the gRPC metadata round trip), other weights or another DDIM step
+    count another one."""
+    import shutil
+
+    from agentic_exec.method.references import library_filename
+    from services.action_server.metadata import metadata_from_proto, metadata_to_proto
+
+    _, cfg = trained
+    meta = create_backend("diffusion", checkpoint=str(cfg.out)).metadata()
+    assert meta.backend == "diffusion" and re.fullmatch(r"diffusion-[0-9a-f]{8}", meta.policy_name)
+    moved = shutil.copytree(cfg.out, tmp_path / "elsewhere")
+    assert create_backend("diffusion", checkpoint=str(moved)).metadata().policy_name == meta.policy_name
+    assert metadata_from_proto(metadata_to_proto(meta)).policy_name == meta.policy_name
+    assert create_backend("diffusion", checkpoint=str(cfg.out), inference_steps=5).metadata().policy_name != (
+        meta.policy_name
+    )
+    save_policy(tiny_policy(obs_dim=22), tmp_path / "other")
+    other = create_backend("diffusion", checkpoint=str(tmp_path / "other")).metadata().policy_name
+    assert other != meta.policy_name
+    assert library_filename(other, "libero_object", 3) == f"{other}__libero_object__task03.npz"
+    assert create_backend("scripted").metadata().policy_name == "scripted"  # no weights, its name alone
 
 
 def test_serve_with_a_bad_checkpoint_prints_one_line_and_exits_2(tmp_path, capsys):

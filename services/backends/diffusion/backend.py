@@ -19,6 +19,7 @@ moves the last bits again. `infer` is the same computation for one episode.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import threading
 from collections import deque
 from collections.abc import Sequence
@@ -72,6 +73,21 @@ def checkpoint_dirs(path: Path) -> list[Path]:
     return sorted(d for d in path.iterdir() if (d / CONFIG_FILE).is_file())
 
 
+def weights_digest(dirs: Sequence[Path], inference_steps: int | None = None) -> str:
+    """sha256 over the weight files of `dirs` in order (and an inference_steps override): which
+    trained policy this is, whatever its path. The supervisor keys reference libraries on it
+    (BackendMetadata.policy_name), so two checkpoints never share one."""
+    from services.backends.diffusion.policy import WEIGHTS_FILE
+
+    digest = hashlib.sha256()
+    for d in dirs:
+        path = d if d.is_file() else d / WEIGHTS_FILE
+        digest.update(hashlib.sha256(path.read_bytes()).digest())
+    if inference_steps is not None:
+        digest.update(f"inference_steps={int(inference_steps)}".encode())
+    return digest.hexdigest()
+
+
 class DiffusionBackend(PolicyBackend):
     """The `diffusion` backend.
 
@@ -114,6 +130,7 @@ class DiffusionBackend(PolicyBackend):
                 "(each with config.json and model.safetensors)"
             )
         loaded = [entry for d in dirs for entry in _load(d, inference_steps)]
+        self.weights = weights_digest(dirs, inference_steps)
         self.batch_invariant = bool(batch_invariant)
         self.max_batch = 8 if self.batch_invariant else 1
         for task in {id(t): t for _, t in loaded}.values():
@@ -141,7 +158,7 @@ class DiffusionBackend(PolicyBackend):
     def metadata(self) -> BackendMetadata:
         c = self.config
         policies = [self._single] if self._single else list(self.tasks.values())
-        settings = {"checkpoint": self.checkpoint, "chunk_size": str(c.action_horizon)}
+        settings = {"checkpoint": self.checkpoint, "weights": self.weights, "chunk_size": str(c.action_horizon)}
         settings["batch_invariant"] = str(self.batch_invariant).lower()
         if self._single:
             settings.update(
