@@ -405,6 +405,9 @@ def _check_resumable(run, cfg: TrainConfig) -> bool:
     except json.JSONDecodeError:
         return False  # cut off while being written: nothing ran after it
     now = cfg.model_dump(mode="json")
+    # a setting newer than the interrupted part's code is fine at its default, which that code had
+    defaults = TrainConfig().model_dump(mode="json")
+    before = {**{k: v for k, v in defaults.items() if k not in before}, **before}
     changed = sorted(k for k in {*before, *now} if k not in RESUME_FREE and before.get(k) != now.get(k))
     if changed:
         detail = ", ".join(f"{k}: {before.get(k)!r} then, {now.get(k)!r} now" for k in changed)
