@@ -117,8 +117,9 @@ def markdown(table: dict, command: str = "") -> str:
     ]
     if command:
         lines += ["", "```bash", command, "```"]
-    header = f"| suite | w/o ({baseline}) | " + " | ".join(f"{s} | Δ {s} [95% CI]" for s in others) + " |"
-    rule = "|---|---|" + "---|---|" * len(others)
+    columns = ["suite", f"w/o ({baseline})", *(c for s in others for c in (s, f"Δ {s} [95% CI]"))]
+    header = "| " + " | ".join(columns) + " |"
+    rule = "|" + "---|" * len(columns)
 
     def line(first: str, key: tuple) -> str:
         cells = [_cell(index.get((*key, baseline)))]

@@ -112,6 +112,15 @@ def test_markdown_and_csv_carry_the_same_rows():
     assert float(first["delta"]) == pytest.approx(0.3) and rows[0]["delta"] == ""
 
 
+def test_a_table_of_the_baseline_alone_has_one_column_per_cell():
+    episodes = {k: v for k, v in _episodes().items() if k[2] == "always-execute"}
+    table = table_one.build(episodes, ["a"], ["standard"], ["always-execute"], {"libero_spatial": [0, 1]}, 5, "now")
+    lines = table_one.markdown(table).splitlines()
+    at = lines.index("| suite | w/o (always-execute) |")
+    assert lines[at + 1] == "|---|---|" and lines[at + 2] == "| libero_spatial | 40.0 (4/10) |"
+    assert "| libero_spatial/0 | 60.0 (3/5) |" in lines
+
+
 def _eval(*argv: str):
     from agentic_exec.cli import build_parser
     from experiments.eval_cli import config_from_args
