@@ -83,6 +83,9 @@ class HeadroomConfig(Config):
     """Simulation worker processes per rollout; 0 runs in this process."""
     max_steps: int | None = Field(default=None, gt=0)
     """Step budget override (smoke tests); None: the suites' budgets."""
+    recovery: dict[str, Any] = Field(default_factory=dict)
+    """RecoveryConfig fields for every supervisor, e.g. {"gripper": "as-before"} (the gripper during a
+    rollback as the policy had it at the target step; default open, the paper's)."""
     references_dir: Path | None = None
     """Reference libraries for the threshold rule's q_global; None: q_global stays 1 (the command
     takes ./references when there is one)."""
@@ -109,7 +112,9 @@ class HeadroomConfig(Config):
         unknown = [s for s in self.supervisors if s not in POLICY_NAMES and not Path(s).is_file()]
         if unknown:
             problems.append(f"unknown supervisors {unknown}: use {', '.join(POLICY_NAMES)} or a checkpoint file")
-        return problems
+        from sim_worker.rollout import recovery_problems
+
+        return problems + recovery_problems(self.recovery)
 
 
 def format_tasks(tasks: dict[str, list[int]]) -> str:
@@ -153,6 +158,7 @@ def eval_config(cfg: HeadroomConfig):
         seed=cfg.seed,
         workers=cfg.workers,
         max_steps=cfg.max_steps,
+        recovery=cfg.recovery,
         references_dir=cfg.references_dir,
         run_dir=cfg.run_dir,
     )
@@ -239,6 +245,7 @@ def markdown(cfg: HeadroomConfig, summary: dict, command: str) -> str:
         "",
         f"Tasks {tasks}; {cfg.episodes} episodes per task (initial states 0-{cfg.episodes - 1}), seed {cfg.seed}"
         + (f", step budget {cfg.max_steps}" if cfg.max_steps else ", the suites' step budgets")
+        + (f", rollbacks with {json.dumps(cfg.recovery)}" if cfg.recovery else "")
         + f". Frozen policies: {frozen}. Generated {summary['generated']} in {summary['wall_s'] / 60:.0f} min "
         "(all runs on its run directory) by",
         "",
@@ -303,6 +310,8 @@ def command_line(cfg: HeadroomConfig) -> str:
         parts.append("--supervisors " + ",".join(cfg.supervisors))
     if cfg.max_steps:
         parts.append(f"--max-steps {cfg.max_steps}")
+    if cfg.recovery:
+        parts.append(f"--recovery '{json.dumps(cfg.recovery)}'")
     if cfg.references_dir:
         parts.append(f"--references {cfg.references_dir}")
     if cfg.output != defaults.output:

@@ -78,8 +78,11 @@ def test_headroom_options_are_its_config_fields_in_their_text_forms(tmp_path):
         str(tmp_path / "run"),
         "--diffusion-checkpoint",
         "policies/diffusion",
+        "--recovery",
+        '{"gripper": "as-before"}',
     )
     defaults = HeadroomConfig()
+    assert cfg.recovery == {"gripper": "as-before"} and defaults.recovery == {}
     assert cfg.tasks == {"libero_object": [0, 1], "libero_spatial": [3]} and cfg.episodes == 4
     assert (cfg.settings, cfg.supervisors) == (["standard"], ["always-execute", "oracle"])
     assert cfg.frozen == [*defaults.frozen, diffusion_policy("policies/diffusion")]
