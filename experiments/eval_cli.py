@@ -12,7 +12,7 @@ FLAGS = {"references_dir": "--references"}
 def frozen_option():
     """--frozen NAME=BACKEND[,KEY=VALUE...], repeatable (eval and its preset headroom)."""
     from agentic_exec.settings_cli import TextOption
-    from experiments.headroom import FrozenPolicy
+    from experiments.grid import FrozenPolicy
 
     return TextOption(
         FrozenPolicy.parse,

@@ -29,12 +29,64 @@ from pydantic import Field
 from agentic_exec.config import Config
 from agentic_exec.contract import ALWAYS_EXECUTE, DEFAULT_SUPERVISORS, POLICY_NAMES
 from agentic_exec.suites import SUITES, check_suite, init_state_of, parse_task_range
-from experiments.headroom import SETTINGS, FrozenPolicy
 
 #: The frozen policy `eval` measures by default: the scripted expert without self-recovery.
 DEFAULT_EVAL_FROZEN = ("scripted-no-recovery=scripted,recover=false",)
 CONFIG_FILE = "eval_config.json"
 WALL_FILE = "wall_s.txt"
+
+
+#: The settings of the paper's Table I.
+SETTINGS = ("standard", "disturbance")
+
+
+class FrozenPolicy(Config):
+    """One frozen policy: a name for the table, the action-server backend and its options."""
+
+    name: str = Field(min_length=1)
+    backend: str = Field(min_length=1)
+    options: dict[str, Any] = Field(default_factory=dict)
+
+    @classmethod
+    def parse(cls, spec: str) -> FrozenPolicy:
+        """ "NAME=BACKEND[,KEY=VALUE...]", e.g. "diffusion=diffusion,checkpoint=ckpt/policy.safetensors"."""
+        from services.action_server.cli import parse_options
+
+        name, sep, rest = spec.partition("=")
+        backend, *pairs = rest.split(",")
+        if not sep or not name.strip() or not backend.strip():
+            raise ValueError(f"frozen policy {spec!r} is not NAME=BACKEND[,KEY=VALUE...]")
+        return cls(name=name.strip(), backend=backend.strip(), options=parse_options(pairs))
+
+    def spec(self) -> str:
+        """The NAME=BACKEND[,KEY=VALUE...] form `parse` reads."""
+        options = "".join(f",{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in self.options.items())
+        return f"{self.name}={self.backend}{options}"
+
+    def describe(self) -> str:
+        options = ", ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in self.options.items())
+        return f"`{self.backend}`" + (f" ({options})" if options else "")
+
+
+def format_tasks(tasks: dict[str, list[int]]) -> str:
+    """The text `parse_tasks` reads for `tasks`."""
+    return ",".join(f"{suite}:{','.join(map(str, indices))}" for suite, indices in tasks.items())
+
+
+def parse_tasks(text: str) -> dict[str, list[int]]:
+    """ "libero_spatial:0-2,libero_object:0-2" (or "libero_spatial:0,3") -> {suite: [indices]}."""
+    out: dict[str, list[int]] = {}
+    suite = None
+    for part in text.split(","):
+        part = part.strip()
+        if ":" in part:
+            suite, _, part = part.partition(":")
+            suite = check_suite(suite.strip())
+        if suite is None:
+            raise ValueError(f"task selection {text!r}: start with a suite, e.g. libero_spatial:0-2")
+        out.setdefault(suite, [])
+        out[suite] = sorted(set(out[suite]) | set(parse_task_range(part)))
+    return out
 
 
 def supervisor_name(spec: str) -> str:
@@ -57,8 +109,6 @@ def supervisor_target(spec: str) -> str:
 def parse_selection(suites: list[str], tasks: str) -> dict[str, list[int]]:
     """Suite -> task indices: `tasks` ("all", "0-2", "0,3") for every suite of `suites`, or per
     suite "SUITE:TASKS[,SUITE:TASKS...]" (then `suites` is not used). TaskSelectionError on a bad one."""
-    from experiments.headroom import parse_tasks
-
     if ":" not in tasks:
         return {check_suite(s): parse_task_range(tasks) for s in suites}
     return parse_tasks(tasks)

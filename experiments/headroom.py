@@ -26,41 +26,21 @@ from pydantic import Field
 
 from agentic_exec.config import Config
 from agentic_exec.contract import DEFAULT_SUPERVISORS, POLICY_NAMES
-from agentic_exec.suites import check_suite, parse_task_range
+from experiments.grid import (
+    SETTINGS,
+    EvalConfig,
+    FrozenPolicy,
+    add_wall_time,
+    format_tasks,
+    load_episodes,
+    parse_tasks,
+    supervisor_name,
+)
 from sim_worker.oracle import FAILURES
 
-SETTINGS = ("standard", "disturbance")
 #: The frozen policies measured by default (a diffusion checkpoint adds a third).
 DEFAULT_FROZEN = ("scripted=scripted", "scripted-no-recovery=scripted,recover=false")
 DEFAULT_TASKS = "libero_spatial:0-2,libero_object:0-2"
-
-
-class FrozenPolicy(Config):
-    """One frozen policy: a name for the table, the action-server backend and its options."""
-
-    name: str = Field(min_length=1)
-    backend: str = Field(min_length=1)
-    options: dict[str, Any] = Field(default_factory=dict)
-
-    @classmethod
-    def parse(cls, spec: str) -> FrozenPolicy:
-        """ "NAME=BACKEND[,KEY=VALUE...]", e.g. "diffusion=diffusion,checkpoint=ckpt/policy.safetensors"."""
-        from services.action_server.cli import parse_options
-
-        name, sep, rest = spec.partition("=")
-        backend, *pairs = rest.split(",")
-        if not sep or not name.strip() or not backend.strip():
-            raise ValueError(f"frozen policy {spec!r} is not NAME=BACKEND[,KEY=VALUE...]")
-        return cls(name=name.strip(), backend=backend.strip(), options=parse_options(pairs))
-
-    def spec(self) -> str:
-        """The NAME=BACKEND[,KEY=VALUE...] form `parse` reads."""
-        options = "".join(f",{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in self.options.items())
-        return f"{self.name}={self.backend}{options}"
-
-    def describe(self) -> str:
-        options = ", ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in self.options.items())
-        return f"`{self.backend}`" + (f" ({options})" if options else "")
 
 
 class HeadroomConfig(Config):
@@ -117,37 +97,8 @@ class HeadroomConfig(Config):
         return problems + recovery_problems(self.recovery)
 
 
-def format_tasks(tasks: dict[str, list[int]]) -> str:
-    """The text `parse_tasks` reads for `tasks`."""
-    return ",".join(f"{suite}:{','.join(map(str, indices))}" for suite, indices in tasks.items())
-
-
-def parse_tasks(text: str) -> dict[str, list[int]]:
-    """ "libero_spatial:0-2,libero_object:0-2" (or "libero_spatial:0,3") -> {suite: [indices]}."""
-    out: dict[str, list[int]] = {}
-    suite = None
-    for part in text.split(","):
-        part = part.strip()
-        if ":" in part:
-            suite, _, part = part.partition(":")
-            suite = check_suite(suite.strip())
-        if suite is None:
-            raise ValueError(f"task selection {text!r}: start with a suite, e.g. libero_spatial:0-2")
-        out.setdefault(suite, [])
-        out[suite] = sorted(set(out[suite]) | set(parse_task_range(part)))
-    return out
-
-
-def rollout_dir(cfg: HeadroomConfig, frozen: str, setting: str, supervisor: str, suite: str) -> Path:
-    from experiments.grid import cell_dir
-
-    return cell_dir(cfg.run_dir, frozen, setting, supervisor, suite)
-
-
 def eval_config(cfg: HeadroomConfig):
     """The `agentic-exec eval` grid this headroom measurement is (`experiments.grid.EvalConfig`)."""
-    from experiments.grid import EvalConfig
-
     return EvalConfig(
         frozen=cfg.frozen,
         suites=list(cfg.tasks),
@@ -169,7 +120,6 @@ def run_headroom(cfg: HeadroomConfig, progress: bool = True) -> dict:
     land in the run directory too) and write the headroom report; returns the summary (also
     written as JSON next to the report)."""
     from experiments.eval_report import run_eval
-    from experiments.grid import load_episodes
 
     cfg.run_dir.mkdir(parents=True, exist_ok=True)
     (cfg.run_dir / "headroom_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
@@ -177,8 +127,6 @@ def run_headroom(cfg: HeadroomConfig, progress: bool = True) -> dict:
     grid = eval_config(cfg)
     run_eval(grid, progress=progress)
     # Wall time over every invocation on this run directory, so a resumed run reports its whole cost.
-    from experiments.grid import add_wall_time
-
     spent = add_wall_time(cfg.run_dir / "headroom_wall_s.txt", time.perf_counter() - t0)
     summary = summarize(cfg, load_episodes(grid), spent)
     write_report(cfg, summary)
@@ -189,7 +137,6 @@ def summarize(cfg: HeadroomConfig, episodes: dict[tuple[str, str, str], list[dic
     """Rows per (frozen policy, setting, supervisor): `evaluation.compare`'s figures on the
     episodes every supervisor finished, plus failure counts and per-task successes."""
     from experiments.evaluation import compare
-    from experiments.grid import supervisor_name
 
     rows = []
     for frozen in cfg.frozen:

@@ -12,7 +12,7 @@ def _text_options() -> dict:
     """The fields set in a text form of their own rather than JSON (`--tasks libero_object:0-2`)."""
     from agentic_exec.settings_cli import TextOption, comma_separated
     from experiments.eval_cli import frozen_option
-    from experiments.headroom import format_tasks, parse_tasks
+    from experiments.grid import format_tasks, parse_tasks
 
     listed = TextOption(comma_separated, ",".join)
     return {

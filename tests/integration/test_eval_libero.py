@@ -19,8 +19,7 @@ pytestmark = pytest.mark.slow
 
 def test_eval_stops_resumes_and_writes_table_one_and_figure_six(tmp_path):
     from experiments.eval_report import run_eval
-    from experiments.grid import EvalConfig, cell_dir
-    from experiments.headroom import FrozenPolicy
+    from experiments.grid import EvalConfig, FrozenPolicy, cell_dir
     from sim_worker.run_dir import RunDir
 
     cfg = EvalConfig(

@@ -165,7 +165,8 @@ def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_
 
 
 def test_headroom_end_to_end_on_a_tiny_configuration(tmp_path):
-    from experiments.headroom import FrozenPolicy, HeadroomConfig, run_headroom
+    from experiments.grid import FrozenPolicy
+    from experiments.headroom import HeadroomConfig, run_headroom
 
     cfg = HeadroomConfig(
         frozen=[FrozenPolicy.parse("scripted-no-recovery=scripted,recover=false")],

@@ -13,8 +13,7 @@ import re
 import pytest
 
 from agentic_exec.contract import ExecutionMode as M
-from experiments.grid import EvalConfig, cell_dir, write_config
-from experiments.headroom import FrozenPolicy
+from experiments.grid import EvalConfig, FrozenPolicy, cell_dir, write_config
 
 #: What each supervisor of the fake run does at its decisions.
 MODES = {"always-execute": [], "threshold": [M.EXECUTE, M.RETRY, M.EXECUTE, M.REPAIR]}

@@ -178,7 +178,8 @@ def test_the_episode_loop_sends_facts_only_when_asked_and_classifies_failures():
 
 
 def test_headroom_settings_are_checked_up_front():
-    from experiments.headroom import FrozenPolicy, HeadroomConfig, command_line, diffusion_policy, parse_tasks
+    from experiments.grid import FrozenPolicy, parse_tasks
+    from experiments.headroom import HeadroomConfig, command_line, diffusion_policy
 
     assert parse_tasks("libero_spatial:0-2,libero_object:0,2") == {"libero_spatial": [0, 1, 2], "libero_object": [0, 2]}
     policy = FrozenPolicy.parse("no-recovery=scripted,recover=false,noise=0.01")
