@@ -79,7 +79,7 @@ HISTORY_LENGTH = 20
 #: Hidden layer sizes of the actor and of the critic (CleanRL's 2 x 256 for vector observations).
 HIDDEN_SIZES: tuple[int, ...] = (256, 256)
 
-#: The fixed agentic policies by name (`agentic_exec.method.policies.make_policy`); anything else
+#: The fixed agentic policies by name (`agentic_exec.method.by_name.make_policy`); anything else
 #: a supervisor is given is the path of a learned checkpoint. The oracle is a diagnostic on
 #: privileged simulator facts (docs/oracle.md).
 ALWAYS_EXECUTE, THRESHOLD, ORACLE = "always-execute", "threshold", "oracle"

@@ -114,7 +114,8 @@ def in_process(policy: str, decisions: int, warmup: int) -> list[float]:
     """The same decisions through SupervisionSession.step in this process: the method's own cost."""
     import torch
 
-    from agentic_exec.method.policies import PolicyHolder, make_policy
+    from agentic_exec.method.by_name import make_policy
+    from agentic_exec.method.policies import PolicyHolder
     from agentic_exec.method.session import EpisodeInfo, SessionConfig, SupervisionSession
     from services.supervisor.servicer import step_from_proto
 

@@ -34,9 +34,6 @@ from agentic_exec.config import Config
 from agentic_exec.contract import (
     ALWAYS_EXECUTE,
     N_MODES,
-    ORACLE,
-    ORACLE_PUSH,
-    POLICY_NAMES,
     ROW_ACTION,
     ROW_DIM,
     ROW_Q_GLOBAL,
@@ -277,25 +274,7 @@ class LearnedPolicy(AgenticPolicy):
         return {**super().describe(), "source": self.source, **self.meta.to_dict()}
 
 
-# --- factory and holder ---------------------------------------------------------------------------
-
-
-def make_policy(spec: str, *, threshold: ThresholdConfig | None = None, **expect) -> AgenticPolicy:
-    """ "always-execute", "threshold" (with `threshold`'s constants), "oracle" (a diagnostic on
-    privileged facts) or the path of a learned checkpoint (checked against `expect`: obs_dim,
-    decision_interval, history_length). Raises ValueError naming the known policies for anything
-    else, CheckpointError for a bad file."""
-    if spec == ALWAYS_EXECUTE:
-        return AlwaysExecutePolicy()
-    if spec == THRESHOLD:
-        return ThresholdPolicy(threshold)
-    if spec in (ORACLE, ORACLE_PUSH):
-        from agentic_exec.method.oracle import OracleConfig, OraclePolicy  # imported here: it builds on this module
-
-        return OraclePolicy(OracleConfig(after_push=spec == ORACLE_PUSH))
-    if Path(spec).is_file():
-        return LearnedPolicy.load_checkpoint(spec, **expect)
-    raise ValueError(f"unknown policy {spec!r}: use one of {', '.join(POLICY_NAMES)} or a checkpoint file path")
+# --- holder ---------------------------------------------------------------------------
 
 
 def _rank(policy: AgenticPolicy) -> tuple[int, int]:

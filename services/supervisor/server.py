@@ -16,7 +16,8 @@ from typing import Any
 import grpc
 from grpc_health.v1 import health
 
-from agentic_exec.method.policies import PolicyHolder, make_policy
+from agentic_exec.method.by_name import make_policy
+from agentic_exec.method.policies import PolicyHolder
 from agentic_exec.v1 import supervisor_pb2_grpc
 from services.grpc_serving import (
     GrpcSecurity,

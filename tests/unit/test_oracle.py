@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from agentic_exec.contract import ExecutionMode, OracleFacts
+from agentic_exec.method.by_name import make_policy
 from agentic_exec.method.oracle import OracleConfig, OraclePolicy
-from agentic_exec.method.policies import PolicyHolder, make_policy
+from agentic_exec.method.policies import PolicyHolder
 from agentic_exec.method.session import EpisodeInfo, SessionConfig, SessionError, StepRecord, SupervisionSession
 from agentic_exec.v1 import supervisor_pb2
 from services.supervisor.servicer import step_from_proto

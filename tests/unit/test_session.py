@@ -12,6 +12,7 @@ import safetensors.torch
 import torch
 
 from agentic_exec.contract import ExecutionMode
+from agentic_exec.method.by_name import make_policy
 from agentic_exec.method.network import ROW_DIM, CheckpointError, NetworkConfig, load_checkpoint
 from agentic_exec.method.policies import (
     AgenticPolicy,
@@ -20,7 +21,6 @@ from agentic_exec.method.policies import (
     PolicyHolder,
     ThresholdConfig,
     ThresholdPolicy,
-    make_policy,
 )
 from agentic_exec.method.references import ReferenceLibrary, Trajectory
 from agentic_exec.method.session import EpisodeInfo, SessionConfig, SessionError, StepRecord, SupervisionSession
