@@ -64,6 +64,7 @@ def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
     from agentic_exec.method.quality import QualityConfig
     from agentic_exec.method.references import ReferenceLibrary
     from services.action_server.client import ActionClient
+    from services.action_server.metadata import metadata_from_proto
     from services.local import local_services
 
     base = cfg.rollout.replace(save_episodes=True)  # the libraries are built from the episode files
@@ -73,7 +74,7 @@ def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
     with services as endpoints:
         target = endpoints.policy_server
         with ActionClient(target, timeout_s=base.call_timeout_s) as client:
-            meta = client.metadata()
+            meta = metadata_from_proto(client.metadata())
         attempted = dict.fromkeys(base.tasks, 0)
         found = dict.fromkeys(base.tasks, 0)
         round_index = 0
