@@ -12,6 +12,7 @@ the run directory, from the stored episodes alone:
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -34,6 +35,8 @@ def command_line(cfg: EvalConfig) -> str:
     for name in ("settings", "supervisors"):
         if getattr(cfg, name) != getattr(defaults, name):
             parts.append(f"--{name} " + ",".join(getattr(cfg, name)))
+    if cfg.recovery:
+        parts.append(f"--recovery '{json.dumps(cfg.recovery)}'")
     if cfg.references_dir:
         parts.append(f"--references {cfg.references_dir}")
     parts += [f"--training {spec}" for spec in cfg.training]

@@ -147,6 +147,20 @@ def test_eval_options_select_suites_tasks_and_supervisors(tmp_path):
     )
 
 
+def test_the_reports_command_line_gives_the_same_evaluation_back(tmp_path):
+    import shlex
+
+    from experiments.eval_report import command_line
+
+    argv = ["--frozen", "dp=diffusion,checkpoint=policies/suite,threads=1", "--suites", "libero_object"]
+    argv += ["--tasks", "0-2", "--episodes", "20", "--settings", "disturbance", "--supervisors", "oracle-push"]
+    argv += ["--recovery", '{"gripper": "as-before"}', "--workers", "2", "--run-dir", str(tmp_path / "run")]
+    cfg = _eval(*argv)
+    line = command_line(cfg)
+    assert '--recovery \'{"gripper": "as-before"}\'' in line
+    assert _eval(*shlex.split(line)[2:]) == cfg
+
+
 @pytest.mark.parametrize(
     ("argv", "says"),
     [
