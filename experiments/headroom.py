@@ -28,9 +28,9 @@ from agentic_exec.config import Config
 from agentic_exec.contract import DEFAULT_SUPERVISORS, POLICY_NAMES
 from experiments.grid import (
     SETTINGS,
+    WALL_FILE,
     EvalConfig,
     FrozenPolicy,
-    add_wall_time,
     format_tasks,
     load_episodes,
     parse_tasks,
@@ -123,11 +123,11 @@ def run_headroom(cfg: HeadroomConfig, progress: bool = True) -> dict:
 
     cfg.run_dir.mkdir(parents=True, exist_ok=True)
     (cfg.run_dir / "headroom_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
-    t0 = time.perf_counter()
     grid = eval_config(cfg)
     run_eval(grid, progress=progress)
-    # Wall time over every invocation on this run directory, so a resumed run reports its whole cost.
-    spent = add_wall_time(cfg.run_dir / "headroom_wall_s.txt", time.perf_counter() - t0)
+    # The grid's wall time over every invocation on this run directory, eval's or headroom's, so a
+    # resumed run (or a report of an eval run's episodes) states the whole cost.
+    spent = float((cfg.run_dir / WALL_FILE).read_text())
     summary = summarize(cfg, load_episodes(grid), spent)
     write_report(cfg, summary)
     return summary
