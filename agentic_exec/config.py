@@ -21,6 +21,14 @@ from typing import Any, Self
 from pydantic import BaseModel, ConfigDict, model_validator
 
 
+def setting_changes(before: Mapping[str, Any], now: Mapping[str, Any], free: tuple[str, ...] = ()) -> str:
+    """ "name: old then, new now" for every setting outside `free` whose value differs between two
+    settings dicts (a key missing on one side counts as None), comma-separated; "" when none do.
+    What a resumed run names when it refuses to continue a run of other settings."""
+    changed = sorted(k for k in {*before, *now} if k not in free and before.get(k) != now.get(k))
+    return ", ".join(f"{k}: {before.get(k)!r} then, {now.get(k)!r} now" for k in changed)
+
+
 class Config(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True, validate_default=True)
 

@@ -30,7 +30,7 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from agentic_exec.config import Config
+from agentic_exec.config import Config, setting_changes
 from agentic_exec.contract import ALWAYS_EXECUTE, HIDDEN_SIZES, THRESHOLD
 from agentic_exec.logs import NOTICE
 from agentic_exec.method.rewards import TimeoutRule
@@ -408,9 +408,8 @@ def _check_resumable(run, cfg: TrainConfig) -> bool:
     # a setting newer than the interrupted part's code is fine at its default, which that code had
     defaults = TrainConfig().model_dump(mode="json")
     before = {**{k: v for k, v in defaults.items() if k not in before}, **before}
-    changed = sorted(k for k in {*before, *now} if k not in RESUME_FREE and before.get(k) != now.get(k))
-    if changed:
-        detail = ", ".join(f"{k}: {before.get(k)!r} then, {now.get(k)!r} now" for k in changed)
+    detail = setting_changes(before, now, RESUME_FREE)
+    if detail:
         raise ValueError(
             f"{run.path} holds a train run with other settings ({detail}): run it with those settings to resume "
             "it, or choose another --run-dir"

@@ -252,8 +252,12 @@ def run_jobs(worker_id: int, target: str, jobs, cfg: RolloutConfig, emit, superv
                         )
                     )
                     env_task = spec.task_index
-                    policy = {"backend": meta.backend, "name": meta.policy_name, "version": meta.version}
-                    policy["description"] = meta.description
+                    policy = {
+                        "backend": meta.backend,
+                        "name": meta.policy_name,
+                        "version": meta.version,
+                        "description": meta.description,
+                    }
                     emit("startup", {"worker": worker_id, "connect_s": connect_s, "policy": policy, **env.timings})
                 record = run_surviving(
                     lambda spec=spec, env=env: run_episode(

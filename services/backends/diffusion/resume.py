@@ -15,8 +15,9 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
+
+from agentic_exec.config import setting_changes
 
 #: The file in --out that holds an unfinished run's state.
 RESUME_FILE = "resume.pt"
@@ -39,11 +40,6 @@ class TrainingState:
     rng: dict
     torch_rng: torch.Tensor
     settings: dict
-
-
-def decisive(settings: dict) -> dict:
-    """The settings an interrupted run must be resumed with."""
-    return {k: v for k, v in settings.items() if k not in FREE_SETTINGS}
 
 
 def save_state(out: Path, state: TrainingState) -> None:
@@ -76,9 +72,8 @@ def load_state(out: Path, settings: dict) -> TrainingState | None:
     except Exception as e:  # a truncated or foreign file: say which and how to go on
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise ResumeError(f"{path}: not a readable resume file ({first}); delete it or pass --no-resume") from e
-    changed = sorted(k for k in {*decisive(saved), *decisive(settings)} if saved.get(k) != settings.get(k))
-    if changed:
-        detail = ", ".join(f"{k}: {saved.get(k)!r} then, {settings.get(k)!r} now" for k in changed)
+    detail = setting_changes(saved, settings, FREE_SETTINGS)
+    if detail:
         raise ResumeError(
             f"{out} holds a training interrupted at step {payload['step']} with other settings ({detail}): "
             "run it again with those settings to resume it, --no-resume to start over, or another --out"
@@ -93,14 +88,6 @@ def load_state(out: Path, settings: dict) -> TrainingState | None:
         torch_rng=payload["torch_rng"],
         settings=saved,
     )
-
-
-def generator_state(rng: np.random.Generator) -> dict:
-    return rng.bit_generator.state
-
-
-def restore_generator(rng: np.random.Generator, state: dict) -> None:
-    rng.bit_generator.state = state
 
 
 def kept_losses(log_path: Path, step: int) -> list[float]:

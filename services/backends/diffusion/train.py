@@ -35,10 +35,8 @@ from services.backends.diffusion.policy import DiffusionPolicy, MinMaxNormalizer
 from services.backends.diffusion.resume import (
     RESUME_FILE,
     TrainingState,
-    generator_state,
     kept_losses,
     load_state,
-    restore_generator,
     save_state,
 )
 from services.backends.diffusion.settings import DiffusionConfig, TrainPolicyConfig
@@ -189,6 +187,7 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
     ema = EMAModel(
         network.parameters(), decay=0.9999, use_ema_warmup=True, inv_gamma=1.0, power=cfg.ema_power, foreach=True
     )
+    settings = cfg.to_dict()
     notes = {
         "demos": [str(path) for path in files],
         "demonstrations": sum(len(one.demos) for one in sets),
@@ -196,17 +195,16 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
         # a policy of one task serves that task; a task-conditioned one those of config.tasks
         "task_id": tasks[0][0] or None if len(tasks) == 1 else None,
         "problem_info": sets[0].attrs.get("problem_info") if len(tasks) == 1 else None,
-        "train": cfg.to_dict(),
+        "train": settings,
     }
     cfg.out.mkdir(parents=True, exist_ok=True)
-    settings = cfg.to_dict()
     state = load_state(cfg.out, settings) if cfg.resume else None
     step, spent = 0, 0.0  # steps done and training seconds spent before this process
     if state is not None:
         network.load_state_dict(state.network)
         optimizer.load_state_dict(state.optimizer)
         ema.load_state_dict(state.ema)
-        restore_generator(rng, state.rng)
+        rng.bit_generator.state = state.rng
         torch.set_rng_state(state.torch_rng)
         step, spent = state.step, state.elapsed_s
         log.info("resuming %s at step %d of %d (%.0f s trained)", cfg.out, step, cfg.steps, spent, extra=NOTICE)
@@ -229,7 +227,7 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
             log_file.flush()
             raw = TrainingState(
                 done, trained_s(), network.state_dict(), optimizer.state_dict(), ema.state_dict(),
-                generator_state(rng), torch.get_rng_state(), settings,
+                rng.bit_generator.state, torch.get_rng_state(), settings,
             )  # fmt: skip
             save_state(cfg.out, raw)
 
