@@ -1,4 +1,4 @@
-"""The layering the README draws, as a test: every import of every module of the project (at
+"""The layering docs/architecture.md draws, as a test: every import of every module of the project (at
 the top of a file or inside a function) points down the layers, never up or across, and no
 import cycle runs through two packages (directories), however far round. Modules of one package
 may import each other in a loop (a lazy import inside a function breaks it at run time); a loop
