@@ -267,8 +267,9 @@ def run_episode(
                 fact_rows.append(facts.to_row() if facts is not None else _NO_FACTS)
             if not send_facts:
                 facts = None
+            step = env.step_count - 1
             directive = stream.step(
-                env.step_count - 1, obs.state, action, info["contact"], in_recovery, critic, oracle=facts
+                step, obs.state, action, info["contact"], in_recovery, critic, oracle=facts, pushed=disturbed
             )
             if directive is None or directive.mode is ExecutionMode.EXECUTE:
                 continue

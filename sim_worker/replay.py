@@ -59,11 +59,20 @@ def replay_steps(
     Raises ReplayMismatch where the replayed q scores of a live decision differ from the recorded
     ones, or when a live decision is not replayed."""
     proprio, actions, contact, recovery = arrays["proprio"], arrays["actions"], arrays["contact"], arrays["recovery"]
+    # a push is the one thing outside recovery that replaces the policy's action in these episodes
+    commanded = arrays.get("policy_actions", actions)
+    pushed = np.any(commanded != actions, axis=1) & ~recovery.astype(bool)
     taught = {d["nominal_step"]: d for d in row["decisions"]}
     for t in range(records_sent(row)):
         privileged = critic[t] if critic is not None else None
         record = StepRecord(
-            t, proprio[t + 1], reported_action(actions[t]), bool(contact[t]), bool(recovery[t]), privileged
+            t,
+            proprio[t + 1],
+            reported_action(actions[t]),
+            bool(contact[t]),
+            bool(recovery[t]),
+            privileged,
+            pushed=bool(pushed[t]),
         )
         decision = session.step(record)
         live = taught.pop(decision.nominal_step, None) if decision is not None else None

@@ -186,18 +186,21 @@ class EpisodeStream:
         recovery: bool,
         privileged=None,
         oracle: OracleFacts | None = None,
+        pushed: bool = False,
     ) -> Directive | None:
         """Record one step; after every K-th nominal step, send the records held since the last
         decision and wait for and return its Directive.
         `privileged` (the critic's vector, training only) is sent with nominal steps that end a
         decision interval and, as the final state, with every step (the supervisor keeps the last).
-        `oracle` (the oracle supervisor's facts, a diagnostic) goes with the record when given."""
+        `oracle` (the oracle supervisor's facts, a diagnostic) goes with the record when given.
+        `pushed`: the disturbance replaced the policy's action at this step."""
         record = supervisor_pb2.StepRecord(
             step=step,
             proprio=encode_tensor(np.asarray(proprio, dtype=np.float32)),
             action=encode_tensor(reported_action(action)),
             contact=bool(contact),
             recovery=bool(recovery),
+            pushed=bool(pushed),
         )
         if privileged is not None:
             record.privileged.CopyFrom(encode_tensor(np.asarray(privileged, dtype=np.float32)))

@@ -142,11 +142,13 @@ class _SessionStream:
     def __init__(self, session):
         self.session = session
 
-    def step(self, step, proprio, action, contact, recovery, privileged=None, oracle=None):
+    def step(self, step, proprio, action, contact, recovery, privileged=None, oracle=None, pushed=False):
         from agentic_exec.method.session import StepRecord
         from sim_worker.supervision import Directive, reported_action
 
-        record = StepRecord(step, np.asarray(proprio), reported_action(action), bool(contact), bool(recovery))
+        record = StepRecord(
+            step, np.asarray(proprio), reported_action(action), bool(contact), bool(recovery), pushed=bool(pushed)
+        )
         d = self.session.step(record)
         if d is None:
             return None

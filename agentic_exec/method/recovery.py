@@ -6,6 +6,11 @@
   takes the oldest step of the N, the one nearest to before contact began; "none" returns None
   so the caller chooses. The returned target says which happened (`fallback`).
 - RESET and EXECUTE have no target.
+- With `RecoveryConfig.skip_pushed`, a horizon that holds pushed steps (StepRecord.pushed: the
+  disturbance replaced the frozen policy's action) offers only the steps before the first of them:
+  the steps the push drove and those the policy took from where it was left are all near the
+  displaced pose, and their q_agg need not be low. When the horizon starts inside or after the
+  push, its unpushed steps are the candidates (all of them when every step is pushed).
 - The gripper during the rollback: open (`RecoveryConfig.gripper = "open"`, the paper's), or
   "as-before": commanded as the policy commanded it at the target step, so an object held there
   is still held when the policy takes over again.
@@ -27,13 +32,14 @@ from agentic_exec.contract import ExecutionMode, Pose
 @dataclass(frozen=True)
 class HistoryEntry:
     """One nominal step as recovery sees it: the pose it reached, its q_agg, its contact flag and
-    the gripper command executed at it (-1 open, +1 closed)."""
+    the gripper command executed at it (-1 open, +1 closed), and whether a push drove it."""
 
     step: int
     pose: Pose
     q_agg: float
     contact: bool
     gripper: float = -1.0
+    pushed: bool = False
 
 
 class RecoveryConfig(Config):
@@ -47,6 +53,8 @@ class RecoveryConfig(Config):
     """When no step of the N is contact-free: "oldest" (the oldest step) or "none" (no target)."""
     gripper: str = "open"
     """The gripper during a rollback: "open" (the paper's) or "as-before" (as commanded at the target step)."""
+    skip_pushed: bool = False
+    """Targets come from before the push when the horizon holds pushed steps (off: the paper's rule)."""
 
     def check(self) -> list[str]:
         problems = []
@@ -82,8 +90,11 @@ class NominalHistory:
             raise ValueError(f"capacity={capacity} must be >= 1")
         self._entries: deque[HistoryEntry] = deque(maxlen=capacity)
 
-    def append(self, step: int, eef_pos, eef_quat, q_agg: float, contact: bool, gripper: float = -1.0) -> None:
-        entry = HistoryEntry(int(step), Pose.of(eef_pos, eef_quat), float(q_agg), bool(contact), float(gripper))
+    def append(
+        self, step: int, eef_pos, eef_quat, q_agg: float, contact: bool, gripper: float = -1.0, pushed: bool = False
+    ) -> None:
+        pose = Pose.of(eef_pos, eef_quat)
+        entry = HistoryEntry(int(step), pose, float(q_agg), bool(contact), float(gripper), bool(pushed))
         self._entries.append(entry)
 
     def clear(self) -> None:
@@ -103,16 +114,26 @@ def _best(entries: list[HistoryEntry]) -> HistoryEntry:
     return max(reversed(entries), key=lambda e: e.q_agg)
 
 
+def _before_push(entries: list[HistoryEntry]) -> list[HistoryEntry]:
+    """The entries before the first pushed one; when there are none before it, the unpushed ones;
+    when every entry is pushed (a push longer than the horizon), all of them."""
+    first = next((i for i, e in enumerate(entries) if e.pushed), None)
+    if first is None:
+        return entries
+    return entries[:first] or [e for e in entries if not e.pushed] or entries
+
+
 def select_target(history: NominalHistory, mode: ExecutionMode, config: RecoveryConfig) -> RecoveryTarget | None:
     """The rollback target for `mode`, or None (EXECUTE, RESET, empty history, or REPAIR with
     no contact-free step under repair_fallback="none")."""
     mode = ExecutionMode(mode)
     target = None
+    window = _before_push if config.skip_pushed else list
     if mode == ExecutionMode.RETRY:
-        entries = history.last(config.retry_horizon)
+        entries = window(history.last(config.retry_horizon))
         target = RecoveryTarget(mode, _best(entries)) if entries else None
     elif mode == ExecutionMode.REPAIR:
-        entries = history.last(config.repair_horizon)
+        entries = window(history.last(config.repair_horizon))
         free = [e for e in entries if not e.contact]
         if free:
             target = RecoveryTarget(mode, _best(free))

@@ -106,6 +106,8 @@ class StepRecord:
     contact: bool = False
     recovery: bool = False
     privileged: np.ndarray | None = None
+    #: The disturbance replaced the frozen policy's action at this step (StepRecord.pushed).
+    pushed: bool = False
     #: The simulator's facts, for the oracle supervisor only (a diagnostic).
     oracle: OracleFacts | None = None
 
@@ -250,7 +252,7 @@ class SupervisionSession:
                 return None  # recovery steps are not execution history (docs/method.md#recovery)
             pos, quat = proprio[STATE["eef_pos"]], proprio[STATE["eef_quat_xyzw"]]
             sample = self.monitor.update(pos, quat, proprio[STATE["gripper_qpos"]], action)
-            self.history.append(record.step, pos, quat, sample.q_agg, record.contact, float(action[6]))
+            self.history.append(record.step, pos, quat, sample.q_agg, record.contact, float(action[6]), record.pushed)
             row = self._rows[self._head]
             row[ROW_PROPRIO], row[ROW_ACTION] = proprio, action
             row[ROW_Q_LOCAL], row[ROW_Q_GLOBAL] = sample.q_local, sample.q_global

@@ -25,15 +25,15 @@ _sym_db = _symbol_database.Default()
 from agentic_exec.v1 import tensor_pb2 as agentic__exec_dot_v1_dot_tensor__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n agentic_exec/v1/supervisor.proto\x12\x0f\x61gentic_exec.v1\x1a\x1c\x61gentic_exec/v1/tensor.proto\"\xcf\x01\n\rWorkerMessage\x12.\n\x05start\x18\x01 \x01(\x0b\x32\x1d.agentic_exec.v1.EpisodeStartH\x00\x12+\n\x04step\x18\x02 \x01(\x0b\x32\x1b.agentic_exec.v1.StepRecordH\x00\x12*\n\x03\x65nd\x18\x03 \x01(\x0b\x32\x1b.agentic_exec.v1.EpisodeEndH\x00\x12-\n\x05steps\x18\x04 \x01(\x0b\x32\x1c.agentic_exec.v1.StepRecordsH\x00\x42\x06\n\x04kind\";\n\x0bStepRecords\x12,\n\x07records\x18\x01 \x03(\x0b\x32\x1b.agentic_exec.v1.StepRecord\"\x91\x01\n\x0c\x45pisodeStart\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x0f\n\x07task_id\x18\x02 \x01(\t\x12\x18\n\x10low_level_policy\x18\x03 \x01(\t\x12\x0f\n\x07\x65xplore\x18\x04 \x01(\x08\x12\x0c\n\x04seed\x18\x05 \x01(\x04\x12\x11\n\tworker_id\x18\x06 \x01(\t\x12\x10\n\x08sequence\x18\x07 \x01(\x04\"\xeb\x01\n\nStepRecord\x12\x0c\n\x04step\x18\x01 \x01(\x05\x12(\n\x07proprio\x18\x02 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\'\n\x06\x61\x63tion\x18\x03 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\x0f\n\x07\x63ontact\x18\x04 \x01(\x08\x12\x10\n\x08recovery\x18\x05 \x01(\x08\x12+\n\nprivileged\x18\x06 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12,\n\x06oracle\x18\x07 \x01(\x0b\x32\x1c.agentic_exec.v1.OracleFacts\"\x98\x02\n\x0bOracleFacts\x12\x0f\n\x07holding\x18\x01 \x01(\x08\x12\x14\n\x0c\x63losed_empty\x18\x02 \x01(\x08\x12\x0e\n\x06misses\x18\x03 \x01(\x05\x12\r\n\x05\x64rops\x18\x04 \x01(\x05\x12\x0e\n\x06\x66\x61llen\x18\x05 \x01(\x08\x12\x15\n\rcontact_steps\x18\x06 \x01(\x05\x12\x13\n\x0bstill_steps\x18\x07 \x01(\x05\x12\x10\n\x08progress\x18\x08 \x01(\x05\x12\x10\n\x08subgoals\x18\t \x01(\x05\x12\x11\n\tmisplaced\x18\n \x01(\x05\x12\x16\n\x0eobstacle_steps\x18\x0c \x01(\x05\x12\x17\n\x0f\x64isturbed_steps\x18\r \x01(\x05\x12\x11\n\tdisturbed\x18\x0e \x01(\x08J\x04\x08\x0b\x10\x0cR\x06pushes\"-\n\nEpisodeEnd\x12\x0f\n\x07success\x18\x01 \x01(\x08\x12\x0e\n\x06reason\x18\x02 \x01(\t\"\xa5\x03\n\tDirective\x12\x14\n\x0cnominal_step\x18\x01 \x01(\x05\x12\x0c\n\x04step\x18\x02 \x01(\x05\x12,\n\x04mode\x18\x03 \x01(\x0e\x32\x1e.agentic_exec.v1.ExecutionMode\x12+\n\ntarget_pos\x18\x04 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12,\n\x0btarget_quat\x18\x05 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\x17\n\x0ftarget_fallback\x18\x06 \x01(\x08\x12\x0f\n\x07q_local\x18\x07 \x01(\x02\x12\x10\n\x08q_global\x18\x08 \x01(\x02\x12\x16\n\x0epolicy_version\x18\t \x01(\x03\x12\x12\n\ngeneration\x18\r \x01(\x03\x12\x32\n\x11\x61\x63tor_observation\x18\n \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\x10\n\x08log_prob\x18\x0b \x01(\x02\x12\r\n\x05value\x18\x0c \x01(\x02\x12\x1b\n\x0etarget_gripper\x18\x0e \x01(\x02H\x00\x88\x01\x01\x42\x11\n\x0f_target_gripper\"\x12\n\x10GetConfigRequest\"\x97\x01\n\x10SupervisorConfig\x12\x19\n\x11\x64\x65\x63ision_interval\x18\x01 \x01(\x05\x12\x16\n\x0ehistory_length\x18\x02 \x01(\x05\x12\x0e\n\x06policy\x18\x03 \x01(\t\x12\x16\n\x0epolicy_version\x18\x04 \x01(\x03\x12\x12\n\ngeneration\x18\x05 \x01(\x03\x12\x14\n\x0coracle_facts\x18\x06 \x01(\x08*>\n\rExecutionMode\x12\x0b\n\x07\x45XECUTE\x10\x00\x12\t\n\x05RETRY\x10\x01\x12\n\n\x06REPAIR\x10\x02\x12\t\n\x05RESET\x10\x03\x32\xac\x01\n\nSupervisor\x12K\n\tSupervise\x12\x1e.agentic_exec.v1.WorkerMessage\x1a\x1a.agentic_exec.v1.Directive(\x01\x30\x01\x12Q\n\tGetConfig\x12!.agentic_exec.v1.GetConfigRequest\x1a!.agentic_exec.v1.SupervisorConfigb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n agentic_exec/v1/supervisor.proto\x12\x0f\x61gentic_exec.v1\x1a\x1c\x61gentic_exec/v1/tensor.proto\"\xcf\x01\n\rWorkerMessage\x12.\n\x05start\x18\x01 \x01(\x0b\x32\x1d.agentic_exec.v1.EpisodeStartH\x00\x12+\n\x04step\x18\x02 \x01(\x0b\x32\x1b.agentic_exec.v1.StepRecordH\x00\x12*\n\x03\x65nd\x18\x03 \x01(\x0b\x32\x1b.agentic_exec.v1.EpisodeEndH\x00\x12-\n\x05steps\x18\x04 \x01(\x0b\x32\x1c.agentic_exec.v1.StepRecordsH\x00\x42\x06\n\x04kind\";\n\x0bStepRecords\x12,\n\x07records\x18\x01 \x03(\x0b\x32\x1b.agentic_exec.v1.StepRecord\"\x91\x01\n\x0c\x45pisodeStart\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x0f\n\x07task_id\x18\x02 \x01(\t\x12\x18\n\x10low_level_policy\x18\x03 \x01(\t\x12\x0f\n\x07\x65xplore\x18\x04 \x01(\x08\x12\x0c\n\x04seed\x18\x05 \x01(\x04\x12\x11\n\tworker_id\x18\x06 \x01(\t\x12\x10\n\x08sequence\x18\x07 \x01(\x04\"\xfb\x01\n\nStepRecord\x12\x0c\n\x04step\x18\x01 \x01(\x05\x12(\n\x07proprio\x18\x02 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\'\n\x06\x61\x63tion\x18\x03 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\x0f\n\x07\x63ontact\x18\x04 \x01(\x08\x12\x10\n\x08recovery\x18\x05 \x01(\x08\x12+\n\nprivileged\x18\x06 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12,\n\x06oracle\x18\x07 \x01(\x0b\x32\x1c.agentic_exec.v1.OracleFacts\x12\x0e\n\x06pushed\x18\x08 \x01(\x08\"\x98\x02\n\x0bOracleFacts\x12\x0f\n\x07holding\x18\x01 \x01(\x08\x12\x14\n\x0c\x63losed_empty\x18\x02 \x01(\x08\x12\x0e\n\x06misses\x18\x03 \x01(\x05\x12\r\n\x05\x64rops\x18\x04 \x01(\x05\x12\x0e\n\x06\x66\x61llen\x18\x05 \x01(\x08\x12\x15\n\rcontact_steps\x18\x06 \x01(\x05\x12\x13\n\x0bstill_steps\x18\x07 \x01(\x05\x12\x10\n\x08progress\x18\x08 \x01(\x05\x12\x10\n\x08subgoals\x18\t \x01(\x05\x12\x11\n\tmisplaced\x18\n \x01(\x05\x12\x16\n\x0eobstacle_steps\x18\x0c \x01(\x05\x12\x17\n\x0f\x64isturbed_steps\x18\r \x01(\x05\x12\x11\n\tdisturbed\x18\x0e \x01(\x08J\x04\x08\x0b\x10\x0cR\x06pushes\"-\n\nEpisodeEnd\x12\x0f\n\x07success\x18\x01 \x01(\x08\x12\x0e\n\x06reason\x18\x02 \x01(\t\"\xa5\x03\n\tDirective\x12\x14\n\x0cnominal_step\x18\x01 \x01(\x05\x12\x0c\n\x04step\x18\x02 \x01(\x05\x12,\n\x04mode\x18\x03 \x01(\x0e\x32\x1e.agentic_exec.v1.ExecutionMode\x12+\n\ntarget_pos\x18\x04 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12,\n\x0btarget_quat\x18\x05 \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\x17\n\x0ftarget_fallback\x18\x06 \x01(\x08\x12\x0f\n\x07q_local\x18\x07 \x01(\x02\x12\x10\n\x08q_global\x18\x08 \x01(\x02\x12\x16\n\x0epolicy_version\x18\t \x01(\x03\x12\x12\n\ngeneration\x18\r \x01(\x03\x12\x32\n\x11\x61\x63tor_observation\x18\n \x01(\x0b\x32\x17.agentic_exec.v1.Tensor\x12\x10\n\x08log_prob\x18\x0b \x01(\x02\x12\r\n\x05value\x18\x0c \x01(\x02\x12\x1b\n\x0etarget_gripper\x18\x0e \x01(\x02H\x00\x88\x01\x01\x42\x11\n\x0f_target_gripper\"\x12\n\x10GetConfigRequest\"\x97\x01\n\x10SupervisorConfig\x12\x19\n\x11\x64\x65\x63ision_interval\x18\x01 \x01(\x05\x12\x16\n\x0ehistory_length\x18\x02 \x01(\x05\x12\x0e\n\x06policy\x18\x03 \x01(\t\x12\x16\n\x0epolicy_version\x18\x04 \x01(\x03\x12\x12\n\ngeneration\x18\x05 \x01(\x03\x12\x14\n\x0coracle_facts\x18\x06 \x01(\x08*>\n\rExecutionMode\x12\x0b\n\x07\x45XECUTE\x10\x00\x12\t\n\x05RETRY\x10\x01\x12\n\n\x06REPAIR\x10\x02\x12\t\n\x05RESET\x10\x03\x32\xac\x01\n\nSupervisor\x12K\n\tSupervise\x12\x1e.agentic_exec.v1.WorkerMessage\x1a\x1a.agentic_exec.v1.Directive(\x01\x30\x01\x12Q\n\tGetConfig\x12!.agentic_exec.v1.GetConfigRequest\x1a!.agentic_exec.v1.SupervisorConfigb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'agentic_exec.v1.supervisor_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_EXECUTIONMODE']._serialized_start=1668
-  _globals['_EXECUTIONMODE']._serialized_end=1730
+  _globals['_EXECUTIONMODE']._serialized_start=1684
+  _globals['_EXECUTIONMODE']._serialized_end=1746
   _globals['_WORKERMESSAGE']._serialized_start=84
   _globals['_WORKERMESSAGE']._serialized_end=291
   _globals['_STEPRECORDS']._serialized_start=293
@@ -41,17 +41,17 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_EPISODESTART']._serialized_start=355
   _globals['_EPISODESTART']._serialized_end=500
   _globals['_STEPRECORD']._serialized_start=503
-  _globals['_STEPRECORD']._serialized_end=738
-  _globals['_ORACLEFACTS']._serialized_start=741
-  _globals['_ORACLEFACTS']._serialized_end=1021
-  _globals['_EPISODEEND']._serialized_start=1023
-  _globals['_EPISODEEND']._serialized_end=1068
-  _globals['_DIRECTIVE']._serialized_start=1071
-  _globals['_DIRECTIVE']._serialized_end=1492
-  _globals['_GETCONFIGREQUEST']._serialized_start=1494
-  _globals['_GETCONFIGREQUEST']._serialized_end=1512
-  _globals['_SUPERVISORCONFIG']._serialized_start=1515
-  _globals['_SUPERVISORCONFIG']._serialized_end=1666
-  _globals['_SUPERVISOR']._serialized_start=1733
-  _globals['_SUPERVISOR']._serialized_end=1905
+  _globals['_STEPRECORD']._serialized_end=754
+  _globals['_ORACLEFACTS']._serialized_start=757
+  _globals['_ORACLEFACTS']._serialized_end=1037
+  _globals['_EPISODEEND']._serialized_start=1039
+  _globals['_EPISODEEND']._serialized_end=1084
+  _globals['_DIRECTIVE']._serialized_start=1087
+  _globals['_DIRECTIVE']._serialized_end=1508
+  _globals['_GETCONFIGREQUEST']._serialized_start=1510
+  _globals['_GETCONFIGREQUEST']._serialized_end=1528
+  _globals['_SUPERVISORCONFIG']._serialized_start=1531
+  _globals['_SUPERVISORCONFIG']._serialized_end=1682
+  _globals['_SUPERVISOR']._serialized_start=1749
+  _globals['_SUPERVISOR']._serialized_end=1921
 # @@protoc_insertion_point(module_scope)

@@ -56,7 +56,7 @@ class EpisodeStart(_message.Message):
     def __init__(self, episode_id: _Optional[str] = ..., task_id: _Optional[str] = ..., low_level_policy: _Optional[str] = ..., explore: _Optional[bool] = ..., seed: _Optional[int] = ..., worker_id: _Optional[str] = ..., sequence: _Optional[int] = ...) -> None: ...
 
 class StepRecord(_message.Message):
-    __slots__ = ("step", "proprio", "action", "contact", "recovery", "privileged", "oracle")
+    __slots__ = ("step", "proprio", "action", "contact", "recovery", "privileged", "oracle", "pushed")
     STEP_FIELD_NUMBER: _ClassVar[int]
     PROPRIO_FIELD_NUMBER: _ClassVar[int]
     ACTION_FIELD_NUMBER: _ClassVar[int]
@@ -64,6 +64,7 @@ class StepRecord(_message.Message):
     RECOVERY_FIELD_NUMBER: _ClassVar[int]
     PRIVILEGED_FIELD_NUMBER: _ClassVar[int]
     ORACLE_FIELD_NUMBER: _ClassVar[int]
+    PUSHED_FIELD_NUMBER: _ClassVar[int]
     step: int
     proprio: _tensor_pb2.Tensor
     action: _tensor_pb2.Tensor
@@ -71,7 +72,8 @@ class StepRecord(_message.Message):
     recovery: bool
     privileged: _tensor_pb2.Tensor
     oracle: OracleFacts
-    def __init__(self, step: _Optional[int] = ..., proprio: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., contact: _Optional[bool] = ..., recovery: _Optional[bool] = ..., privileged: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., oracle: _Optional[_Union[OracleFacts, _Mapping]] = ...) -> None: ...
+    pushed: bool
+    def __init__(self, step: _Optional[int] = ..., proprio: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., contact: _Optional[bool] = ..., recovery: _Optional[bool] = ..., privileged: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., oracle: _Optional[_Union[OracleFacts, _Mapping]] = ..., pushed: _Optional[bool] = ...) -> None: ...
 
 class OracleFacts(_message.Message):
     __slots__ = ("holding", "closed_empty", "misses", "drops", "fallen", "contact_steps", "still_steps", "progress", "subgoals", "misplaced", "obstacle_steps", "disturbed_steps", "disturbed")

@@ -47,6 +47,7 @@ def step_from_proto(message: supervisor_pb2.StepRecord) -> StepRecord:
         action=decode_tensor(message.action, name="step.action", dtype=np.float32, shape=(ACTION_DIM,)),
         contact=message.contact,
         recovery=message.recovery,
+        pushed=message.pushed,
         privileged=privileged,
         oracle=oracle,
     )

@@ -130,11 +130,13 @@ def test_the_oracle_rolls_back_where_always_execute_lets_the_miss_stand(tmp_path
     assert all(r["failure"] for r in failed) and all(not r["failure"] for r in rows["oracle"].values() if r["success"])
 
 
-def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_it(tmp_path):
+@pytest.mark.parametrize("skip_pushed", [False, True], ids=["papers-rule", "skip-pushed"])
+def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_it(tmp_path, skip_pushed):
     """Pushed episodes under `oracle-push`: the first non-EXECUTE decision of each is a RETRY taken
     within one decision interval (5 nominal steps) of the push's end, and its target is a pose
     the arm held before the push began; with recovery gripper "as-before" the servo holds the
-    gripper command the policy gave at that step."""
+    gripper command the policy gave at that step. The same with skip_pushed, which the real
+    supervisor takes from the run's recovery settings."""
     from sim_worker.disturbance import DisturbanceConfig
     from sim_worker.run_dir import RunDir
 
@@ -142,7 +144,7 @@ def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_
         suite=TASK[0], tasks=[TASK[1]], episodes=2, workers=0, backend_options={"recover": False},
         # a push at step 55 of 220: its last step (59) is a decision step, the case that needs care
         disturbance=DisturbanceConfig(enabled=True, window=(0.25, 0.25)), supervisor="oracle-push",
-        recovery={"gripper": "as-before"}, run_dir=tmp_path / "run",
+        recovery={"gripper": "as-before", "skip_pushed": skip_pushed}, run_dir=tmp_path / "run",
     )  # fmt: skip
     run_rollout(cfg, progress=False)
     rows = [json.loads(line) for line in (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()]

@@ -35,10 +35,12 @@ class _Stream:
         self.records, self.nominal, self.ended = [], 0, None
         self.oracle_facts = getattr(link, "oracle_facts", False)
         self.facts = []
+        self.pushed = []
 
-    def step(self, step, proprio, action, contact, recovery, privileged=None, oracle=None):
+    def step(self, step, proprio, action, contact, recovery, privileged=None, oracle=None, pushed=False):
         self.records.append((step, recovery, privileged))
         self.facts.append(oracle)
+        self.pushed.append(pushed)
         if recovery:
             return None
         self.nominal += 1
@@ -163,3 +165,5 @@ def test_the_trackers_oracle_facts_reach_the_supervisor_unchanged_through_a_push
     assert all(f == OracleFacts(misses=2) for f in stream.facts)  # the tracker's facts, nothing added
     # the loop told the tracker which steps the push replaced, one call per control step
     assert [t for t, d in enumerate(env.facts.noted) if d] == [10, 11, 12, 13, 14]
+    # and the supervisor which steps were pushed, on their records
+    assert [step for (step, _, _), p in zip(stream.records, stream.pushed, strict=True) if p] == [10, 11, 12, 13, 14]

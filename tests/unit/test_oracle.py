@@ -141,6 +141,9 @@ def test_facts_survive_the_wire():
     assert step_from_proto(message).oracle == facts
     message.ClearField("oracle")
     assert step_from_proto(message).oracle is None
+    assert not step_from_proto(message).pushed
+    message.pushed = True
+    assert step_from_proto(message).pushed
 
 
 def test_failure_classification_of_the_tracker():

@@ -20,11 +20,11 @@ def axis_angle_quat(vector) -> np.ndarray:
     return np.concatenate([np.sin(angle / 2) * vector / angle, [np.cos(angle / 2)]])
 
 
-def history_from(q_aggs, contacts=None) -> NominalHistory:
+def history_from(q_aggs, contacts=None, pushed=()) -> NominalHistory:
     history = NominalHistory(30)
     contacts = contacts if contacts is not None else [False] * len(q_aggs)
     for step, (q, c) in enumerate(zip(q_aggs, contacts, strict=True)):
-        history.append(step, [0.01 * step, 0.0, 1.0], HOME, q, c)
+        history.append(step, [0.01 * step, 0.0, 1.0], HOME, q, c, pushed=step in pushed)
     return history
 
 
@@ -64,6 +64,30 @@ def test_repair_without_a_contact_free_step_falls_back_as_configured():
     target = select_target(history, ExecutionMode.REPAIR, RecoveryConfig())
     assert target.fallback and target.entry.step == 0  # the oldest step
     assert select_target(history, ExecutionMode.REPAIR, RecoveryConfig(repair_fallback="none")) is None
+
+
+def test_skip_pushed_takes_the_target_from_before_the_push():
+    q = [0.5] * 40
+    q[27] = 0.7  # the best step before the push, inside the last 15
+    q[33] = 0.99  # the push drove the arm here (steps 30-34) and its q_agg stayed high
+    q[38] = 0.95  # the policy going on from the displaced pose
+    history = history_from(q, pushed=range(30, 35))
+    skip = RecoveryConfig(skip_pushed=True)
+    assert select_target(history, ExecutionMode.RETRY, RecoveryConfig()).entry.step == 33  # the paper's rule
+    assert select_target(history, ExecutionMode.RETRY, skip).entry.step == 27
+    contacts = [False] * 40
+    contacts[27] = True
+    history = history_from(q, contacts, pushed=range(30, 35))
+    assert select_target(history, ExecutionMode.REPAIR, skip).entry.step == 29  # the best contact-free before
+
+
+def test_skip_pushed_without_a_step_before_the_push_keeps_the_unpushed_ones():
+    q = [0.5] * 20
+    q[2], q[8] = 0.9, 0.8
+    after = history_from(q, pushed=range(0, 5))  # the horizon starts in the push
+    assert select_target(after, ExecutionMode.RETRY, RecoveryConfig(skip_pushed=True)).entry.step == 8
+    every = history_from([0.5, 0.9, 0.5], pushed=range(3))
+    assert select_target(every, ExecutionMode.RETRY, RecoveryConfig(skip_pushed=True)).entry.step == 1
 
 
 def test_ties_go_to_the_most_recent_step():

@@ -174,6 +174,25 @@ def test_repair_target_is_the_best_contact_free_of_the_last_n():
     np.testing.assert_allclose(d.target.pose.pos, proprio[_best(q_agg, allowed), :3], atol=1e-6)
 
 
+def test_pushed_records_reach_the_history_and_skip_pushed_keeps_their_poses_out_of_a_retry():
+    proprio, actions = trajectory(40)
+    pushed = set(range(32, 37))
+    targets = {}
+    for skip in (False, True):
+        config = SessionConfig(recovery={"skip_pushed": skip})
+        holder = PolicyHolder(Scripted(ExecutionMode.RETRY))
+        sess = SupervisionSession(EpisodeInfo("ep", "libero_spatial/0"), config, holder)
+        for t in range(40):
+            decision = sess.step(StepRecord(t, proprio[t], actions[t], pushed=t in pushed))
+        assert [e.step for e in sess.history.last(30) if e.pushed] == sorted(pushed)
+        targets[skip] = decision.target.entry.step
+    series = np.array(list(sess.series))
+    q_agg = 0.5 * series[:, 1] + 0.5 * series[:, 2]
+    allowed = np.zeros(40, bool)
+    allowed[25:32] = True  # the last 15 nominal steps, up to the push
+    assert targets[True] == _best(q_agg, allowed) < 32
+
+
 def test_protocol_errors_are_precise_and_leave_the_session_usable():
     proprio, actions = trajectory(3)
     sess = session()
