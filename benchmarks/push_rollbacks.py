@@ -6,7 +6,8 @@ when the push began, at that decision and when the rollback ended, split by when
 (early: before step 30, while the arm is still in the air on these tasks; late: after). Prints
 medians per group and the success of each group.
 
-    .venv/bin/python benchmarks/push_rollbacks.py runs/skip-pushed-spatial/dp-suite-spatial/disturbance/oracle-push/libero_spatial
+    .venv/bin/python benchmarks/push_rollbacks.py \
+        runs/skip-pushed-spatial/dp-suite-spatial/disturbance/oracle-push/libero_spatial
 """
 
 from __future__ import annotations

@@ -129,6 +129,7 @@ class LiberoEnv(gym.Env):
         self.episode_id = ""
         self.step_count = 0
         self.init_state_index = 0
+        self._own_posture: np.ndarray | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Restore an initial state and settle. options: init_state (int), episode_id (str),
@@ -144,6 +145,7 @@ class LiberoEnv(gym.Env):
         self.episode_id = str(options.get("episode_id", f"{self.task.task_id}/{index}"))
         t0 = time.perf_counter()
         raw_obs = soft_reset(self._env, self.task.task_id, index, self._init_states[index])
+        self._own_posture = None  # the reset built a new controller with its own posture
         jitter = float(options.get("placement_jitter", 0.0))
         if jitter > 0:
             from sim_worker.placement import shift_objects
@@ -212,6 +214,20 @@ class LiberoEnv(gym.Env):
     def state_of_robot(self) -> np.ndarray:
         """The current proprioceptive state vector (no rendering, no copy of images)."""
         return _proprio(self._raw_obs)
+
+    def hold_posture(self, joints: np.ndarray | None) -> None:
+        """Make `joints` (float [7]) the arm controller's null-space target, which robosuite's
+        OSC otherwise holds at the posture it was created with at reset; None gives it that back.
+        A real arm's Cartesian impedance controller takes a null-space posture the same way."""
+        controller = self.raw.robots[0].controller
+        if joints is None:
+            if self._own_posture is not None:
+                controller.update_initial_joints(self._own_posture)
+                self._own_posture = None
+            return
+        if self._own_posture is None:
+            self._own_posture = np.array(controller.initial_joint, dtype=np.float64)
+        controller.update_initial_joints(np.asarray(joints, dtype=np.float64))
 
     def close(self):
         env, self._env = getattr(self, "_env", None), None

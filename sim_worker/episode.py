@@ -17,7 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
-from agentic_exec.contract import RECOVERY_MODE_NAMES, EndReason, ExecutionMode, OracleFacts, Pose
+from agentic_exec.contract import RECOVERY_MODE_NAMES, STATE, EndReason, ExecutionMode, OracleFacts, Pose
 from agentic_exec.observation import Observation
 from agentic_exec.policy import PolicyBackend
 from sim_worker.action_queue import ActionQueue
@@ -40,7 +40,9 @@ class EpisodeEnv(Protocol):
     privileged vector the critic sees in training (object poses, contact); `sim_state()` (needed
     only to record demonstrations) is the flattened simulator state. An env may also have
     `facts`, a `sim_worker.oracle.FactTracker` following the episode: its facts go to an oracle
-    supervisor, and it classifies how a failed episode ended (`EpisodeRecord.failure`)."""
+    supervisor, and it classifies how a failed episode ended (`EpisodeRecord.failure`). A rollback
+    that returns a joint posture needs `hold_posture(joints | None)`: make `joints` the arm
+    controller's null-space target, or with None give the controller its own back."""
 
     step_count: int
     timings: dict
@@ -228,8 +230,10 @@ def run_episode(
         from agentic_exec.demos import demo_observation
     try:
         while True:
-            servo_action = servo.next_action(_pose(obs)) if servo is not None else None
+            servo_action = servo.next_action(_pose(obs), obs.state[STATE["joint_pos"]]) if servo is not None else None
             if servo is not None and servo_action is None:
+                if servo.joints is not None:
+                    env.hold_posture(None)
                 pose = _pose(obs)
                 decisions[-1].update(
                     rollback=servo.outcome,
@@ -282,12 +286,20 @@ def run_episode(
             attempt += 1
             policy.reset(spec.episode_id, spec.task_id, attempt_seed(spec.seed, attempt))
             held = rollback_cfg if directive.gripper is None else rollback_cfg.replace(gripper=directive.gripper)
-            servo = Rollback(directive.target, held)
+            if directive.joints is not None:
+                if not hasattr(env, "hold_posture"):
+                    raise ValueError("the supervisor asks for a joint posture and this environment cannot hold one")
+                env.hold_posture(directive.joints)
+            servo = Rollback(directive.target, held, directive.joints)
     except BaseException:
         if stream is not None:
             stream.cancel()
+        if servo is not None and servo.joints is not None:
+            env.hold_posture(None)
         raise
     if servo is not None:  # the episode ended during a rollback
+        if servo.joints is not None:
+            env.hold_posture(None)
         decisions[-1].update(rollback="interrupted", rollback_steps=servo.steps)
     if stream is not None:
         stream.end(reason == EndReason.SUCCESS, reason)

@@ -2,7 +2,10 @@
 
 Translation error x gain / 0.05 m, rotation error (world-frame axis-angle of R_target R_current^T,
 as robosuite's OSC applies deltas) x gain / 0.5 rad, each scaled down as a vector (direction
-kept) to its limit; gripper -1 (open). A rollback ends when `reached` or after `max_steps`. Its
+kept) to its limit; gripper -1 (open). With a joint posture to return to, the worker makes it the
+controller's null-space target for the rollback (`LiberoEnv.hold_posture`): the servo's commands
+fix the end-effector pose, the null space the rest of the arm, and the rollback is reached only
+when every joint is within `joint_tol` too. A rollback ends when `reached` or after `max_steps`. Its
 steps are not nominal: the episode loop marks them `recovery` so the supervisor keeps them out of
 the execution history (docs/method.md, Recovery). Only the simulation worker runs this.
 """
@@ -39,9 +42,12 @@ class RollbackConfig(Config):
     """Radians per unit of rotational action."""
     gripper: float = -1.0
     """Gripper command during rollback (-1: open; the paper keeps it open)."""
+    joint_tol: float = 0.05
+    """Largest joint error (rad) for `reached` when the rollback returns a joint posture."""
 
     def check(self) -> list[str]:
-        positive = ["pos_tol", "rot_tol", "position_gain", "rotation_gain", "action_scale", "rotation_scale"]
+        positive = ["pos_tol", "rot_tol", "joint_tol", "position_gain", "rotation_gain"]
+        positive += ["action_scale", "rotation_scale"]
         problems = [f"{n}={getattr(self, n)} must be > 0" for n in positive if not getattr(self, n) > 0]
         if self.max_steps < 1:
             problems.append(f"max_steps={self.max_steps} must be >= 1")
@@ -81,16 +87,19 @@ class Rollback:
     """One rollback in progress: `next_action(pose)` gives the next command, or None once the
     target is reached (`outcome == "reached"`) or the budget is spent (`outcome == "budget"`)."""
 
-    def __init__(self, target: Pose, config: RollbackConfig | None = None):
+    def __init__(self, target: Pose, config: RollbackConfig | None = None, joints: np.ndarray | None = None):
         self.target, self.config = target, config or RollbackConfig()
+        #: The joint posture to return to as well (float [7]); None: the pose only.
+        self.joints = None if joints is None else np.asarray(joints, dtype=np.float64)
         self.steps = 0
         self.outcome: str | None = None
 
-    def next_action(self, pose: Pose) -> np.ndarray | None:
+    def next_action(self, pose: Pose, joints: np.ndarray | None = None) -> np.ndarray | None:
+        """`joints`: the arm's joint positions now, needed when the rollback returns a posture."""
         cfg = self.config
         if self.outcome is not None:
             return None
-        if reached(pose, self.target, cfg.pos_tol, cfg.rot_tol):
+        if reached(pose, self.target, cfg.pos_tol, cfg.rot_tol) and self._posture_reached(joints):
             self.outcome = "reached"
             return None
         if self.steps >= cfg.max_steps:
@@ -98,3 +107,10 @@ class Rollback:
             return None
         self.steps += 1
         return servo_action(pose, self.target, cfg)
+
+    def _posture_reached(self, joints: np.ndarray | None) -> bool:
+        if self.joints is None:
+            return True
+        if joints is None:
+            raise ValueError("this rollback returns a joint posture: next_action needs the joint positions")
+        return float(np.max(np.abs(np.asarray(joints) - self.joints))) <= self.config.joint_tol

@@ -47,6 +47,8 @@ class Directive:
     generation: int = 0
     #: Gripper command to hold during the rollback; None: RollbackConfig.gripper (open).
     gripper: float | None = None
+    #: Joint posture float [7] to return to during the rollback; None: the end-effector pose only.
+    joints: np.ndarray | None = None
 
 
 def directive_from_proto(message: supervisor_pb2.Directive) -> Directive:
@@ -65,6 +67,7 @@ def directive_from_proto(message: supervisor_pb2.Directive) -> Directive:
         message.policy_version,
         message.generation,
         _gripper(message) if message.HasField("target_gripper") else None,
+        _joints(message) if message.HasField("target_joints") else None,
     )
 
 
@@ -73,6 +76,13 @@ def _gripper(message: supervisor_pb2.Directive) -> float:
     if not -1.0 <= value <= 1.0:  # NaN fails this too
         raise SupervisorError(f"directive.target_gripper is {value}, outside [-1, 1]")
     return value
+
+
+def _joints(message: supervisor_pb2.Directive) -> np.ndarray:
+    joints = decode_tensor(message.target_joints, name="directive.target_joints", dtype=np.float32, shape=(7,))
+    if not np.all(np.isfinite(joints)):
+        raise SupervisorError(f"directive.target_joints has non-finite values: {joints.tolist()}")
+    return joints.astype(np.float64)
 
 
 class SupervisorLink:

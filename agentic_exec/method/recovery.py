@@ -14,6 +14,10 @@
 - The gripper during the rollback: open (`RecoveryConfig.gripper = "open"`, the paper's), or
   "as-before": commanded as the policy commanded it at the target step, so an object held there
   is still held when the policy takes over again.
+- The arm's posture: the servo drives the end-effector pose (`RecoveryConfig.posture = "pose"`,
+  the paper's), or with "joints" also the joint posture the arm had at the target step (a 7-joint
+  arm reaches one pose in many postures; the worker makes that posture the controller's
+  null-space target during the rollback).
 Ties in q_agg go to the most recent step (the shortest rollback).
 
 The servo that drives the arm to a target runs on the simulation worker (`sim_worker.rollback`).
@@ -25,6 +29,8 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
+
 from agentic_exec.config import Config
 from agentic_exec.contract import ExecutionMode, Pose
 
@@ -32,7 +38,8 @@ from agentic_exec.contract import ExecutionMode, Pose
 @dataclass(frozen=True)
 class HistoryEntry:
     """One nominal step as recovery sees it: the pose it reached, its q_agg, its contact flag and
-    the gripper command executed at it (-1 open, +1 closed), and whether a push drove it."""
+    the gripper command executed at it (-1 open, +1 closed), whether a push drove it, and the
+    arm's joint positions (float [7], None when not recorded)."""
 
     step: int
     pose: Pose
@@ -40,6 +47,7 @@ class HistoryEntry:
     contact: bool
     gripper: float = -1.0
     pushed: bool = False
+    joints: np.ndarray | None = None
 
 
 class RecoveryConfig(Config):
@@ -55,6 +63,8 @@ class RecoveryConfig(Config):
     """The gripper during a rollback: "open" (the paper's) or "as-before" (as commanded at the target step)."""
     skip_pushed: bool = False
     """Targets come from before the push when the horizon holds pushed steps (off: the paper's rule)."""
+    posture: str = "pose"
+    """What the rollback returns: "pose" (the end-effector's, the paper's) or "joints" (also the joint posture)."""
 
     def check(self) -> list[str]:
         problems = []
@@ -64,6 +74,8 @@ class RecoveryConfig(Config):
             problems.append(f"repair_fallback={self.repair_fallback!r} must be 'oldest' or 'none'")
         if self.gripper not in ("open", "as-before"):
             problems.append(f"gripper={self.gripper!r} must be 'open' or 'as-before'")
+        if self.posture not in ("pose", "joints"):
+            problems.append(f"posture={self.posture!r} must be 'pose' or 'joints'")
         return problems
 
 
@@ -76,6 +88,8 @@ class RecoveryTarget:
     fallback: bool = False
     #: The gripper command to hold during the rollback; None: the worker's default (open).
     gripper: float | None = None
+    #: The joint posture to return to, float [7]; None: the end-effector pose only.
+    joints: np.ndarray | None = None
 
     @property
     def pose(self) -> Pose:
@@ -91,10 +105,19 @@ class NominalHistory:
         self._entries: deque[HistoryEntry] = deque(maxlen=capacity)
 
     def append(
-        self, step: int, eef_pos, eef_quat, q_agg: float, contact: bool, gripper: float = -1.0, pushed: bool = False
+        self,
+        step: int,
+        eef_pos,
+        eef_quat,
+        q_agg: float,
+        contact: bool,
+        gripper: float = -1.0,
+        pushed: bool = False,
+        joints=None,
     ) -> None:
         pose = Pose.of(eef_pos, eef_quat)
-        entry = HistoryEntry(int(step), pose, float(q_agg), bool(contact), float(gripper), bool(pushed))
+        posture = None if joints is None else np.array(joints, dtype=np.float64)
+        entry = HistoryEntry(int(step), pose, float(q_agg), bool(contact), float(gripper), bool(pushed), posture)
         self._entries.append(entry)
 
     def clear(self) -> None:
@@ -139,10 +162,11 @@ def select_target(history: NominalHistory, mode: ExecutionMode, config: Recovery
             target = RecoveryTarget(mode, _best(free))
         elif entries and config.repair_fallback == "oldest":
             target = RecoveryTarget(mode, entries[0], fallback=True)
-    return with_gripper(target, config) if target is not None else None
+    return as_configured(target, config) if target is not None else None
 
 
-def with_gripper(target: RecoveryTarget, config: RecoveryConfig) -> RecoveryTarget:
-    """`target` with the gripper command `config.gripper` asks for during its rollback."""
+def as_configured(target: RecoveryTarget, config: RecoveryConfig) -> RecoveryTarget:
+    """`target` with the gripper command and the posture `config` asks its rollback for."""
     gripper = target.entry.gripper if config.gripper == "as-before" else None
-    return RecoveryTarget(target.mode, target.entry, target.fallback, gripper)
+    joints = target.entry.joints if config.posture == "joints" else None
+    return RecoveryTarget(target.mode, target.entry, target.fallback, gripper, joints)

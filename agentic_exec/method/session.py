@@ -252,7 +252,10 @@ class SupervisionSession:
                 return None  # recovery steps are not execution history (docs/method.md#recovery)
             pos, quat = proprio[STATE["eef_pos"]], proprio[STATE["eef_quat_xyzw"]]
             sample = self.monitor.update(pos, quat, proprio[STATE["gripper_qpos"]], action)
-            self.history.append(record.step, pos, quat, sample.q_agg, record.contact, float(action[6]), record.pushed)
+            joints = proprio[STATE["joint_pos"]]
+            self.history.append(
+                record.step, pos, quat, sample.q_agg, record.contact, float(action[6]), record.pushed, joints
+            )
             row = self._rows[self._head]
             row[ROW_PROPRIO], row[ROW_ACTION] = proprio, action
             row[ROW_Q_LOCAL], row[ROW_Q_GLOBAL] = sample.q_local, sample.q_global
@@ -287,7 +290,7 @@ class SupervisionSession:
             target = select_target(self.history, mode, self.config.recovery)
             if target is None:  # REPAIR without a contact-free step under repair_fallback="none"
                 retry = select_target(self.history, ExecutionMode.RETRY, self.config.recovery)
-                target = RecoveryTarget(mode, retry.entry, fallback=True, gripper=retry.gripper)
+                target = RecoveryTarget(mode, retry.entry, fallback=True, gripper=retry.gripper, joints=retry.joints)
         decision = Decision(
             nominal_step=self.nominal_steps,
             step=record.step,

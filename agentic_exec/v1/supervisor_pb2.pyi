@@ -114,7 +114,7 @@ class EpisodeEnd(_message.Message):
     def __init__(self, success: _Optional[bool] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class Directive(_message.Message):
-    __slots__ = ("nominal_step", "step", "mode", "target_pos", "target_quat", "target_fallback", "q_local", "q_global", "policy_version", "generation", "actor_observation", "log_prob", "value", "target_gripper")
+    __slots__ = ("nominal_step", "step", "mode", "target_pos", "target_quat", "target_fallback", "q_local", "q_global", "policy_version", "generation", "actor_observation", "log_prob", "value", "target_gripper", "target_joints")
     NOMINAL_STEP_FIELD_NUMBER: _ClassVar[int]
     STEP_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
@@ -129,6 +129,7 @@ class Directive(_message.Message):
     LOG_PROB_FIELD_NUMBER: _ClassVar[int]
     VALUE_FIELD_NUMBER: _ClassVar[int]
     TARGET_GRIPPER_FIELD_NUMBER: _ClassVar[int]
+    TARGET_JOINTS_FIELD_NUMBER: _ClassVar[int]
     nominal_step: int
     step: int
     mode: ExecutionMode
@@ -143,7 +144,8 @@ class Directive(_message.Message):
     log_prob: float
     value: float
     target_gripper: float
-    def __init__(self, nominal_step: _Optional[int] = ..., step: _Optional[int] = ..., mode: _Optional[_Union[ExecutionMode, str]] = ..., target_pos: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_quat: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_fallback: _Optional[bool] = ..., q_local: _Optional[float] = ..., q_global: _Optional[float] = ..., policy_version: _Optional[int] = ..., generation: _Optional[int] = ..., actor_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., log_prob: _Optional[float] = ..., value: _Optional[float] = ..., target_gripper: _Optional[float] = ...) -> None: ...
+    target_joints: _tensor_pb2.Tensor
+    def __init__(self, nominal_step: _Optional[int] = ..., step: _Optional[int] = ..., mode: _Optional[_Union[ExecutionMode, str]] = ..., target_pos: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_quat: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., target_fallback: _Optional[bool] = ..., q_local: _Optional[float] = ..., q_global: _Optional[float] = ..., policy_version: _Optional[int] = ..., generation: _Optional[int] = ..., actor_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., log_prob: _Optional[float] = ..., value: _Optional[float] = ..., target_gripper: _Optional[float] = ..., target_joints: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
 
 class GetConfigRequest(_message.Message):
     __slots__ = ()

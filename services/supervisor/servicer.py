@@ -73,6 +73,8 @@ def directive_from_decision(decision: Decision) -> supervisor_pb2.Directive:
         directive.target_fallback = decision.target.fallback
         if decision.target.gripper is not None:
             directive.target_gripper = decision.target.gripper
+        if decision.target.joints is not None:
+            directive.target_joints.CopyFrom(encode_tensor(decision.target.joints.astype(np.float32)))
     return directive
 
 

@@ -130,13 +130,18 @@ def test_the_oracle_rolls_back_where_always_execute_lets_the_miss_stand(tmp_path
     assert all(r["failure"] for r in failed) and all(not r["failure"] for r in rows["oracle"].values() if r["success"])
 
 
-@pytest.mark.parametrize("skip_pushed", [False, True], ids=["papers-rule", "skip-pushed"])
-def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_it(tmp_path, skip_pushed):
+@pytest.mark.parametrize(
+    "recovery",
+    [{}, {"skip_pushed": True}, {"skip_pushed": True, "posture": "joints"}],
+    ids=["papers-rule", "skip-pushed", "joint-posture"],
+)
+def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_it(tmp_path, recovery):
     """Pushed episodes under `oracle-push`: the first non-EXECUTE decision of each is a RETRY taken
     within one decision interval (5 nominal steps) of the push's end, and its target is a pose
     the arm held before the push began; with recovery gripper "as-before" the servo holds the
     gripper command the policy gave at that step. The same with skip_pushed, which the real
-    supervisor takes from the run's recovery settings."""
+    supervisor takes from the run's recovery settings; with posture "joints" a reached rollback
+    has also put every joint back within 0.05 rad of the target step's posture."""
     from sim_worker.disturbance import DisturbanceConfig
     from sim_worker.run_dir import RunDir
 
@@ -144,7 +149,7 @@ def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_
         suite=TASK[0], tasks=[TASK[1]], episodes=2, workers=0, backend_options={"recover": False},
         # a push at step 55 of 220: its last step (59) is a decision step, the case that needs care
         disturbance=DisturbanceConfig(enabled=True, window=(0.25, 0.25)), supervisor="oracle-push",
-        recovery={"gripper": "as-before", "skip_pushed": skip_pushed}, run_dir=tmp_path / "run",
+        recovery={"gripper": "as-before", **recovery}, run_dir=tmp_path / "run",
     )  # fmt: skip
     run_rollout(cfg, progress=False)
     rows = [json.loads(line) for line in (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()]
@@ -164,6 +169,11 @@ def test_oracle_push_rolls_back_to_before_each_push_at_the_first_decision_after_
         commanded = float(np.clip(episode["actions"][int(np.argmin(distance)) - 1, 6], -1, 1))
         servo = episode["recovery"] & (np.arange(len(episode["recovery"])) >= start + 5)
         assert servo.any() and np.allclose(episode["actions"][servo, 6], commanded)
+        if recovery.get("posture") == "joints":
+            assert first["rollback"] == "reached", first
+            joints = episode["proprio"][:, 9:16]
+            end = first["step"] + 1 + first["rollback_steps"]
+            assert np.abs(joints[end] - joints[int(np.argmin(distance))]).max() <= 0.05 + 1e-6
 
 
 def test_headroom_end_to_end_on_a_tiny_configuration(tmp_path):

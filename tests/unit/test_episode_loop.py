@@ -4,8 +4,9 @@ Reset with a fresh attempt seed after a rollback (no LIBERO, no gRPC)."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from agentic_exec.contract import ExecutionMode, Pose
+from agentic_exec.contract import STATE, ExecutionMode, Pose
 from sim_worker.disturbance import DisturbanceConfig
 from sim_worker.episode import EpisodeSpec, attempt_seed, run_episode
 from sim_worker.supervision import Directive
@@ -49,7 +50,8 @@ class _Stream:
         mode = self.link.modes.pop(0) if self.link.modes else ExecutionMode.EXECUTE
         target = Pose.of([0.0, 0.0, 0.0], HOME) if mode in (ExecutionMode.RETRY, ExecutionMode.REPAIR) else None
         gripper = getattr(self.link, "gripper", None) if target is not None else None
-        return Directive(self.nominal, step, mode, target, 0.5, 0.5, 7, gripper=gripper)
+        joints = getattr(self.link, "joints", None) if target is not None else None
+        return Directive(self.nominal, step, mode, target, 0.5, 0.5, 7, gripper=gripper, joints=joints)
 
     def end(self, success, reason):
         self.ended = (success, reason)
@@ -75,6 +77,37 @@ def test_the_servo_holds_the_gripper_a_directive_asks_for_else_opens_it():
         record = run_episode(PointEnv(max_steps=40), ChunkPolicy(), SPEC, DisturbanceConfig(), supervisor=link)
         assert record.recovery.any()
         assert np.all(record.actions[record.recovery, 6] == held)
+
+
+def test_a_posture_rollback_holds_the_posture_for_its_steps_and_gives_the_controller_its_own_back():
+    class PostureEnv(PointEnv):
+        def __init__(self, **kw):
+            super().__init__(**kw)
+            self.held, self.calls = None, []
+
+        def hold_posture(self, joints):
+            self.held = None if joints is None else np.array(joints)
+            self.calls.append((self.step_count, self.held))
+
+        def _obs(self):
+            obs = super()._obs()
+            # the joints follow the posture held, so the rollback can be reached
+            obs.state[STATE["joint_pos"]] = self.held if self.held is not None else 0.0
+            return obs
+
+    link = ScriptedLink([ExecutionMode.RETRY])
+    link.joints = np.full(7, 0.3)
+    env = PostureEnv(max_steps=60)
+    record = run_episode(env, ChunkPolicy(), SPEC, DisturbanceConfig(), supervisor=link)
+    (start, held), (end, released) = env.calls
+    np.testing.assert_array_equal(held, np.full(7, 0.3))
+    assert released is None and start == 5
+    assert record.recovery[start:end].all() and not record.recovery[end:].any()
+    # a plain environment cannot hold a posture: said at the directive, before the rollback moves
+    link = ScriptedLink([ExecutionMode.RETRY])
+    link.joints = np.full(7, 0.3)
+    with pytest.raises(ValueError, match="cannot hold one"):
+        run_episode(PointEnv(max_steps=60), ChunkPolicy(), SPEC, DisturbanceConfig(), supervisor=link)
 
 
 def test_a_retry_rolls_back_drops_the_queue_and_restarts_the_policy_with_a_fresh_seed():

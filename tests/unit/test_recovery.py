@@ -125,6 +125,29 @@ def test_the_gripper_is_open_during_a_rollback_unless_asked_for_as_before():
     assert select_target(history, ExecutionMode.REPAIR, as_before).gripper == 1.0
 
 
+def test_the_target_carries_its_joint_posture_only_when_asked():
+    history = NominalHistory(30)
+    for step, q in enumerate([0.2, 0.9, 0.3]):
+        history.append(step, [0.01 * step, 0.0, 1.0], HOME, q, False, joints=np.full(7, 0.1 * step))
+    assert select_target(history, ExecutionMode.RETRY, RecoveryConfig()).joints is None
+    target = select_target(history, ExecutionMode.RETRY, RecoveryConfig(posture="joints"))
+    np.testing.assert_array_equal(target.joints, np.full(7, 0.1))  # step 1's posture
+    with pytest.raises(ValueError, match="posture"):
+        RecoveryConfig(posture="elbow")
+
+
+def test_a_posture_rollback_is_reached_only_when_every_joint_is_within_tolerance():
+    target = Pose.of([0.0, 0.0, 1.0], HOME)
+    rollback = Rollback(target, RollbackConfig(joint_tol=0.05), joints=np.zeros(7))
+    off = np.zeros(7)
+    off[3] = 0.2
+    assert rollback.next_action(target, off) is not None  # the pose is there, the elbow is not
+    assert rollback.next_action(target, np.full(7, 0.04)) is None and rollback.outcome == "reached"
+    with pytest.raises(ValueError, match="joint positions"):
+        Rollback(target, joints=np.zeros(7)).next_action(target)
+    assert Rollback(target).next_action(target) is None  # without a posture the pose is enough
+
+
 # --- servo ----------------------------------------------------------------------------------
 
 

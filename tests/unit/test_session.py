@@ -11,7 +11,7 @@ import pytest
 import safetensors.torch
 import torch
 
-from agentic_exec.contract import ExecutionMode
+from agentic_exec.contract import STATE, ExecutionMode
 from agentic_exec.method.by_name import make_policy
 from agentic_exec.method.network import ROW_DIM, CheckpointError, NetworkConfig, load_checkpoint
 from agentic_exec.method.policies import (
@@ -483,4 +483,29 @@ def test_as_before_rollbacks_carry_the_targets_gripper_command_over_the_wire():
     message = directive_from_decision(decision)
     message.target_gripper = float("nan")
     with pytest.raises(SupervisorError, match="target_gripper"):
+        directive_from_proto(message)
+
+
+def test_posture_rollbacks_carry_the_targets_joint_posture_over_the_wire():
+    from agentic_exec.method.recovery import RecoveryConfig
+    from agentic_exec.tensor import encode_tensor
+    from services.supervisor.servicer import directive_from_decision
+    from sim_worker.supervision import SupervisorError, directive_from_proto
+
+    proprio, actions = trajectory(10)
+    proprio[:, STATE["joint_pos"]] = np.linspace(0.0, 0.9, 10)[:, None]  # a posture per step
+    for posture in ("pose", "joints"):
+        config = SessionConfig(recovery=RecoveryConfig(posture=posture))
+        holder = PolicyHolder(Scripted(ExecutionMode.RETRY))
+        sess = SupervisionSession(EpisodeInfo("ep", "libero_spatial/0"), config, holder)
+        (_, decision), *_ = feed(sess, proprio, actions)
+        wire = directive_from_proto(directive_from_decision(decision))
+        if posture == "pose":
+            assert decision.target.joints is None and wire.joints is None
+        else:
+            expected = proprio[decision.target.entry.step, STATE["joint_pos"]]
+            np.testing.assert_allclose(wire.joints, expected, rtol=1e-6)
+    message = directive_from_decision(decision)
+    message.target_joints.CopyFrom(encode_tensor(np.full(7, np.inf, np.float32)))
+    with pytest.raises(SupervisorError, match="target_joints"):
         directive_from_proto(message)
