@@ -64,8 +64,10 @@ class HeadroomConfig(Config):
     max_steps: int | None = Field(default=None, gt=0)
     """Step budget override (smoke tests); None: the suites' budgets."""
     recovery: dict[str, Any] = Field(default_factory=dict)
-    """RecoveryConfig fields for every supervisor, e.g. {"gripper": "as-before"} (the gripper during a
-    rollback as the policy had it at the target step; default open, the paper's)."""
+    """RecoveryConfig fields for every supervisor, e.g. {"gripper": "as-before", "skip_pushed": true}:
+    gripper "as-before" (as the policy had it at the target step; default "open", the paper's),
+    skip_pushed (rollback targets from before a push), posture "joints" (return the joint posture
+    too; default "pose"), retry_horizon, repair_horizon, repair_fallback (docs/method.md, Recovery)."""
     references_dir: Path | None = None
     """Reference libraries for the threshold rule's q_global; None: q_global stays 1 (the command
     takes ./references when there is one)."""

@@ -78,7 +78,10 @@ class TrainConfig(Config):
     """Its options, e.g. {"noise": 0.02}."""
     recovery: dict[str, Any] = Field(default_factory=dict)
     """RecoveryConfig fields for every supervisor of the run (teacher, training, evaluation), e.g.
-    {"gripper": "as-before"}: the gripper during a rollback as the policy had it at the target step."""
+    {"gripper": "as-before", "skip_pushed": true}: gripper "as-before" (as the policy had it at the
+    target step; default "open", the paper's), skip_pushed (rollback targets from before a push),
+    posture "joints" (return the joint posture too; default "pose"), retry_horizon, repair_horizon,
+    repair_fallback (docs/method.md, Recovery)."""
     references: Path = Path("references")
     """Directory of reference libraries; missing ones are collected."""
     reference_successes: int = Field(default=50, ge=2)
