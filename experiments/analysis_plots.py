@@ -91,10 +91,13 @@ def figure_seven(data: dict, path: Path) -> None:
 def figure_five(data: dict, path: Path) -> None:
     """Training reward and success over decisions, one line per configuration with its 95% band
     over seeds (`learning_curves.draw`); a panel whose metric no run logged says so."""
+    import textwrap
+
     from experiments.learning_curves import draw
 
     plt = _pyplot()
-    fig, axes = plt.subplots(1, len(data["metrics"]), figsize=(5.2 * len(data["metrics"]), 3.8), squeeze=False)
+    fig, axes = plt.subplots(1, len(data["metrics"]), figsize=(5.2 * len(data["metrics"]), 4.2), squeeze=False)
+    handles: dict[str, object] = {}
     for ax, (key, title) in zip(axes[0], data["metrics"].items(), strict=True):
         bands = {label: b for label, b in data["curves"][key].items() if "mean" in b}
         draw(ax, bands)
@@ -102,9 +105,13 @@ def figure_five(data: dict, path: Path) -> None:
         ax.set_title(key, fontsize=9)
         missing = [label for label, b in data["curves"][key].items() if "mean" not in b]
         if missing:
-            ax.text(0.5, 0.5, "not logged by " + ", ".join(missing), transform=ax.transAxes, ha="center", fontsize=8)
-        if bands:
-            ax.legend(fontsize=7)
+            note = textwrap.fill("not logged by " + ", ".join(missing), 50)
+            ax.text(0.5, 0.5, note, transform=ax.transAxes, ha="center", va="center", fontsize=8)
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(label, handle)
+    # one legend under the panels: configuration labels are long and would cover the curves
+    if handles:
+        fig.legend(handles.values(), handles.keys(), loc="lower center", fontsize=7, ncol=1, frameon=False)
     fig.suptitle("Figure 5: training curves, 95% band over seeds", x=0.02, ha="left")
-    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    fig.tight_layout(rect=(0, 0.06 * max(len(handles), 1) + 0.04, 1, 0.94))
     _save(fig, path)
