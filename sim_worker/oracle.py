@@ -32,7 +32,9 @@ CLOSED_WIDTH = 0.07
 STILL_WIDTH = 0.0015
 #: Grip-site motion per step (m) below which the arm counts as still.
 STILL_M = 0.001
-#: Drop (m) below its starting height after which a goal object counts as fallen off the table.
+#: Drop (m) below the lowest resting object of the scene after which a goal object counts as
+#: fallen off the table. Not below its own start: a bowl taken from a cabinet top (libero_spatial
+#: 9) or a drawer (4) ends on the plate 0.16-0.23 m lower, and that is the task done.
 FALL_M = 0.15
 #: Finger opening (m) beyond the width while holding that makes a loss a release, not a drop.
 OPENED_WIDTH = 0.005
@@ -64,6 +66,8 @@ class FactTracker:
         if raw is not None and raw.sim is not self._sim:
             self._index(raw)
         self._start_z = self._heights() if raw is not None else np.zeros(0)
+        #: The height of the lowest movable object at the start: the table (or floor) they rest on.
+        self._rest_z = self._lowest_rest() if raw is not None else 0.0
         self._prev_pos: np.ndarray | None = None
         self._prev_width: float | None = None
         self.misses = self.drops = self.misplaced = 0
@@ -193,9 +197,16 @@ class FactTracker:
             if not any(n == name or n.startswith(name + "_") for n in self._named)
         ]
         self._obstacles = _under(model, [r for r in roots if r >= 0])
+        movable = getattr(raw, "objects_dict", {})
+        self._movable = [raw.obj_body_id[n] for n in movable if n in getattr(raw, "obj_body_id", {})]
 
     def _heights(self) -> np.ndarray:
         return np.array([self._raw.sim.data._data.xpos[b][2] for b in self._bodies], dtype=float)
+
+    def _lowest_rest(self) -> float:
+        xpos = self._raw.sim.data._data.xpos
+        heights = [xpos[b][2] for b in self._movable] or [xpos[b][2] for b in self._bodies] or [0.0]
+        return float(min(heights))
 
     def _grasp(self) -> tuple[bool, bool]:
         """(a goal object is held, a finger touches one). Held: both fingers touch it, or one
@@ -231,7 +242,7 @@ class FactTracker:
     def _fallen(self) -> bool:
         if self._raw is None or not self._bodies:
             return False
-        return bool(np.any(self._heights() < self._start_z - FALL_M))
+        return bool(np.any(self._heights() < self._rest_z - FALL_M))
 
     def _placed(self) -> bool:
         """Whether every goal object whose subgoal it is stands where it must (then a loss is a release)."""

@@ -73,6 +73,32 @@ def test_without_recovery_a_missed_grasp_is_never_regrasped():
     assert set(outcome["phases_after"]) <= blind and Phase.LIFT in outcome["phases_after"]
 
 
+@pytest.mark.parametrize("task", [4, 9], ids=["from-the-drawer", "from-the-cabinet-top"])
+def test_a_bowl_placed_lower_than_it_started_has_not_fallen(task):
+    """libero_spatial 4 and 9 take the bowl from a drawer and a cabinet top down onto the plate,
+    0.16-0.23 m below where it started: the scripted expert succeeds and no step counts the bowl
+    as fallen (the oracle would RESET there), while a bowl pushed below the table would."""
+    env = LiberoEnv(LiberoEnvConfig("libero_spatial", task, privileged=True))
+    seed = episode_seed(0, "libero_spatial", task, 0)
+    obs, _ = env.reset(seed=seed, options={"init_state": 0, "episode_id": "e"})
+    expert = ScriptedBackend(noise=0.0)
+    expert.reset("e", f"libero_spatial/{task}", seed)
+    fallen, success = [], False
+    for _ in range(env.max_steps):
+        obs, _, terminated, truncated, info = env.step(expert.infer(obs)[0])
+        fallen.append(env.facts.facts().fallen)
+        if terminated or truncated:
+            success = info["success"]
+            break
+    start = float(env.facts._start_z[0])
+    final = float(env.facts._heights()[0])
+    assert success and start - final > 0.15, (start, final)
+    assert not any(fallen)
+    env.facts._rest_z += 1.0  # the same bowl a metre below the surface the objects rest on
+    assert env.facts.facts().fallen
+    env.close()
+
+
 def test_obstacles_are_the_objects_and_fixtures_no_subgoal_names():
     """libero_spatial 0 (the black bowl between the plate and the ramekin onto the plate): the
     other bowl, the cookies, the ramekin, the stove and the cabinet are obstacles; the goal's
