@@ -294,12 +294,11 @@ def run_episode(
     except BaseException:
         if stream is not None:
             stream.cancel()
+        raise
+    finally:  # ended during a posture rollback, normally or not: the controller gets its own back
         if servo is not None and servo.joints is not None:
             env.hold_posture(None)
-        raise
     if servo is not None:  # the episode ended during a rollback
-        if servo.joints is not None:
-            env.hold_posture(None)
         decisions[-1].update(rollback="interrupted", rollback_steps=servo.steps)
     if stream is not None:
         stream.end(reason == EndReason.SUCCESS, reason)

@@ -205,8 +205,8 @@ class FactTracker:
 
     def _lowest_rest(self) -> float:
         xpos = self._raw.sim.data._data.xpos
-        heights = [xpos[b][2] for b in self._movable] or [xpos[b][2] for b in self._bodies] or [0.0]
-        return float(min(heights))
+        heights = [xpos[b][2] for b in self._movable] or [xpos[b][2] for b in self._bodies]
+        return float(min(heights, default=0.0))
 
     def _grasp(self) -> tuple[bool, bool]:
         """(a goal object is held, a finger touches one). Held: both fingers touch it, or one
