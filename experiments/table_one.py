@@ -151,7 +151,7 @@ def markdown(table: dict, command: str = "") -> str:
             )
     for f in table["frozen"]:
         for setting in table["settings"]:
-            lines += ["", f"### Per task: {f}, {setting}", "", header.replace("| suite |", "| task |"), rule]
+            lines += ["", f"### Per task: {f}, {setting}", "", header.replace("| suite |", "| task |", 1), rule]
             for suite, tasks in table["selection"].items():
                 lines += [line(f"{suite}/{t}", (f, setting, suite, t)) for t in tasks]
     return "\n".join(lines) + "\n"

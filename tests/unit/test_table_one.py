@@ -121,6 +121,16 @@ def test_a_table_of_the_baseline_alone_has_one_column_per_cell():
     assert "| libero_spatial/0 | 60.0 (3/5) |" in lines
 
 
+def test_a_supervisor_named_suite_keeps_its_column_in_the_per_task_rows():
+    episodes = {(f, st, "suite" if s == "oracle" else s): v for (f, st, s), v in _episodes().items()}
+    table = table_one.build(
+        episodes, ["a"], ["standard"], ["always-execute", "suite"], {"libero_spatial": [0, 1]}, 5, "now"
+    )
+    lines = table_one.markdown(table).splitlines()
+    assert "| suite | w/o (always-execute) | suite | Δ suite [95% CI] |" in lines
+    assert "| task | w/o (always-execute) | suite | Δ suite [95% CI] |" in lines
+
+
 def _eval(*argv: str):
     from agentic_exec.cli import build_parser
     from experiments.eval_cli import config_from_args
