@@ -117,9 +117,12 @@ def markdown(table: dict, command: str = "") -> str:
     ]
     if command:
         lines += ["", "```bash", command, "```"]
-    columns = ["suite", f"w/o ({baseline})", *(c for s in others for c in (s, f"Δ {s} [95% CI]"))]
-    header = "| " + " | ".join(columns) + " |"
-    rule = "|" + "---|" * len(columns)
+    columns = [f"w/o ({baseline})", *(c for s in others for c in (s, f"Δ {s} [95% CI]"))]
+
+    def header(first: str) -> str:
+        return "| " + " | ".join([first, *columns]) + " |"
+
+    rule = "|" + "---|" * (len(columns) + 1)
 
     def line(first: str, key: tuple) -> str:
         cells = [_cell(index.get((*key, baseline)))]
@@ -130,7 +133,7 @@ def markdown(table: dict, command: str = "") -> str:
 
     for f in table["frozen"]:
         for setting in table["settings"]:
-            lines += ["", f"## {f}, {setting}", "", header, rule]
+            lines += ["", f"## {f}, {setting}", "", header("suite"), rule]
             lines += [line(suite, (f, setting, suite, ALL_TASKS)) for suite in table["selection"]]
     if table["averages"]:
         lines += [
@@ -151,7 +154,7 @@ def markdown(table: dict, command: str = "") -> str:
             )
     for f in table["frozen"]:
         for setting in table["settings"]:
-            lines += ["", f"### Per task: {f}, {setting}", "", header.replace("| suite |", "| task |", 1), rule]
+            lines += ["", f"### Per task: {f}, {setting}", "", header("task"), rule]
             for suite, tasks in table["selection"].items():
                 lines += [line(f"{suite}/{t}", (f, setting, suite, t)) for t in tasks]
     return "\n".join(lines) + "\n"
