@@ -41,6 +41,11 @@ def _text_options() -> dict:
         "supervisors": TextOption(comma_separated, ",".join, metavar="NAME|PATH|NAME=PATH[,...]"),
         "run_dir": TextOption(Path, lambda _: "runs/<time>-eval"),
         "training": training_option(),
+        "adopt": TextOption(
+            lambda text: [Path(p) for p in comma_separated(text)],
+            lambda runs: ",".join(map(str, runs)) or "none",
+            metavar="TRAIN_RUN[,...]",
+        ),
     }
 
 

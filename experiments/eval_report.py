@@ -13,10 +13,14 @@ the run directory, from the stored episodes alone:
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 
+from agentic_exec.logs import NOTICE
 from experiments.grid import WALL_FILE, EvalConfig, cell_dir, cell_episodes, cells, supervisor_name
+
+log = logging.getLogger(__name__)
 
 
 def command_line(cfg: EvalConfig) -> str:
@@ -40,6 +44,8 @@ def command_line(cfg: EvalConfig) -> str:
     if cfg.references_dir:
         parts.append(f"--references {cfg.references_dir}")
     parts += [f"--training {spec}" for spec in cfg.training]
+    if cfg.adopt:
+        parts.append("--adopt " + ",".join(map(str, cfg.adopt)))
     parts.append(f"--run-dir {cfg.run_dir}")
     return " ".join(parts)
 
@@ -92,11 +98,15 @@ def run_eval(cfg: EvalConfig, progress: bool = True, until=None) -> dict:
     """Run (or resume) the grid, then write the report; `summary["complete"]` says whether every
     planned episode is finished (False when `until` stopped it; the report then covers the
     episodes every supervisor finished so far)."""
+    from experiments.adopt import adopt
     from experiments.grid import run_grid, write_config
 
     write_config(cfg)
+    adopted = adopt(cfg)
+    for line in adopted:
+        log.info("%s", line, extra=NOTICE)
     complete = run_grid(cfg, progress=progress, until=until)
-    return {**write_report(cfg), "complete": complete}
+    return {**write_report(cfg), "complete": complete, "adopted": adopted}
 
 
 def report_path(cfg: EvalConfig) -> Path:

@@ -157,6 +157,11 @@ class EvalConfig(Config):
     option repeated for several configurations; none: the report has no Figure 5."""
     training_window: int = Field(default=1, ge=1)
     """Figure 5: metrics rows (trainer updates or DAgger rounds) in each run's running mean."""
+    adopt: list[Path] = Field(default_factory=list)
+    """Train run directories whose paired evaluation becomes this grid's cells instead of being run
+    again (docs/evaluation.md): RUN/eval/<setting>/learned goes to the supervisor whose checkpoint has
+    the run's policy.safetensors bytes, RUN/eval/<setting>/<baseline> to that baseline; only into
+    empty cells with the same suite, seed, frozen policy, recovery and reference libraries."""
 
     def selection(self) -> dict[str, list[int]]:
         """Suite -> task indices (`parse_selection` of suites and tasks)."""
@@ -194,7 +199,9 @@ class EvalConfig(Config):
         sup_names = [supervisor_name(s) for s in self.supervisors]
         if len(set(sup_names)) != len(sup_names):
             problems.append(f"supervisor names must be unique (name checkpoints NAME=PATH): {sup_names}")
-        return problems + training_problems(self.training)
+        from experiments.adopt import adopt_problems
+
+        return problems + training_problems(self.training) + adopt_problems(self.adopt)
 
     def baseline(self) -> str | None:
         """The supervisor of the "w/o" column: always-execute when it runs."""
@@ -283,8 +290,7 @@ def run_grid(cfg: EvalConfig, progress: bool = True, until=None) -> bool:
     returns True (the episodes finished so far are kept, a later call continues)."""
     from tqdm import tqdm
 
-    from sim_worker.disturbance import DisturbanceConfig
-    from sim_worker.rollout import RolloutConfig, run_rollout
+    from sim_worker.rollout import run_rollout
 
     cfg.run_dir.mkdir(parents=True, exist_ok=True)
     selection = cfg.selection()
@@ -307,23 +313,7 @@ def run_grid(cfg: EvalConfig, progress: bool = True, until=None) -> bool:
             if finished_before == len(selection[suite]) * cfg.episodes:
                 continue
             bar.set_postfix_str(f"{frozen.name} / {setting} / {supervisor_name(supervisor)} / {suite}")
-            rollout = RolloutConfig(
-                suite=suite,
-                tasks=selection[suite],
-                episodes=cfg.episodes,
-                workers=cfg.workers,
-                backend=frozen.backend,
-                backend_options=frozen.options,
-                seed=cfg.seed,
-                disturbance=DisturbanceConfig(enabled=setting == "disturbance"),
-                supervisor=supervisor_target(supervisor),
-                recovery=cfg.recovery,
-                references_dir=cfg.references_dir,
-                max_steps=cfg.max_steps,
-                save_episodes=True,
-                save_facts=True,
-                run_dir=cell_dir(cfg.run_dir, frozen.name, setting, supervisor, suite),
-            )
+            rollout = cell_rollout(cfg, cell)
             run_rollout(rollout, progress=False, until=finished)
             if stopped:
                 break
@@ -331,6 +321,31 @@ def run_grid(cfg: EvalConfig, progress: bool = True, until=None) -> bool:
         bar.close()
         add_wall_time(cfg.run_dir / WALL_FILE, time.perf_counter() - t0)
     return not stopped
+
+
+def cell_rollout(cfg: EvalConfig, cell: Cell):
+    """The RolloutConfig that runs (or resumes) a cell's episodes."""
+    from sim_worker.disturbance import DisturbanceConfig
+    from sim_worker.rollout import RolloutConfig
+
+    frozen, setting, supervisor, suite = cell
+    return RolloutConfig(
+        suite=suite,
+        tasks=cfg.selection()[suite],
+        episodes=cfg.episodes,
+        workers=cfg.workers,
+        backend=frozen.backend,
+        backend_options=frozen.options,
+        seed=cfg.seed,
+        disturbance=DisturbanceConfig(enabled=setting == "disturbance"),
+        supervisor=supervisor_target(supervisor),
+        recovery=cfg.recovery,
+        references_dir=cfg.references_dir,
+        max_steps=cfg.max_steps,
+        save_episodes=True,
+        save_facts=True,
+        run_dir=cell_dir(cfg.run_dir, frozen.name, setting, supervisor, suite),
+    )
 
 
 def add_wall_time(path: Path, seconds: float) -> float:

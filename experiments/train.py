@@ -353,6 +353,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
                 references_dir=cfg.references,
                 disturbance=disturbance,
                 run_dir=out.path,
+                save_facts=True,  # its decisions get degradation labels when `eval --adopt` takes it in
             )
             run_rollout(eval_cfg, progress=progress)
             results[setting][policy_name] = out.read_episodes()

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from experiments.train import TrainConfig, run_train
@@ -167,6 +168,47 @@ def test_an_interrupted_run_resumes_without_doing_finished_work_again(warm_run, 
 
     with pytest.raises(ValueError, match=r"other settings \(decisions: 120 then, 200 now\).*another --run-dir"):
         run_train(warm_start_config(references, run, decisions=200), progress=False)
+
+
+def test_eval_adopts_the_train_runs_evaluation_as_its_table_one_cells(warm_run, tmp_path, references):
+    """`eval --adopt`: the train run's paired evaluation (the learned policy and always-execute)
+    is the grid's learned and always-execute cells, episode for episode, with the simulator facts
+    train saved, so Table I and the degradation labels cover them without simulating again."""
+    from experiments.eval_report import run_eval
+    from experiments.grid import EvalConfig, FrozenPolicy
+    from sim_worker.run_dir import RunDir
+
+    summary, run = warm_run
+    cfg = EvalConfig(
+        frozen=[FrozenPolicy.parse("nr=scripted,recover=false")],
+        suites=["libero_spatial"],
+        tasks="0",
+        episodes=1,
+        settings=["disturbance"],
+        supervisors=["always-execute", f"learned={run / 'policy.safetensors'}"],
+        max_steps=150,
+        references_dir=references,
+        adopt=[run],
+        workers=0,
+        run_dir=tmp_path / "table1",
+    )
+    done = run_eval(cfg, progress=False, until=lambda: pytest.fail("an adopted episode was simulated again"))
+    assert done["complete"] and len(done["adopted"]) == 2
+    for policy in ("learned", "always-execute"):
+        adopted = cfg.run_dir / "nr" / "disturbance" / policy / "libero_spatial" / "episodes.jsonl"
+        assert adopted.read_text() == (run / "eval" / "disturbance" / policy / "episodes.jsonl").read_text()
+    trained = {r["policy"]: r["successes"] for r in summary["rows"]}
+    table = {r["supervisor"]: r["successes"] for r in done["table"]["rows"] if r["task"] == "all"}
+    assert table == trained
+    logs = cfg.run_dir.rglob("episodes.jsonl")
+    decisions = sum(len(json.loads(line)["decisions"]) for log in logs for line in log.read_text().splitlines())
+    assert done["labels"] == decisions
+    labels = [json.loads(line) for line in (cfg.run_dir / "labels.jsonl").read_text().splitlines()]
+    assert all(lab["degradation"] != "unlabelled" for lab in labels)
+    learned = RunDir(cfg.run_dir / "nr" / "disturbance" / "learned" / "libero_spatial")
+    for row in learned.read_episodes():
+        with np.load(learned.episode_file(row)) as z:
+            assert z["oracle_facts"].shape[0] > 0
 
 
 def test_one_policy_for_two_tasks_with_a_warm_start_evaluated_per_task_and_pooled(tmp_path, references):

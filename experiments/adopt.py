@@ -1,0 +1,114 @@
+"""A train run's paired evaluation as cells of an `eval` grid (`agentic-exec eval --adopt RUN`).
+
+`agentic-exec train` ends with a paired evaluation of its learned policy and its baselines on
+the episodes `eval` plans too (initial states 0 .., seeds from the same base seed), in rollout
+directories of the grid's own format (RUN/eval/<setting>/<policy>/). Adopting copies them into
+the grid's cells, so a Table I gets its learned row and its baselines without simulating them a
+second time. A directory is adopted only into a cell that holds no episodes yet and whose
+rollout would have the same identity (suite, seed, disturbance, frozen policy and its options,
+recovery, step budget, reference libraries); the learned policy's cell is the supervisor whose
+checkpoint file has the run's policy.safetensors bytes, wherever it lies.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+from experiments.grid import Cell, EvalConfig, cell_dir, cell_rollout, supervisor_name, supervisor_target
+
+#: The train run's directory of its learned policy's evaluation (the others are named by baseline).
+LEARNED = "learned"
+#: What must agree between the adopted rollout and the cell's (besides the supervisor).
+IDENTITY = ("suite", "seed", "disturbance", "max_steps", "explore", "backend", "backend_options", "recovery", "record")
+
+
+def adopt_problems(runs: list[Path]) -> list[str]:
+    """What is wrong with `--adopt`: a directory that is not a finished train run."""
+    return [
+        f"adopt {run}: not a finished train run (no policy.safetensors and eval/ in it)"
+        for run in runs
+        if not (run / "policy.safetensors").is_file() or not (run / "eval").is_dir()
+    ]
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _same_dir(a: str | Path | None, b: str | Path | None) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    return Path(a).resolve() == Path(b).resolve()
+
+
+def _supervisor(cfg: EvalConfig, policy: str, checkpoint: str) -> str | None:
+    """The grid's supervisor spec a train run's eval/<setting>/<policy> belongs to, or None."""
+    if policy != LEARNED:
+        return policy if policy in cfg.supervisors else None
+    for spec in cfg.supervisors:
+        target = Path(supervisor_target(spec))
+        if target.suffix == ".safetensors" and target.is_file() and _digest(target) == checkpoint:
+            return spec
+    return None
+
+
+def _cell(cfg: EvalConfig, source: dict, setting: str, supervisor: str) -> tuple[Cell | None, str]:
+    """The cell an adopted rollout (its config.json `source`) goes to, or None and why not."""
+    suite = source.get("suite")
+    if suite not in cfg.selection():
+        return None, f"suite {suite} is not evaluated"
+    for frozen in cfg.frozen:
+        cell = (frozen, setting, supervisor, suite)
+        now = cell_rollout(cfg, cell).to_dict()
+        changed = [k for k in IDENTITY if source.get(k) != now[k]]
+        if not _same_dir(source.get("references_dir"), now["references_dir"]):
+            changed.append("references_dir")
+        if not changed:
+            return cell, ""
+        if source.get("backend") == frozen.backend and source.get("backend_options") == frozen.options:
+            return None, f"other settings than frozen policy {frozen.name}'s cell ({', '.join(changed)})"
+    return None, "no frozen policy with its backend and options"
+
+
+def adopt(cfg: EvalConfig) -> list[str]:
+    """Copy every adoptable rollout of `cfg.adopt`'s train runs into its empty cell; one line per
+    rollout saying what happened. ValueError when a run's evaluations fit none of the grid's cells."""
+    from sim_worker.run_dir import RunDir
+
+    lines = []
+    for run in cfg.adopt:
+        checkpoint = _digest(run / "policy.safetensors")
+        fitted, skipped = 0, []
+        for source_dir in sorted(p for p in (run / "eval").glob("*/*") if p.is_dir()):
+            setting, policy = source_dir.parent.name, source_dir.name
+            source = RunDir(source_dir)
+            if setting not in cfg.settings or not source.episodes_log.exists() or not source.config.exists():
+                continue
+            supervisor = _supervisor(cfg, policy, checkpoint)
+            if supervisor is None:
+                skipped.append(f"{source_dir}: no supervisor of this grid is {policy!r} (its checkpoint?)")
+                continue
+            settings = json.loads(source.config.read_text())
+            cell, why = _cell(cfg, settings, setting, supervisor)
+            if cell is None:
+                skipped.append(f"{source_dir}: {why}")
+                continue
+            fitted += 1
+            frozen, _, _, suite = cell
+            target = RunDir(cell_dir(cfg.run_dir, frozen.name, setting, supervisor, suite))
+            if target.episodes_log.exists():
+                continue  # adopted before, or run here: either way the grid's own now
+            shutil.copytree(source_dir, target.path, dirs_exist_ok=True)
+            # the source's settings (save_facts among them) with the cell's supervisor spelling, which
+            # the resume check compares
+            moved = {**settings, "supervisor": supervisor_target(supervisor), "run_dir": str(target.path)}
+            target.config.write_text(json.dumps({**moved, "adopted_from": str(source_dir)}, indent=2) + "\n")
+            episodes = len(target.episodes_log.read_text().splitlines())
+            lines.append(f"{source_dir}: {episodes} episodes adopted as {supervisor_name(supervisor)} / {setting}")
+        if not fitted:
+            raise ValueError(f"adopt {run}: none of its evaluations fits this grid: " + "; ".join(skipped))
+        lines += [f"not adopted: {s}" for s in skipped]
+    return lines
