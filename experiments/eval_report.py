@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shlex
 import time
 from pathlib import Path
 
@@ -43,7 +44,7 @@ def command_line(cfg: EvalConfig) -> str:
         parts.append(f"--recovery '{json.dumps(cfg.recovery)}'")
     if cfg.references_dir:
         parts.append(f"--references {cfg.references_dir}")
-    parts += [f"--training {spec}" for spec in cfg.training]
+    parts += [f"--training {shlex.quote(spec)}" for spec in cfg.training]
     if cfg.adopt:
         parts.append("--adopt " + ",".join(map(str, cfg.adopt)))
     parts.append(f"--run-dir {cfg.run_dir}")

@@ -99,3 +99,23 @@ def test_a_directory_that_is_no_finished_train_run_is_a_config_problem(tmp_path)
     (tmp_path / "ckpt.safetensors").write_bytes(b"w")
     with pytest.raises(ValueError, match="not a finished train run"):
         grid(tmp_path, tmp_path / "ckpt.safetensors")
+
+
+def test_the_command_table_one_prints_gives_back_the_config(tmp_path):
+    """table1.md names the command that resumes the run: a shell reads it back, a training label
+    with a space and the adopted runs included."""
+    import shlex
+
+    from agentic_exec.cli import build_parser
+    from experiments.eval_cli import config_from_args
+    from experiments.eval_report import command_line
+
+    run = train_run(tmp_path)
+    seeds = tmp_path / "seed0" / "checkpoints"
+    seeds.mkdir(parents=True)
+    (seeds / "metrics.jsonl").write_text("{}\n")
+    cfg = grid(tmp_path, run / "policy.safetensors", training=[f"DAgger D6={seeds.parent}"])
+    words = shlex.split(command_line(cfg))
+    assert words[:2] == ["agentic-exec", "eval"]
+    again = config_from_args(build_parser().parse_args(words[1:]))
+    assert again.model_dump() == cfg.model_dump()
