@@ -44,12 +44,12 @@ def _same_dir(a: str | Path | None, b: str | Path | None) -> bool:
     return Path(a).resolve() == Path(b).resolve()
 
 
-def _supervisor(cfg: EvalConfig, policy: str, checkpoint: str) -> str | None:
-    """The grid's supervisor spec a train run's eval/<setting>/<policy> belongs to, or None."""
+def _supervisor(cfg: EvalConfig, policy: str, checkpoint: str, suite: str) -> str | None:
+    """The grid's supervisor spec a train run's eval/<setting>/<policy> on `suite` belongs to, or None."""
     if policy != LEARNED:
         return policy if policy in cfg.supervisors else None
     for spec in cfg.supervisors:
-        target = Path(supervisor_target(spec))
+        target = Path(supervisor_target(spec, suite))
         if target.suffix == ".safetensors" and target.is_file() and _digest(target) == checkpoint:
             return spec
     return None
@@ -87,11 +87,11 @@ def adopt(cfg: EvalConfig) -> list[str]:
             source = RunDir(source_dir)
             if setting not in cfg.settings or not source.episodes_log.exists() or not source.config.exists():
                 continue
-            supervisor = _supervisor(cfg, policy, checkpoint)
+            settings = json.loads(source.config.read_text())
+            supervisor = _supervisor(cfg, policy, checkpoint, settings.get("suite", ""))
             if supervisor is None:
                 skipped.append(f"{source_dir}: no supervisor of this grid is {policy!r} (its checkpoint?)")
                 continue
-            settings = json.loads(source.config.read_text())
             cell, why = _cell(cfg, settings, setting, supervisor)
             if cell is None:
                 skipped.append(f"{source_dir}: {why}")
@@ -104,7 +104,7 @@ def adopt(cfg: EvalConfig) -> list[str]:
             shutil.copytree(source_dir, target.path, dirs_exist_ok=True)
             # the source's settings (save_facts among them) with the cell's supervisor spelling, which
             # the resume check compares
-            moved = {**settings, "supervisor": supervisor_target(supervisor), "run_dir": str(target.path)}
+            moved = {**settings, "supervisor": supervisor_target(supervisor, suite), "run_dir": str(target.path)}
             target.config.write_text(json.dumps({**moved, "adopted_from": str(source_dir)}, indent=2) + "\n")
             episodes = len(target.episodes_log.read_text().splitlines())
             lines.append(f"{source_dir}: {episodes} episodes adopted as {supervisor_name(supervisor)} / {setting}")

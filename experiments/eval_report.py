@@ -56,7 +56,7 @@ def write_report(cfg: EvalConfig) -> dict:
     report.html of the episodes `cfg.run_dir` holds; returns a summary (the table, Figure 6's
     data, the label count, the report's path, the files written)."""
     from experiments import degradations, report, table_one
-    from experiments.grid import load_episodes
+    from experiments.grid import covered, load_episodes
     from sim_worker.disturbance import DisturbanceConfig
 
     episodes = load_episodes(cfg)
@@ -71,6 +71,7 @@ def write_report(cfg: EvalConfig) -> dict:
         cfg.selection(),
         cfg.episodes,
         generated,
+        covered(cfg),
     )
     table["wall_s"] = float(wall.read_text()) if wall.exists() else 0.0
     table_one.write(table, cfg.run_dir, command_line(cfg))

@@ -98,12 +98,24 @@ def supervisor_name(spec: str) -> str:
     return name.strip() if sep else Path(spec).stem
 
 
-def supervisor_target(spec: str) -> str:
-    """What the rollout's supervisor is: a fixed policy's name or a checkpoint path."""
+#: In a checkpoint path, the suite's name: one learned policy per suite in one column.
+SUITE_FIELD = "{suite}"
+
+
+def supervisor_target(spec: str, suite: str | None = None) -> str:
+    """What the rollout's supervisor is: a fixed policy's name or a checkpoint path, with
+    `SUITE_FIELD` replaced by `suite` (policies/{suite}.safetensors: one checkpoint per suite)."""
     if spec in POLICY_NAMES:
         return spec
     name, sep, path = spec.partition("=")
-    return path.strip() if sep else spec
+    path = path.strip() if sep else spec
+    return path.replace(SUITE_FIELD, suite) if suite is not None else path
+
+
+def supervises(spec: str, suite: str) -> bool:
+    """Whether `spec` has cells on `suite`: a fixed policy everywhere, a checkpoint where its file
+    (for this suite) exists."""
+    return spec in POLICY_NAMES or Path(supervisor_target(spec, suite)).is_file()
 
 
 def parse_selection(suites: list[str], tasks: str) -> dict[str, list[int]]:
@@ -132,7 +144,9 @@ class EvalConfig(Config):
     supervisors: list[str] = Field(default_factory=lambda: list(DEFAULT_SUPERVISORS))
     """Supervisors, comma-separated: always-execute (the "w/o" column), threshold, oracle (a diagnostic on
     privileged facts, docs/oracle.md), oracle-push (the oracle that also rolls back right after each push),
-    or a learned checkpoint PATH (named by its file's stem) or NAME=PATH."""
+    or a learned checkpoint PATH (named by its file's stem) or NAME=PATH; {suite} in PATH is the suite's
+    name (NAME=runs/suite-{suite}/policy.safetensors: one policy per suite in one column; a suite without
+    its file has no cells of it)."""
     seed: int = 0
     """Base seed: initial states, disturbances and the frozen policies' noise follow from it."""
     workers: int = Field(default=1, ge=0)
@@ -191,10 +205,15 @@ class EvalConfig(Config):
                 problems.append(f"frozen policy {frozen.name}: {exc}")
         if not self.supervisors:
             problems.append("need at least one supervisor")
-        unknown = [s for s in self.supervisors if s not in POLICY_NAMES and not Path(supervisor_target(s)).is_file()]
-        if unknown:
+        try:
+            suites = list(self.selection())
+        except ValueError:
+            suites = []
+        unknown = [s for s in self.supervisors if not any(supervises(s, suite) for suite in suites)]
+        if unknown and suites:
             problems.append(
-                f"unknown supervisors {unknown}: use {', '.join(POLICY_NAMES)}, a checkpoint file or NAME=PATH"
+                f"unknown supervisors {unknown}: use {', '.join(POLICY_NAMES)}, a checkpoint file or NAME=PATH "
+                f"(a PATH with {SUITE_FIELD} needs the file of at least one suite: {', '.join(suites)})"
             )
         sup_names = [supervisor_name(s) for s in self.supervisors]
         if len(set(sup_names)) != len(sup_names):
@@ -237,11 +256,22 @@ Cell = tuple[FrozenPolicy, str, str, str]
 
 
 def cells(cfg: EvalConfig) -> list[Cell]:
-    """The grid in the order it runs: frozen policy, setting, supervisor, suite."""
+    """The grid in the order it runs: frozen policy, setting, supervisor, suite (a checkpoint
+    with {suite} only on the suites it has a file for)."""
     selection = cfg.selection()
     return [
-        (f, s, sup, suite) for f in cfg.frozen for s in cfg.settings for sup in cfg.supervisors for suite in selection
+        (f, s, sup, suite)
+        for f in cfg.frozen
+        for s in cfg.settings
+        for sup in cfg.supervisors
+        for suite in selection
+        if supervises(sup, suite)
     ]
+
+
+def covered(cfg: EvalConfig) -> dict[str, list[str]]:
+    """Supervisor name -> the suites it has cells on."""
+    return {supervisor_name(s): [suite for suite in cfg.selection() if supervises(s, suite)] for s in cfg.supervisors}
 
 
 def cell_dir(run_dir: Path, frozen: str, setting: str, supervisor: str, suite: str) -> Path:
@@ -338,7 +368,7 @@ def cell_rollout(cfg: EvalConfig, cell: Cell):
         backend_options=frozen.options,
         seed=cfg.seed,
         disturbance=DisturbanceConfig(enabled=setting == "disturbance"),
-        supervisor=supervisor_target(supervisor),
+        supervisor=supervisor_target(supervisor, suite),
         recovery=cfg.recovery,
         references_dir=cfg.references_dir,
         max_steps=cfg.max_steps,

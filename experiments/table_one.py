@@ -46,10 +46,12 @@ def table_rows(
     supervisors: list[str],
     selection: dict[str, list[int]],
     baseline: str = ALWAYS_EXECUTE,
+    covered: dict[str, list[str]] | None = None,
 ) -> list[dict]:
     """One row per frozen policy x setting x suite x task ("all" for the suite) x supervisor:
     `evaluation.compare`'s figures (episodes, successes, rate, ci, delta and delta_ci against
-    `baseline`, recoveries) on the episodes every supervisor finished."""
+    `baseline`, recoveries) on the episodes every supervisor finished. `covered`: supervisor ->
+    the suites it runs on (None: all); on the others it has no rows."""
     from experiments.evaluation import compare
 
     rows = []
@@ -61,7 +63,8 @@ def table_rows(
                     def keep(r, suite=suite, task=task) -> bool:
                         return r["suite"] == suite and (task == ALL_TASKS or r["task_index"] == task)
 
-                    by_sup = {s: [r for r in episodes.get((f, setting, s), []) if keep(r)] for s in supervisors}
+                    here = [s for s in supervisors if covered is None or suite in covered.get(s, selection)]
+                    by_sup = {s: [r for r in episodes.get((f, setting, s), []) if keep(r)] for s in here}
                     for row in compare({setting: by_sup}, baseline=baseline):
                         rows.append({"frozen": f, "suite": suite, "task": task, "supervisor": row.pop("policy"), **row})
     return rows
@@ -191,14 +194,17 @@ def build(
     selection: dict[str, list[int]],
     episodes_per_task: int,
     generated: str,
+    covered: dict[str, list[str]] | None = None,
 ) -> dict:
-    """Table I as data (what table1.json holds): its rows, the averages, and what they cover."""
-    rows = table_rows(episodes, frozen, settings, supervisors, selection)
+    """Table I as data (what table1.json holds): its rows, the averages, and what they cover
+    (`covered`: supervisor -> its suites, None: every suite)."""
+    rows = table_rows(episodes, frozen, settings, supervisors, selection, covered=covered)
     return {
         "baseline": ALWAYS_EXECUTE,
         "frozen": frozen,
         "settings": settings,
         "supervisors": supervisors,
+        "covered": covered or {s: list(selection) for s in supervisors},
         "selection": selection,
         "episodes": episodes_per_task,
         "generated": generated,

@@ -119,3 +119,19 @@ def test_the_command_table_one_prints_gives_back_the_config(tmp_path):
     assert words[:2] == ["agentic-exec", "eval"]
     again = config_from_args(build_parser().parse_args(words[1:]))
     assert again.model_dump() == cfg.model_dump()
+
+
+def test_a_checkpoint_per_suite_takes_the_runs_learned_cell_of_its_suite(tmp_path):
+    train_run(tmp_path)
+    policies = tmp_path / "policies"
+    policies.mkdir()
+    (policies / "libero_spatial.safetensors").write_bytes(b"weights")
+    cfg = grid(tmp_path, policies / "{suite}.safetensors", suites=["libero_spatial", "libero_object"], tasks="0,1")
+    assert sorted(line.rsplit(" as ", 1)[1] for line in adopt(cfg)) == [
+        "always-execute / disturbance",
+        "suite / disturbance",
+    ]
+    moved = json.loads(
+        (cell_dir(cfg.run_dir, "nr", "disturbance", "suite", "libero_spatial") / "config.json").read_text()
+    )
+    assert moved["supervisor"] == str(policies / "libero_spatial.safetensors")

@@ -191,3 +191,49 @@ def test_a_bad_eval_option_is_a_usage_error_without_a_traceback(argv, says, caps
         status = exc.code
     err = capsys.readouterr().err
     assert status == 2 and says in err.replace("\n", " ") and "Traceback" not in err
+
+
+def test_a_policy_per_suite_has_rows_only_on_its_suite_and_leaves_the_others_paired():
+    """One learned column with a checkpoint per suite: libero_spatial has one, libero_object not;
+    libero_object's always-execute and oracle rows keep their pairs, its learned cells show '-'."""
+    episodes = _episodes()
+    learned = [_ep("libero_spatial", t, i, i < 4) for t in (0, 1) for i in range(5)]
+    episodes[("a", "standard", "learned")] = learned
+    for policy in ("always-execute", "oracle"):
+        episodes[("a", "standard", policy)] += [
+            _ep("libero_object", 0, i, i < 2 + (policy == "oracle")) for i in range(5)
+        ]
+    selection = {"libero_spatial": [0, 1], "libero_object": [0]}
+    covered = {"always-execute": list(selection), "oracle": list(selection), "learned": ["libero_spatial"]}
+    sups = ["always-execute", "oracle", "learned"]
+    table = table_one.build(episodes, ["a"], ["standard"], sups, selection, 5, "now", covered)
+    rows = {(r["suite"], r["task"], r["supervisor"]): r for r in table["rows"]}
+    assert rows[("libero_spatial", "all", "learned")]["successes"] == 8
+    assert rows[("libero_spatial", "all", "learned")]["delta"] == pytest.approx(0.4)
+    assert ("libero_object", "all", "learned") not in rows
+    assert rows[("libero_object", "all", "oracle")]["episodes"] == 5  # not emptied by the missing column
+    assert rows[("libero_object", "all", "oracle")]["delta"] == pytest.approx(0.2)
+    assert {(a["suite"], a["supervisor"]) for a in table["averages"]} == {
+        ("libero_spatial", "oracle"),
+        ("libero_spatial", "learned"),
+        ("libero_object", "oracle"),
+    }
+    text = table_one.markdown(table)
+    assert "| libero_object | 40.0 (2/5) | 60.0 (3/5) | +20.0 pts [" in text and text.count("| - | - |") == 2
+
+
+def test_a_checkpoint_path_with_the_suite_field_gives_cells_where_its_file_is(tmp_path):
+    from experiments.grid import cells, covered, supervisor_target
+
+    (tmp_path / "suite-libero_spatial.safetensors").write_bytes(b"")
+    spec = f"learned={tmp_path}/suite-{{suite}}.safetensors"
+    cfg = _eval("--suites", "libero_spatial,libero_object", "--tasks", "0", "--supervisors", spec)
+    assert supervisor_target(spec, "libero_spatial") == str(tmp_path / "suite-libero_spatial.safetensors")
+    assert [(c[2], c[3]) for c in cells(cfg) if c[1] == "standard"] == [
+        ("always-execute", "libero_spatial"),
+        ("always-execute", "libero_object"),
+        (spec, "libero_spatial"),
+    ]
+    assert covered(cfg)["learned"] == ["libero_spatial"]
+    with pytest.raises(ValueError, match="needs the file of at least one suite"):
+        _eval("--suites", "libero_object", "--supervisors", spec)
