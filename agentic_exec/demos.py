@@ -41,6 +41,9 @@ from agentic_exec.rotations import quat2axisangle
 PROPRIO_KEYS: tuple[str, ...] = ("ee_pos", "ee_ori", "gripper_states", "joint_states")
 #: Keys derived from others (LIBERO writes ee_states = [ee_pos, ee_ori]); never fed twice.
 DERIVED_KEYS: frozenset[str] = frozenset({"ee_states"})
+#: Suffix of a body's position relative to the gripper, `<body>_pos_rel` = `<body>_pos` - `ee_pos`:
+#: not stored, computed from the two wherever a policy observes it (TrainPolicyConfig.relative_objects).
+RELATIVE_SUFFIX = "_pos_rel"
 #: Our camera names -> LIBERO's image observation keys.
 IMAGE_KEYS: dict[str, str] = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
 #: Suffixes of `Observation.privileged` keys that are object state (sim_worker/privileged.py).
@@ -87,14 +90,38 @@ class DemoSet:
         first = [k for k, v in self.demos[0].obs.items() if np.ndim(v) <= 2 and k not in IMAGE_KEYS.values()]
         return [k for k in first if all(k in d.obs for d in self.demos)]
 
-    def default_policy_keys(self) -> list[str]:
+    def default_policy_keys(self, relative: bool = False) -> list[str]:
         """What a policy trained on this file observes by default: LIBERO's proprioceptive keys
         that are present, then every other low-dimensional key (object poses) in sorted order;
-        derived duplicates (ee_states) and images left out."""
+        derived duplicates (ee_states) and images left out. `relative`: every body's position
+        as seen from the gripper (`<body>_pos_rel`) in place of its world position."""
         present = self.obs_keys
         proprio = [k for k in PROPRIO_KEYS if k in present]
         rest = sorted(k for k in present if k not in PROPRIO_KEYS and k not in DERIVED_KEYS)
+        if relative and "ee_pos" in present:
+            rest = [k.removesuffix("_pos") + RELATIVE_SUFFIX if k.endswith("_pos") else k for k in rest]
         return proprio + rest
+
+
+def _relative_base(key: str) -> str | None:
+    return key.removesuffix("_rel") if key.endswith(RELATIVE_SUFFIX) else None
+
+
+def has_feature(present, key: str) -> bool:
+    """Whether `key` can be read from the keys `present`: stored, or a relative position whose
+    body position and `ee_pos` are."""
+    base = _relative_base(key)
+    return key in present or (base is not None and base in present and "ee_pos" in present)
+
+
+def feature(values, key: str) -> np.ndarray:
+    """`values[key]` (one step's features or a demonstration's obs), computing a relative
+    position from its body's position and `ee_pos`; KeyError when neither is there."""
+    if key in values:
+        return np.asarray(values[key], dtype=np.float32)
+    if not has_feature(values, key):
+        raise KeyError(key)
+    return np.asarray(values[_relative_base(key)], dtype=np.float32) - np.asarray(values["ee_pos"], dtype=np.float32)
 
 
 def merge_demos(sets: Sequence[DemoSet]) -> DemoSet:
@@ -153,24 +180,21 @@ def demo_observation(obs: Observation, images: bool = False) -> dict[str, np.nda
 def observation_vector(features: dict[str, np.ndarray], keys: Sequence[str]) -> np.ndarray:
     """The policy's input at one step: `keys` of `features` (a `demo_observation`) flattened and
     concatenated in order, float32. `observation_matrix` is the same for a whole demonstration."""
-    missing = [k for k in keys if k not in features]
+    missing = [k for k in keys if not has_feature(features, k)]
     if missing:
         raise KeyError(f"observation lacks keys {missing} (has {sorted(features)})")
-    return np.concatenate([np.asarray(features[k], dtype=np.float32).reshape(-1) for k in keys])
+    return np.concatenate([feature(features, k).reshape(-1) for k in keys])
 
 
 def observation_matrix(demo: Demo, keys: Sequence[str], zeros: dict[str, int] | None = None) -> np.ndarray:
     """[T, D] of a demonstration: `observation_vector` of every step, in one go. `zeros`: keys
     (-> size) that are zeros instead (objects a task's scene lacks, in a policy of several tasks)."""
     zeros = zeros or {}
-    missing = [k for k in keys if k not in demo.obs and k not in zeros]
+    missing = [k for k in keys if not has_feature(demo.obs, k) and k not in zeros]
     if missing:
         raise KeyError(f"demonstration {demo.name or '?'} lacks observation keys {missing} (has {sorted(demo.obs)})")
     n = len(demo)
-    parts = [
-        np.zeros((n, zeros[k]), np.float32) if k in zeros else np.asarray(demo.obs[k], dtype=np.float32).reshape(n, -1)
-        for k in keys
-    ]
+    parts = [np.zeros((n, zeros[k]), np.float32) if k in zeros else feature(demo.obs, k).reshape(n, -1) for k in keys]
     return np.concatenate(parts, axis=1)
 
 

@@ -37,6 +37,19 @@ def test_demo_observation_has_libero_keys_and_object_poses_only():
         observation_vector(features, ["cookies_1_pos"])
 
 
+def test_a_relative_position_is_computed_from_the_bodys_and_the_grippers():
+    features = demo_observation(scene_observation())
+    rel = observation_vector(features, ["bowl_1_pos_rel"])
+    np.testing.assert_array_equal(rel, features["bowl_1_pos"] - features["ee_pos"])
+    assert "bowl_1_pos_rel" not in features  # computed where it is read, never stored
+    with pytest.raises(KeyError, match="cookies_1_pos_rel"):
+        observation_vector(features, ["cookies_1_pos_rel"])
+    demo = scene_demo(6, shift=0.2)
+    keys = ["ee_pos", "bowl_1_pos_rel", "bowl_1_quat"]
+    rows = [observation_vector({k: v[t] for k, v in demo.obs.items()}, keys) for t in range(6)]
+    np.testing.assert_array_equal(observation_matrix(demo, keys), np.stack(rows))
+
+
 def test_our_files_round_trip(tmp_path):
     demos = [scene_demo(12), scene_demo(9, shift=0.3)]
     attrs = {"env_args": {"type": 1, "env_name": "X"}, "problem_info": {"problem_name": "p"}, "bddl_file_name": "f"}
@@ -55,6 +68,7 @@ def test_our_files_round_trip(tmp_path):
         assert after.attrs["num_samples"] == len(before) and after.attrs["seed"] == before.attrs["seed"]
         assert after.dones[-1] == 1 and after.dones[:-1].sum() == 0 and after.rewards[-1] == 1
     assert loaded.default_policy_keys() == [*PROPRIO_KEYS, "bowl_1_pos", "bowl_1_quat"]
+    assert loaded.default_policy_keys(relative=True) == [*PROPRIO_KEYS, "bowl_1_pos_rel", "bowl_1_quat"]
     assert observation_matrix(loaded.demos[1], loaded.default_policy_keys()).shape == (9, 15 + 7)
     with h5py.File(path) as f:  # the layout itself, as LIBERO's loaders index it
         assert f["data/demo_1/obs/ee_pos"].shape == (9, 3) and f["data/demo_1"].attrs["num_samples"] == 9

@@ -435,6 +435,48 @@ def test_one_task_conditioned_policy_for_the_demonstrations_of_two_tasks(tmp_pat
     assert not np.array_equal(alone[0], alone[1])  # the same observation and noise, another task
 
 
+def test_a_policy_of_positions_seen_from_the_gripper_trains_and_serves_them(tmp_path):
+    """--relative-objects: every body's position minus the gripper's, in training windows and in
+    the backend's observation vectors alike; a task whose scene lacks the cup sees zeros there."""
+    from agentic_exec.demos import observation_vector
+
+    def attrs(task: int) -> dict:
+        return {"agentic_exec": {"task_id": f"libero_spatial/{task}"}, "problem_info": {"n": task}}
+
+    root = tmp_path / "suite"
+    save_demos(root / "a.hdf5", [scene_demo(20)], attrs(0))
+    save_demos(root / "b.hdf5", [_with_cup(scene_demo(22, shift=0.3))], attrs(1))
+    cfg = TrainPolicyConfig(
+        demos=root, out=tmp_path / "policy", steps=10, warmup_steps=2, **TINY, threads=1, relative_objects=True
+    )
+    train_policy(cfg, progress=False)
+    config = json.loads((cfg.out / "config.json").read_text())["policy"]
+    assert config["obs_keys"][-4:] == ["bowl_1_pos_rel", "bowl_1_quat", "cup_1_pos_rel", "cup_1_quat"]
+    assert "cup_1_pos_rel" not in config["task_keys"]["libero_spatial/0"]
+
+    backend = create_backend("diffusion", checkpoint=str(cfg.out))
+    obs = scene_observation()
+    obs.privileged.update(
+        {
+            "cup_1/pos": np.array([0.4, -0.1, 0.9], np.float32),
+            "cup_1/quat": np.array([0, 0, 0, 1], np.float32),
+            "cup_1/bbox": np.zeros(6, np.float32),
+        }
+    )
+    obs.episode_id, obs.task_id = "e", "libero_spatial/1"
+    backend.reset("e", "libero_spatial/1", seed=3)
+    actions = backend.infer(obs)
+    features = demo_observation(obs)
+    vector = observation_vector(features, config["obs_keys"])
+    cup = config["obs_keys"].index("cup_1_pos_rel")
+    at = sum(config["obs_sizes"][:cup])
+    np.testing.assert_array_equal(vector[at : at + 3], features["cup_1_pos"] - features["ee_pos"])
+    policy, _ = load_policy(cfg.out)
+    history = np.stack([vector, vector])[None]  # the first step's history: the observation twice
+    expected = policy.sample(history, generator=torch.Generator().manual_seed(3), task=[1])[0]
+    np.testing.assert_allclose(actions, np.clip(expected[:8], -1, 1), atol=1e-5)
+
+
 def test_a_file_without_a_task_id_cannot_join_other_tasks(tmp_path):
     save_demos(tmp_path / "a.hdf5", [scene_demo(12)], {"problem_info": {"language_instruction": "a"}})
     tagged = {"agentic_exec": {"task_id": "libero_spatial/1"}, "problem_info": {"language_instruction": "b"}}

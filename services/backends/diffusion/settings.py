@@ -131,7 +131,13 @@ class TrainPolicyConfig(Config):
     ema_power: float = Field(default=0.75, gt=0)
     """EMA warm-up power: decay = 1 - (1 + step) ** -power, capped at 0.9999."""
     obs_keys: list[str] | None = None
-    """Observation keys; None: the file's proprioceptive keys then its object keys (DemoSet.default_policy_keys)."""
+    """Observation keys; None: the file's proprioceptive keys then its object keys (DemoSet.default_policy_keys).
+    A key <body>_pos_rel is that body's position minus the gripper's (ee_pos), computed, not stored."""
+    relative_objects: bool = False
+    """Observe every object's position relative to the gripper (<body>_pos_rel = <body>_pos - ee_pos) instead of
+    in the world frame (without --obs-keys): what the policy sees of an object is then where it is from the
+    gripper, not where it stands on the table, so an object a push moved asks for the approach the
+    demonstrations made to it (docs/diffusion_policy.md)."""
     channels: tuple[int, ...] = (32, 64, 128)
     """U-Net channels per level (1.35M parameters with the defaults)."""
     kernel_size: int = 5

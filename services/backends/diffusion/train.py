@@ -29,7 +29,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agentic_exec.demos import PROPRIO_KEYS, DemoError, DemoSet, load_demos, merge_demos, observation_matrix
+from agentic_exec.demos import (
+    PROPRIO_KEYS,
+    DemoError,
+    DemoSet,
+    feature,
+    has_feature,
+    load_demos,
+    merge_demos,
+    observation_matrix,
+)
 from agentic_exec.logs import NOTICE
 from services.backends.diffusion.policy import DiffusionPolicy, MinMaxNormalizer, save_policy
 from services.backends.diffusion.resume import (
@@ -131,14 +140,15 @@ def task_sets(sets: Sequence[DemoSet]) -> list[tuple[str, DemoSet]]:
     return out
 
 
-def union_keys(sets: Sequence[DemoSet]) -> tuple[list[str], list[int]]:
+def union_keys(sets: Sequence[DemoSet], relative: bool = False) -> tuple[list[str], list[int]]:
     """The observation keys of a task-conditioned policy over `sets` (each set's default policy
-    keys: proprioception first, then every other key in sorted order) and their sizes."""
+    keys: proprioception first, then every other key in sorted order; `relative`: positions seen
+    from the gripper) and their sizes."""
     sizes: dict[str, int] = {}
     for one in sets:
         first = one.demos[0]
-        for key in one.default_policy_keys():
-            sizes.setdefault(key, int(np.asarray(first.obs[key]).reshape(len(first), -1).shape[1]))
+        for key in one.default_policy_keys(relative):
+            sizes.setdefault(key, int(feature(first.obs, key).reshape(len(first), -1).shape[1]))
     proprio = [k for k in PROPRIO_KEYS if k in sizes]
     keys = proprio + sorted(k for k in sizes if k not in proprio)
     return keys, [sizes[k] for k in keys]
@@ -165,18 +175,19 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
     sets = [one for _, one in tasks]
     if len(tasks) == 1:
         demos = sets[0]
-        keys = list(cfg.obs_keys) if cfg.obs_keys else demos.default_policy_keys()
+        keys = list(cfg.obs_keys) if cfg.obs_keys else demos.default_policy_keys(cfg.relative_objects)
         obs_dim = int(observation_matrix(demos.demos[0], keys).shape[1])
         config = cfg.policy_config(keys, obs_dim)
     else:
-        keys, sizes = union_keys(sets)
+        keys, sizes = union_keys(sets, cfg.relative_objects)
         if cfg.obs_keys:
-            unknown = sorted(set(cfg.obs_keys) - set(keys))
+            known = dict(zip(*union_keys(sets), strict=True)) | dict(zip(*union_keys(sets, True), strict=True))
+            unknown = sorted(set(cfg.obs_keys) - set(known))
             if unknown:
                 raise DemoError(f"obs_keys {unknown} are in none of the demonstration files")
-            sizes = [sizes[keys.index(k)] for k in cfg.obs_keys]
+            sizes = [known[k] for k in cfg.obs_keys]
             keys = list(cfg.obs_keys)
-        task_keys = {task_id: [k for k in keys if k in one.obs_keys] for task_id, one in tasks}
+        task_keys = {task_id: [k for k in keys if has_feature(one.obs_keys, k)] for task_id, one in tasks}
         ids = [task_id for task_id, _ in tasks]
         config = cfg.policy_config(keys, sum(sizes), tasks=ids, task_keys=task_keys, obs_sizes=sizes)
         obs_dim = config.obs_dim
