@@ -18,11 +18,13 @@ import shutil
 from pathlib import Path
 
 from experiments.grid import Cell, EvalConfig, cell_dir, cell_rollout, supervisor_name, supervisor_target
+from sim_worker.rollout import RUN_IDENTITY
 
 #: The train run's directory of its learned policy's evaluation (the others are named by baseline).
 LEARNED = "learned"
-#: What must agree between the adopted rollout and the cell's (besides the supervisor).
-IDENTITY = ("suite", "seed", "disturbance", "max_steps", "explore", "backend", "backend_options", "recovery", "record")
+#: What must agree between the adopted rollout and the cell's: a resumed run's identity but for the
+#: supervisor (matched by its checkpoint's bytes), and the frozen policy's backend.
+IDENTITY = (*(k for k in RUN_IDENTITY if k != "supervisor"), "backend")
 
 
 def adopt_problems(runs: list[Path]) -> list[str]:

@@ -362,7 +362,7 @@ def run_rollout(cfg: RolloutConfig, progress: bool = True, until=None) -> dict:
 
 
 #: Settings that decide which episodes a run holds and how they ran; a resumed run must match them.
-_RUN_IDENTITY = (
+RUN_IDENTITY = (
     "suite", "seed", "disturbance", "max_steps", "explore", "supervisor", "backend_options", "record", "recovery",
 )  # fmt: skip
 
@@ -383,7 +383,7 @@ def resume(cfg: RolloutConfig, run_dir: RunDir, jobs: list[list[EpisodeSpec]]) -
         except json.JSONDecodeError:
             before = {}
         now = cfg.to_dict()
-        changed = [k for k in _RUN_IDENTITY if k in before and before[k] != now[k]]
+        changed = [k for k in RUN_IDENTITY if k in before and before[k] != now[k]]
         if changed:
             raise RolloutError(
                 f"{run_dir.path} holds a run with other settings ({', '.join(changed)}); "

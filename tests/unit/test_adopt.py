@@ -10,7 +10,7 @@ import pytest
 
 from experiments.adopt import adopt
 from experiments.grid import EvalConfig, FrozenPolicy, cell_dir, cell_episodes, cell_rollout, planned_ids
-from sim_worker.rollout import _RUN_IDENTITY
+from sim_worker.rollout import RUN_IDENTITY
 
 
 def grid(tmp_path: Path, checkpoint: Path, **changes) -> EvalConfig:
@@ -64,7 +64,7 @@ def test_the_learned_policy_and_the_baseline_become_the_cells_of_their_superviso
             (cell_dir(cfg.run_dir, "nr", "disturbance", supervisor, "libero_spatial") / "config.json").read_text()
         )
         now = cell_rollout(cfg, cell).to_dict()
-        assert {k: moved[k] for k in _RUN_IDENTITY} == {k: now[k] for k in _RUN_IDENTITY}  # it resumes as the grid's
+        assert {k: moved[k] for k in RUN_IDENTITY} == {k: now[k] for k in RUN_IDENTITY}  # it resumes as the grid's
         assert moved["save_facts"] is False and moved["adopted_from"] == str(run / "eval" / "disturbance" / policy)
     assert adopt(cfg) == []  # a second time: the cells are the grid's own now, nothing is copied again
 
