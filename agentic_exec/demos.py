@@ -107,6 +107,12 @@ def _relative_base(key: str) -> str | None:
     return key.removesuffix("_rel") if key.endswith(RELATIVE_SUFFIX) else None
 
 
+def is_object_position(key: str) -> bool:
+    """Whether observation key `key` is a body's position, in the world (`<body>_pos`) or from the
+    gripper (`<body>_pos_rel`), not the robot's own (`ee_pos`)."""
+    return key not in PROPRIO_KEYS and (key.endswith("_pos") or key.endswith(RELATIVE_SUFFIX))
+
+
 def has_feature(present, key: str) -> bool:
     """Whether `key` can be read from the keys `present`: stored, or a relative position whose
     body position and `ee_pos` are."""

@@ -477,6 +477,59 @@ def test_a_policy_of_positions_seen_from_the_gripper_trains_and_serves_them(tmp_
     np.testing.assert_allclose(actions, np.clip(expected[:8], -1, 1), atol=1e-5)
 
 
+def test_object_noise_shifts_each_object_position_of_a_window_by_one_offset_and_nothing_else(tmp_path):
+    """--object-noise: one N(0, std) offset per object position and window, at every step of its
+    history, none on the robot's state, quaternions or an object the window's task lacks; the
+    training run with it draws the same batches otherwise."""
+    from services.backends.diffusion.train import task_sets, union_keys
+
+    def attrs(task: int) -> dict:
+        return {"agentic_exec": {"task_id": f"libero_spatial/{task}"}, "problem_info": {"n": task}}
+
+    root = tmp_path / "suite"
+    save_demos(root / "a.hdf5", [scene_demo(20)], attrs(0))
+    save_demos(root / "b.hdf5", [_with_cup(scene_demo(22, shift=0.3))], attrs(1))
+    sets = [one for _, one in task_sets([load_demos(f) for f in sorted(root.glob("*.hdf5"))])]
+    for relative in (False, True):
+        keys, sizes = union_keys(sets, relative)
+        config = DiffusionConfig(
+            obs_keys=keys, obs_dim=sum(sizes), obs_sizes=sizes, tasks=["libero_spatial/0", "libero_spatial/1"],
+            task_keys={"libero_spatial/0": [k for k in keys if not k.startswith("cup")], "libero_spatial/1": keys},
+        )  # fmt: skip
+        sampler = WindowSampler(sets, keys, config)
+        rows = np.array([3, 10, 15, 25])  # two windows of each task (13 and 15 windows)
+        assert sampler.index[rows, 3].tolist() == [0, 0, 1, 1]
+        offsets = sampler.position_noise(rows, 0.05, np.random.default_rng(0))
+        clean, _ = sampler.gather(rows)
+        noisy, _ = sampler.gather(rows, offsets=offsets)
+        diff = (noisy - clean).numpy()
+        np.testing.assert_allclose(diff[:, 0], diff[:, 1], atol=1e-6)  # one offset per window
+        ends = np.cumsum(sizes)
+        for key, n, end in zip(keys, sizes, ends, strict=True):
+            moved = np.abs(diff[:, :, end - n : end]).max(axis=(1, 2)) > 0
+            position = key.endswith("_pos_rel" if relative else "_pos") and key != "ee_pos"
+            expected = [position and not key.startswith("cup")] * 2 + [position] * 2
+            assert moved.tolist() == expected, key
+        assert 0.02 < np.abs(offsets[offsets != 0]).mean() < 0.08  # N(0, 0.05): mean |x| = 0.04
+
+    one = sets[1]  # a policy of one task: sizes from the demonstrations themselves
+    keys = one.default_policy_keys()
+    names = [k for k in keys for _ in range(one.demos[0].obs[k].reshape(len(one.demos[0]), -1).shape[1])]
+    sampler = WindowSampler(one, keys, DiffusionConfig(obs_keys=keys, obs_dim=len(names)))
+    assert sorted({names[c] for c in sampler.position_columns[0]}) == ["bowl_1_pos", "cup_1_pos"]
+
+    common = {"demos": root, "steps": 6, "warmup_steps": 2, **TINY, "threads": 1}
+    train_policy(TrainPolicyConfig(out=tmp_path / "noisy", object_noise=0.02, **common), progress=False)
+    train_policy(TrainPolicyConfig(out=tmp_path / "clean", **common), progress=False)
+    noisy_loss, clean_loss = (
+        [json.loads(line)["loss"] for line in (tmp_path / name / "losses.jsonl").read_text().splitlines()]
+        for name in ("noisy", "clean")
+    )
+    assert len(noisy_loss) == len(clean_loss) == 6 and noisy_loss != clean_loss
+    header = json.loads((tmp_path / "noisy" / "config.json").read_text())
+    assert header["notes"]["train"]["object_noise"] == 0.02
+
+
 def test_a_file_without_a_task_id_cannot_join_other_tasks(tmp_path):
     save_demos(tmp_path / "a.hdf5", [scene_demo(12)], {"problem_info": {"language_instruction": "a"}})
     tagged = {"agentic_exec": {"task_id": "libero_spatial/1"}, "problem_info": {"language_instruction": "b"}}

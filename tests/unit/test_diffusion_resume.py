@@ -88,11 +88,11 @@ def test_a_killed_run_resumes_from_its_last_periodic_state_and_drops_the_later_l
     real_gather = train_module.WindowSampler.gather
     calls = {"n": 0}
 
-    def gather(self, rows, restart=None):
+    def gather(self, rows, restart=None, offsets=None):
         calls["n"] += 1
         if calls["n"] == 8:
             raise KeyboardInterrupt
-        return real_gather(self, rows, restart)
+        return real_gather(self, rows, restart, offsets)
 
     monkeypatch.setattr(train_module.WindowSampler, "gather", gather)
     with pytest.raises(KeyboardInterrupt):

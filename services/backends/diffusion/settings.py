@@ -153,6 +153,11 @@ class TrainPolicyConfig(Config):
     """Fraction of training windows whose earlier observations are all replaced by the current one: what
     the backend gives the policy after a mid-episode Reset (every rollback restarts it with an empty
     observation history), which plain windows show only at a demonstration's start. 0: none."""
+    object_noise: float = Field(default=0.0, ge=0.0)
+    """Standard deviation, metres, of Gaussian noise added to every object position the policy observes
+    (world or gripper-relative, not the robot's own state) in each training window, one offset per object and
+    window, the same at every step of its history; the actions stay the demonstrator's. The policy is shown
+    objects a little off where they stood, as after a push that nudged them. 0: none."""
     task_embed_dim: int = Field(default=16, ge=1)
     """Size of the learned task embedding when the demonstrations are of several tasks."""
     seed: int = 0

@@ -35,6 +35,7 @@ from agentic_exec.demos import (
     DemoSet,
     feature,
     has_feature,
+    is_object_position,
     load_demos,
     merge_demos,
     observation_matrix,
@@ -81,14 +82,29 @@ class WindowSampler:
             index.append(np.stack(rows, axis=1))
             offset += n
         self.index = np.concatenate(index)  # rows (demo start, t, demo length, task index)
+        sizes = config.obs_sizes or [
+            int(feature(items[0][1].obs, k).reshape(len(items[0][1]), -1).shape[1]) for k in keys
+        ]
+        ends = np.cumsum(sizes)
+        # per task: the observation columns holding a position of an object its scene has
+        self.position_columns = [
+            np.concatenate(
+                [np.arange(end - n, end) for k, n, end in zip(keys, sizes, ends, strict=True)
+                 if is_object_position(k) and k not in zero] or [np.zeros(0, int)]
+            )
+            for zero in zeros
+        ]  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.index)
 
-    def gather(self, rows: np.ndarray, restart: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def gather(
+        self, rows: np.ndarray, restart: np.ndarray | None = None, offsets: np.ndarray | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(observation histories [B, obs_horizon, obs_dim], action sequences [B, pred_horizon, 7]).
         `restart` [B] bool: those windows see the current observation in every history slot, as
-        the policy does right after a mid-episode Reset. Their task indices: `tasks(rows)`."""
+        the policy does right after a mid-episode Reset. `offsets` [B, obs_dim]: added to every
+        history slot of its window (`position_noise`). Their task indices: `tasks(rows)`."""
         c = self.config
         start, t, n = (self.index[rows, i][:, None] for i in range(3))
         back = np.arange(c.obs_horizon - 1, -1, -1)[None, :] * c.obs_stride
@@ -96,7 +112,21 @@ class WindowSampler:
         if restart is not None:
             obs_idx = np.where(restart[:, None], obs_idx[:, -1:], obs_idx)
         act_idx = start + np.minimum(t + np.arange(c.pred_horizon)[None, :], n - 1)
-        return torch.from_numpy(self.obs[obs_idx]), torch.from_numpy(self.actions[act_idx])
+        obs = self.obs[obs_idx]
+        if offsets is not None:
+            obs = obs + offsets[:, None, :].astype(np.float32)
+        return torch.from_numpy(obs), torch.from_numpy(self.actions[act_idx])
+
+    def position_noise(self, rows: np.ndarray, std: float, rng: np.random.Generator) -> np.ndarray:
+        """Offsets [B, obs_dim] for `gather`: N(0, std) on the object position columns of each
+        window's task, zero elsewhere (the robot's own state, keys the task's scene lacks)."""
+        offsets = np.zeros((len(rows), self.obs.shape[1]), np.float32)
+        draws = rng.normal(0.0, std, offsets.shape).astype(np.float32)
+        tasks = self.index[rows, 3]
+        for task, columns in enumerate(self.position_columns):
+            mine = np.flatnonzero(tasks == task)
+            offsets[np.ix_(mine, columns)] = draws[np.ix_(mine, columns)]
+        return offsets
 
     def tasks(self, rows: np.ndarray) -> torch.Tensor | None:
         """The windows' task indices [B], or None for a policy of one task."""
@@ -261,7 +291,8 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
             rows = rng.integers(0, len(sampler), cfg.batch_size)
             # drawn only when asked for, so runs without it keep their random stream
             restart = rng.random(cfg.batch_size) < cfg.restart_prob if cfg.restart_prob > 0 else None
-            obs, actions = sampler.gather(rows, restart)
+            offsets = sampler.position_noise(rows, cfg.object_noise, rng) if cfg.object_noise > 0 else None
+            obs, actions = sampler.gather(rows, restart, offsets)
             loss = policy.loss(obs, actions, task=sampler.tasks(rows))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
