@@ -141,3 +141,20 @@ def test_the_cli_resumes_and_names_the_step(demos, tmp_path, monkeypatch, capsys
         assert main([*common, *tiny, "--no-progress"]) == 0
     assert f"resuming {out} at step 6 of {STEPS}" in caplog.text
     assert f"trained {STEPS} steps" in capsys.readouterr().out
+
+
+def test_the_same_command_on_a_finished_run_does_nothing_and_other_settings_are_refused(demos, tmp_path, caplog):
+    """A finished run has no resume file: run again, it returns its summary without training or
+    writing (it used to train over the checkpoint from step 0); with other settings it refuses
+    and names them; --no-resume trains it again."""
+    out = tmp_path / "policy"
+    first = train_policy(config(demos, out), progress=False)
+    files = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()}
+    with caplog.at_level(logging.INFO, logger=train_module.__name__):
+        again = train_policy(config(demos, out, threads=2, save_every_s=5.0), progress=False)  # free settings
+    assert again == first and "finished already (12 steps); nothing to do" in caplog.text
+    assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()} == files
+    with pytest.raises(ResumeError, match=r"finished with other settings \(steps: 12 then, 20 now\).*--no-resume"):
+        train_policy(config(demos, out, steps=20), progress=False)
+    longer = train_policy(config(demos, out, steps=20, resume=False), progress=False)
+    assert longer["steps"] == 20 and len(logged(out)) == 20

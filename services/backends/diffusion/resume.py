@@ -5,7 +5,9 @@ Next to every checkpoint it writes during training, the run saves what the next 
 the sampler and of torch (the diffusion noise), the step and the training time spent. Started
 again on the same --out with the same settings, training continues from there: with the same
 number of threads, the steps that follow are bit for bit those an uninterrupted run takes, and the
-time limit counts the time of every part. The file is removed when training ends.
+time limit counts the time of every part. The file is removed when training ends; the same
+command on a finished run then has nothing left to do (`finished_summary`), so it neither trains
+again nor overwrites the checkpoint.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from agentic_exec.config import setting_changes
 
 #: The file in --out that holds an unfinished run's state.
 RESUME_FILE = "resume.pt"
+#: The file a finished run writes last.
+SUMMARY_FILE = "train_summary.json"
 
 #: Settings that may change between the parts of one run: they do not decide what is learned.
 FREE_SETTINGS = ("out", "threads", "save_every_s", "resume")
@@ -88,6 +92,30 @@ def load_state(out: Path, settings: dict) -> TrainingState | None:
         torch_rng=payload["torch_rng"],
         settings=saved,
     )
+
+
+def finished_summary(out: Path, settings: dict) -> dict | None:
+    """The summary of a training that finished in `out` with `settings`, or None when `out` holds
+    no finished one. Raises ResumeError when it finished with other settings (or with settings
+    it did not record), since training again would overwrite that checkpoint."""
+    path = out / SUMMARY_FILE
+    if not path.is_file() or (out / RESUME_FILE).is_file():
+        return None
+    try:
+        summary = json.loads(path.read_text())
+        saved = json.loads((out / "config.json").read_text())["notes"]["train"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ResumeError(
+            f"{out} holds a finished training whose settings cannot be read ({type(e).__name__}: {e}): "
+            "--no-resume trains over it, or choose another --out"
+        ) from e
+    detail = setting_changes(saved, settings, FREE_SETTINGS)
+    if detail:
+        raise ResumeError(
+            f"{out} holds a training that finished with other settings ({detail}): --no-resume trains over it, "
+            "or choose another --out"
+        )
+    return summary
 
 
 def kept_losses(log_path: Path, step: int) -> list[float]:

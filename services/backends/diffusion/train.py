@@ -44,7 +44,9 @@ from agentic_exec.logs import NOTICE
 from services.backends.diffusion.policy import DiffusionPolicy, MinMaxNormalizer, save_policy
 from services.backends.diffusion.resume import (
     RESUME_FILE,
+    SUMMARY_FILE,
     TrainingState,
+    finished_summary,
     kept_losses,
     load_state,
     save_state,
@@ -196,6 +198,10 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
     from diffusers.training_utils import EMAModel
     from tqdm import tqdm
 
+    done = finished_summary(cfg.out, cfg.to_dict()) if cfg.resume else None
+    if done is not None:
+        log.info("%s: this training finished already (%d steps); nothing to do", cfg.out, done["steps"], extra=NOTICE)
+        return done
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -335,7 +341,7 @@ def train_policy(cfg: TrainPolicyConfig, progress: bool = True) -> dict:
         "first_loss": float(np.mean(losses[:20])) if losses else None,
         "final_loss": float(np.mean(losses[-100:])) if losses else None,
     }
-    (cfg.out / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    (cfg.out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
     return summary
 
 
