@@ -83,7 +83,8 @@ class TrainConfig(Config):
     posture "joints" (return the joint posture too; default "pose"), retry_horizon, repair_horizon,
     repair_fallback (docs/method.md, Recovery)."""
     references: Path = Path("references")
-    """Directory of reference libraries; missing ones are collected."""
+    """Directory of reference libraries; missing ones are collected (a task whose frozen policy fails too often
+    to fill one runs without, with a warning)."""
     reference_successes: int = Field(default=50, ge=2)
     """Successful episodes per collected library (the paper's N)."""
     batch_decisions: int = Field(default=512, ge=8)
@@ -224,7 +225,9 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
     from services.action_server.backend import create_backend
 
     backend_name = create_backend(cfg.backend, **cfg.backend_options).metadata().policy_name
-    _collect_missing_references(cfg, backend_name, sorted({*tasks, *eval_tasks}), common, run, progress)
+    without_library = _collect_missing_references(
+        cfg, backend_name, sorted({*tasks, *eval_tasks}), common, run, progress
+    )
     timings["references_s"] = time.perf_counter() - t0
 
     # 2. training
@@ -389,6 +392,7 @@ def run_train(cfg: TrainConfig, progress: bool = True) -> dict:
         "timings": timings,
         "run_dir": str(run.path),
         "resumed": resumed,
+        "without_library": {str(t): why for t, why in without_library.items()},
     }
     run.write_json(run.summary, summary)
     return summary
@@ -422,15 +426,20 @@ def _check_resumable(run, cfg: TrainConfig) -> bool:
     return True
 
 
-def _collect_missing_references(cfg: TrainConfig, backend_name: str, tasks: list[int], common, run, progress) -> None:
-    """A reference library for every task in `tasks` that has none in cfg.references."""
+def _collect_missing_references(
+    cfg: TrainConfig, backend_name: str, tasks: list[int], common, run, progress
+) -> dict[int, str]:
+    """A reference library for every task in `tasks` that has none in cfg.references. A task
+    whose frozen policy succeeded too rarely to fill one goes on without (q_global held at 1,
+    as `eval` runs it), with a warning: task -> why, for the summary. The collection's rounds
+    stay in the run directory, so a resumed run does not try again."""
     from agentic_exec.method.references import library_filename
     from sim_worker.collect import CollectConfig, collect_references
     from sim_worker.rollout import RolloutConfig
 
     missing = [t for t in tasks if not (cfg.references / library_filename(backend_name, cfg.suite, t)).is_file()]
     if not missing:
-        return
+        return {}
     what = f"{backend_name} / {cfg.suite} tasks {format_task_range(missing)}"
     log.info("no reference library for %s: collecting them", what, extra=NOTICE)
     rollout = RolloutConfig(
@@ -439,11 +448,15 @@ def _collect_missing_references(cfg: TrainConfig, backend_name: str, tasks: list
     rows = collect_references(
         CollectConfig(rollout=rollout, successes=cfg.reference_successes, out_dir=cfg.references), progress=progress
     )
-    for row in rows:
-        if not row["library"]:
-            raise RuntimeError(
-                f"task {row['task']}: only {row['successes']} of {row['attempted']} reference episodes succeeded"
-            )
+    without = {
+        row["task"]: f"{row['successes']} of {row['attempted']} reference episodes succeeded, "
+        f"{cfg.reference_successes} needed"
+        for row in rows
+        if not row["library"]
+    }
+    for task, why in without.items():
+        log.warning("%s task %d has no reference library (%s): it runs with q_global held at 1", cfg.suite, task, why)
+    return without
 
 
 def _train_seed(cfg: TrainConfig) -> int:

@@ -43,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
             out.print(modes_table(summary["modes_by_outcome"], "where each supervisor intervened"))
         for line in verdicts(summary["rows"]):
             out.print(line)
+        for task, why in summary.get("without_library", {}).items():
+            out.print(f"[yellow]task {task} ran without a reference library ({why}): q_global held at 1[/yellow]")
         t = summary["timings"]
         out.print(
             f"wall {t['wall_s']:.0f} s (references {t['references_s']:.0f}, training {t['training_s']:.0f}, "

@@ -267,3 +267,31 @@ def test_one_policy_for_two_tasks_with_a_warm_start_evaluated_per_task_and_poole
     assert "losses/policy_loss" in json.loads(metrics[-1]) and json.loads(metrics[-1])["generation"] == 2
     assert any((run / "tensorboard").iterdir())
     assert json.loads((run / "summary.json").read_text())["checkpoint"].endswith("policy.safetensors")
+
+
+def test_a_task_whose_policy_never_fills_a_library_trains_without_one_and_says_so(tmp_path):
+    """20 steps are too few for the expert to succeed: the collection gives up after its 8
+    episodes, and the run goes on with q_global held at 1 on that task instead of stopping
+    (it used to raise after the collection), naming the task and why in its summary."""
+    cfg = TrainConfig(
+        decisions=8,
+        batch_decisions=8,
+        max_steps=20,
+        eval_episodes=1,
+        eval_settings=["standard"],
+        baselines=["always-execute"],
+        reference_successes=2,
+        workers=0,
+        hidden=(8, 8),
+        backend_options={"noise": 0.0},
+        references=tmp_path / "refs",
+        run_dir=tmp_path / "run",
+    )
+    summary = run_train(cfg, progress=False)
+    assert summary["without_library"] == {"0": "0 of 8 reference episodes succeeded, 2 needed"}
+    assert not any((tmp_path / "refs").glob("*.npz"))
+    assert summary["decisions"] >= 8 and {r["policy"] for r in summary["rows"]} == {"learned", "always-execute"}
+    tried = sum(
+        len(p.read_text().splitlines()) for p in (tmp_path / "run" / "references").glob("round*/episodes.jsonl")
+    )
+    assert tried == 8
