@@ -277,6 +277,20 @@ def _attr(value):
     return value
 
 
+def file_attributes(path: str | Path) -> dict:
+    """The `data` attributes of a demonstration file (JSON ones parsed), without reading its
+    demonstrations; DemoError when it is not one."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            if "data" not in f:
+                raise DemoError(f"{path}: no 'data' group; not a LIBERO/robomimic demonstration file")
+            return {k: _attr(v) for k, v in f["data"].attrs.items()}
+    except OSError as exc:
+        raise DemoError(f"{path}: not an HDF5 file ({exc})") from exc
+
+
 def load_demos(path: str | Path, images: bool = False, demos: Sequence[str] | None = None) -> DemoSet:
     """Read a demonstration file: ours, a LIBERO dataset (`*_demo.hdf5`) or a robomimic low-dim
     one. Demonstrations come in natural order of their names (demo_2 before demo_10); `demos`

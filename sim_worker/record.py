@@ -107,9 +107,37 @@ def episode_demo(path: Path, row: dict):
     return Demo(actions=commanded, obs=obs, states=states, attrs=attrs, executed_actions=executed if differs else None)
 
 
+def check_outputs(cfg: RecordConfig) -> None:
+    """Refuse, before any episode runs, to write over a demonstration file another recording made
+    (another run directory: other episodes, perhaps other options). The same recording, resumed
+    with its --run-dir, writes its files again."""
+    from agentic_exec.demos import DemoError, file_attributes
+
+    for task in cfg.rollout.tasks:
+        path = cfg.demo_path(task)
+        if not path.exists():
+            continue
+        try:
+            ours = file_attributes(path).get("agentic_exec")
+        except DemoError as e:
+            raise RolloutError(
+                f"{path} exists and is not a demonstration file ({e}); move it or choose another --out"
+            ) from e
+        recorded_by = ours.get("run_dir") if isinstance(ours, dict) else None
+        if recorded_by != str(cfg.rollout.run_dir):
+            source = f"the recording in {recorded_by}" if recorded_by else "another program"
+            resume = f"--run-dir {recorded_by} resumes that recording, " if recorded_by else ""
+            raise RolloutError(
+                f"{path} exists, written by {source}: {resume}choose another --out, "
+                "or delete the file to record it anew"
+            )
+
+
 def record_demos(cfg: RecordConfig, progress: bool = True) -> list[dict]:
     """Run the episodes and write one file per task; returns one report row per task."""
     from agentic_exec.demos import save_demos
+
+    check_outputs(cfg)
 
     cameras = {}
     if cfg.image_size:

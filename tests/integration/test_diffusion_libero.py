@@ -99,12 +99,10 @@ def test_one_server_serves_two_tasks_from_a_library_or_one_task_conditioned_poli
 
 
 def test_record_demos_command_writes_the_file_with_jittered_execution_and_placements(tmp_path):
-    result = subprocess.run(
-        [sys.executable, "-m", "agentic_exec.cli", "record-demos", "--suite", "libero_object", "--tasks", "0",
-         "--episodes", "1", "--workers", "0", "--no-progress", "--run-dir", str(tmp_path / "run"),
-         "--out", str(tmp_path / "demos"), "--jitter", "0.05", "--placement-jitter", "0.01"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    command = [sys.executable, "-m", "agentic_exec.cli", "record-demos", "--suite", "libero_object", "--tasks", "0",
+               "--episodes", "1", "--workers", "0", "--no-progress", "--run-dir", str(tmp_path / "run"),
+               "--out", str(tmp_path / "demos"), "--jitter", "0.05", "--placement-jitter", "0.01"]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     demos = load_demos(tmp_path / "demos" / "libero_object_t00_demo.hdf5")
     assert len(demos.demos) == 1 and demos.attrs["agentic_exec"]["policy"]["backend"] == "scripted"
@@ -115,6 +113,19 @@ def test_record_demos_command_writes_the_file_with_jittered_execution_and_placem
     assert np.array_equal(demo.executed_actions[:, 6], demo.actions[:, 6])
     assert 0.02 < np.std(demo.executed_actions[:, :6] - demo.actions[:, :6]) < 0.08
     assert json.loads((tmp_path / "run" / "config.json").read_text())["disturbance"]["placement"] == 0.01
+    # Another recording into the same --out is refused before it runs an episode (it used to
+    # write over the file); the same --run-dir resumes this one and writes it again.
+    again = [*command[:command.index("--run-dir")], "--run-dir", str(tmp_path / "other"),
+             *command[command.index("--out"):]]  # fmt: skip
+    refused = subprocess.run(again, capture_output=True, text=True, timeout=300)
+    assert refused.returncode != 0 and "Traceback" not in refused.stderr
+    assert f"written by the recording in {tmp_path / 'run'}: --run-dir {tmp_path / 'run'} resumes" in refused.stderr
+    assert not (tmp_path / "other").exists() or not list((tmp_path / "other").glob("episodes*"))
+    assert load_demos(tmp_path / "demos" / "libero_object_t00_demo.hdf5").demos[0].actions.tobytes() == (
+        demo.actions.tobytes()
+    )
+    resumed = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
 
 
 def test_pushed_demonstrations_keep_the_experts_commands_as_labels(tmp_path):
