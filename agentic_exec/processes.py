@@ -39,7 +39,9 @@ def started_process(
         "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
         **(env or {}),
     }
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=environ, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    # The caller's working directory, so relative paths among `args` name what the caller meant (a
+    # run directory's checkpoints); PYTHONPATH above makes it import this checkout whatever the cwd.
+    proc = subprocess.Popen(cmd, env=environ, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     log = log_file.open("a") if log_file is not None else None
     try:
         deadline = time.monotonic() + timeout_s
