@@ -147,3 +147,38 @@ def test_a_killed_trainer_resumes_with_a_new_generation_and_counts_no_episode_tw
         link.close()
         supervisor.stop(0)
         client.close()
+
+
+def test_a_trainer_started_as_a_child_reads_relative_paths_from_the_callers_directory(tmp_path, monkeypatch):
+    """`train` starts its trainer with `--checkpoint-dir <run>/checkpoints`, relative when the run
+    directory is: the child must resume the warm start's checkpoint there, not look for it under
+    the package root (it used to run there, started fresh, and train published an untrained policy)."""
+    import safetensors.torch
+    import torch
+
+    from agentic_exec.method.network import ActorCritic, CheckpointMeta
+    from trainer import checkpoint
+
+    settings = TrainerSettings(
+        port=0, checkpoint_dir=tmp_path / "run" / "checkpoints", privileged_dim=3, hidden=(16, 16)
+    )
+    network = ActorCritic(settings.network_config(), seed=5)
+    meta = CheckpointMeta(
+        network=network.config,
+        policy_version=0,
+        generation=1,
+        decision_interval=settings.decision_interval,
+        history_length=settings.history_length,
+    )
+    state = checkpoint.TrainerState(generation=1, decisions=123, episodes=4)
+    optimizer = settings.ppo_config().optimizer(network)
+    checkpoint.save(settings.checkpoint_dir, network, meta, optimizer, state, torch.Generator().manual_seed(0))
+    monkeypatch.chdir(tmp_path)
+    args = ["trainer", "--port", "0", "--checkpoint-dir", "run/checkpoints", "--privileged-dim", "3",
+            "--hidden", "[16, 16]"]  # fmt: skip
+    with started_process(*args) as (_, address), TrainerClient(address) as client:
+        status = client.status()
+        saved = client.save_current_policy(tmp_path / "policy.safetensors")
+    assert (status.generation, status.decisions, status.episodes) == (2, 123, 4)
+    served = safetensors.torch.load_file(str(saved))
+    assert all(torch.equal(served[k], v) for k, v in network.state_dict().items() if not k.endswith("count"))
