@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 from agentic_exec.config import setting_changes
+from services.backends.diffusion.policy import CONFIG_FILE
 
 #: The file in --out that holds an unfinished run's state.
 RESUME_FILE = "resume.pt"
@@ -103,7 +104,7 @@ def finished_summary(out: Path, settings: dict) -> dict | None:
         return None
     try:
         summary = json.loads(path.read_text())
-        saved = json.loads((out / "config.json").read_text())["notes"]["train"]
+        saved = json.loads((out / CONFIG_FILE).read_text())["notes"]["train"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ResumeError(
             f"{out} holds a finished training whose settings cannot be read ({type(e).__name__}: {e}): "

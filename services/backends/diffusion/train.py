@@ -84,9 +84,7 @@ class WindowSampler:
             index.append(np.stack(rows, axis=1))
             offset += n
         self.index = np.concatenate(index)  # rows (demo start, t, demo length, task index)
-        sizes = config.obs_sizes or [
-            int(feature(items[0][1].obs, k).reshape(len(items[0][1]), -1).shape[1]) for k in keys
-        ]
+        sizes = config.obs_sizes or [feature_size(items[0][1], k) for k in keys]
         ends = np.cumsum(sizes)
         # per task: the observation columns holding a position of an object its scene has
         self.position_columns = [
@@ -172,15 +170,19 @@ def task_sets(sets: Sequence[DemoSet]) -> list[tuple[str, DemoSet]]:
     return out
 
 
+def feature_size(demo, key: str) -> int:
+    """How many numbers observation key `key` holds per step of `demo`."""
+    return int(feature(demo.obs, key).reshape(len(demo), -1).shape[1])
+
+
 def union_keys(sets: Sequence[DemoSet], relative: bool = False) -> tuple[list[str], list[int]]:
     """The observation keys of a task-conditioned policy over `sets` (each set's default policy
     keys: proprioception first, then every other key in sorted order; `relative`: positions seen
     from the gripper) and their sizes."""
     sizes: dict[str, int] = {}
     for one in sets:
-        first = one.demos[0]
         for key in one.default_policy_keys(relative):
-            sizes.setdefault(key, int(feature(first.obs, key).reshape(len(first), -1).shape[1]))
+            sizes.setdefault(key, feature_size(one.demos[0], key))
     proprio = [k for k in PROPRIO_KEYS if k in sizes]
     keys = proprio + sorted(k for k in sizes if k not in proprio)
     return keys, [sizes[k] for k in keys]
