@@ -25,6 +25,7 @@ h5py is imported inside the functions that need it, so importing this module sta
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import re
@@ -277,18 +278,29 @@ def _attr(value):
     return value
 
 
+@contextlib.contextmanager
+def _opened(path: Path):
+    """(the open file, its `data` group) of a demonstration file; DemoError for a missing file, a
+    file that is not HDF5 or one without a `data` group."""
+    import h5py
+
+    if not path.is_file():
+        raise DemoError(f"no demonstration file at {path}")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise DemoError(f"{path}: not an HDF5 file ({exc})") from exc
+    with f:
+        if "data" not in f or not isinstance(f["data"], h5py.Group):
+            raise DemoError(f"{path}: no 'data' group; not a LIBERO/robomimic demonstration file")
+        yield f, f["data"]
+
+
 def file_attributes(path: str | Path) -> dict:
     """The `data` attributes of a demonstration file (JSON ones parsed), without reading its
     demonstrations; DemoError when it is not one."""
-    import h5py
-
-    try:
-        with h5py.File(path, "r") as f:
-            if "data" not in f:
-                raise DemoError(f"{path}: no 'data' group; not a LIBERO/robomimic demonstration file")
-            return {k: _attr(v) for k, v in f["data"].attrs.items()}
-    except OSError as exc:
-        raise DemoError(f"{path}: not an HDF5 file ({exc})") from exc
+    with _opened(Path(path)) as (_, data):
+        return {k: _attr(v) for k, v in data.attrs.items()}
 
 
 def load_demos(path: str | Path, images: bool = False, demos: Sequence[str] | None = None) -> DemoSet:
@@ -301,16 +313,7 @@ def load_demos(path: str | Path, images: bool = False, demos: Sequence[str] | No
     import h5py
 
     path = Path(path)
-    if not path.is_file():
-        raise DemoError(f"no demonstration file at {path}")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise DemoError(f"{path}: not an HDF5 file ({exc})") from exc
-    with f:
-        if "data" not in f or not isinstance(f["data"], h5py.Group):
-            raise DemoError(f"{path}: no 'data' group; not a LIBERO/robomimic demonstration file")
-        data = f["data"]
+    with _opened(path) as (f, data):
         names = sorted((k for k in data if isinstance(data[k], h5py.Group)), key=_natural)
         if demos is not None:
             unknown = sorted(set(demos) - set(names))
