@@ -431,32 +431,39 @@ def _collect_missing_references(
 ) -> dict[int, str]:
     """A reference library for every task in `tasks` that has none in cfg.references. A task
     whose frozen policy succeeded too rarely to fill one goes on without (q_global held at 1,
-    as `eval` runs it), with a warning: task -> why, for the summary. The collection's rounds
-    stay in the run directory, so a resumed run does not try again."""
+    as `eval` runs it), with a warning: task -> why, for the summary. Such a task is not tried
+    again, by a resumed run or a later one, while the collection's record of it
+    (`sim_worker.collect.unfilled_record`) stays in cfg.references."""
     from agentic_exec.method.references import library_filename
-    from sim_worker.collect import CollectConfig, collect_references
+    from sim_worker.collect import CollectConfig, collect_references, read_unfilled
     from sim_worker.rollout import RolloutConfig
 
-    missing = [t for t in tasks if not (cfg.references / library_filename(backend_name, cfg.suite, t)).is_file()]
-    if not missing:
-        return {}
-    what = f"{backend_name} / {cfg.suite} tasks {format_task_range(missing)}"
-    log.info("no reference library for %s: collecting them", what, extra=NOTICE)
-    rollout = RolloutConfig(
-        **common, tasks=missing, run_dir=run.path / "references", seed=cfg.seed + 2, save_episodes=True
-    )
-    rows = collect_references(
-        CollectConfig(rollout=rollout, successes=cfg.reference_successes, out_dir=cfg.references), progress=progress
-    )
+    absent = [t for t in tasks if not (cfg.references / library_filename(backend_name, cfg.suite, t)).is_file()]
+    # A task an earlier collection could not fill is not tried again: its frozen policy
+    # rarely succeeds there, and trying costs hours on long-horizon suites.
+    unfilled = {t: r for t in absent if (r := read_unfilled(cfg.references, backend_name, cfg.suite, t))}
     without = {
-        row["task"]: f"{row['successes']} of {row['attempted']} reference episodes succeeded, "
-        f"{cfg.reference_successes} needed"
-        for row in rows
-        if not row["library"]
+        t: f"{r.get('successes')} of {r.get('attempted')} reference episodes succeeded in an earlier collection, "
+        f"{r.get('needed')} needed; delete {r['path']} to collect again"
+        for t, r in unfilled.items()
     }
-    for task, why in without.items():
+    missing = [t for t in absent if t not in unfilled]
+    if missing:
+        what = f"{backend_name} / {cfg.suite} tasks {format_task_range(missing)}"
+        log.info("no reference library for %s: collecting them", what, extra=NOTICE)
+        rollout = RolloutConfig(
+            **common, tasks=missing, run_dir=run.path / "references", seed=cfg.seed + 2, save_episodes=True
+        )
+        collect = CollectConfig(rollout=rollout, successes=cfg.reference_successes, out_dir=cfg.references)
+        without |= {
+            row["task"]: f"{row['successes']} of {row['attempted']} reference episodes succeeded, "
+            f"{cfg.reference_successes} needed"
+            for row in collect_references(collect, progress=progress)
+            if not row["library"]
+        }
+    for task, why in sorted(without.items()):
         log.warning("%s task %d has no reference library (%s): it runs with q_global held at 1", cfg.suite, task, why)
-    return without
+    return dict(sorted(without.items()))
 
 
 def _train_seed(cfg: TrainConfig) -> int:

@@ -3,12 +3,15 @@ library file per policy x suite x task (docs/method.md#reference-libraries).
 
 Episodes run in rounds through the ordinary rollout (same action server, workers, run
 directory layout) until each task has `successes` successful episodes or `max_episodes` were
-tried; only successes enter a library.
+tried; only successes enter a library. A task that ends short of `successes` leaves a small
+JSON record beside where its library would be (`unfilled_record`), so that `train` does not spend
+another hour on a task its frozen policy never finishes; deleting the record asks for a retry.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import os
@@ -48,6 +51,25 @@ class CollectConfig(Config):
     @property
     def episode_limit(self) -> int:
         return 4 * self.successes if self.max_episodes is None else self.max_episodes
+
+
+def unfilled_record(out_dir: Path, policy: str, suite: str, task: int) -> Path:
+    """Where a collection that could not fill this task's library says so: the library's file
+    name with `.unfilled.json` in place of `.npz`."""
+    from agentic_exec.method.references import library_filename
+
+    return Path(out_dir) / (library_filename(policy, suite, task).removesuffix(".npz") + ".unfilled.json")
+
+
+def read_unfilled(out_dir: Path, policy: str, suite: str, task: int) -> dict | None:
+    """The record of an earlier collection that could not fill this task's library, or None
+    (no record, or one that is not valid JSON: then the task is simply collected again)."""
+    path = unfilled_record(out_dir, policy, suite, task)
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return {**record, "path": str(path)} if isinstance(record, dict) else None
 
 
 def _successful_episodes(run_dir: Path, task: int) -> list[Path]:
@@ -117,8 +139,26 @@ def collect_references(cfg: CollectConfig, progress: bool = True) -> list[dict]:
                 lib.meta["policy_settings"] = dict(meta.settings)
                 path = lib.save(cfg.out_dir)
                 row.update(library=str(path), c=lib.c, alpha=lib.alpha, mean_length=lib.mean_length)
+                unfilled_record(cfg.out_dir, meta.policy_name, base.suite, t).unlink(missing_ok=True)
+            else:
+                _write_unfilled(cfg, meta.policy_name, t, row)
             report.append(row)
         return report
+
+
+def _write_unfilled(cfg: CollectConfig, policy: str, task: int, row: dict) -> None:
+    path = unfilled_record(cfg.out_dir, policy, cfg.rollout.suite, task)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = {
+        "policy": policy,
+        "suite": cfg.rollout.suite,
+        "task": task,
+        "successes": row["successes"],
+        "attempted": row["attempted"],
+        "needed": cfg.successes,
+        "episodes": str(cfg.rollout.run_dir),
+    }
+    path.write_text(json.dumps(record, indent=1) + "\n")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -177,5 +217,9 @@ def _report(cfg: CollectConfig, report: list[dict]) -> int:
     out = report_console()
     out.print(table)
     out.print(f"libraries in {cfg.out_dir}; episodes in {rollout.run_dir}")
+    if any(not r["library"] for r in report):
+        out.print(
+            "tasks without a library are recorded beside the libraries (*.unfilled.json): `train` runs them without one"
+        )
     missing = [r["task"] for r in report if not r["library"]]
     return 1 if missing else 0

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from agentic_exec.method.references import ReferenceLibrary
-from sim_worker.collect import CollectConfig, collect_references
+from sim_worker.collect import CollectConfig, collect_references, read_unfilled, unfilled_record
 from sim_worker.rollout import RolloutConfig
 
 pytestmark = pytest.mark.slow
@@ -17,8 +17,12 @@ def test_successful_expert_episodes_become_a_loadable_library(tmp_path):
     rollout = RolloutConfig(
         tasks=[0], workers=0, backend="scripted", backend_options={"noise": 0.0}, run_dir=tmp_path / "run"
     )
+    stale = unfilled_record(tmp_path / "refs", "scripted", "libero_spatial", 0)  # from an earlier, failed collection
+    stale.parent.mkdir()
+    stale.write_text('{"successes": 0, "attempted": 8, "needed": 2}')
     (row,) = collect_references(CollectConfig(rollout=rollout, successes=2, out_dir=tmp_path / "refs"), progress=False)
     assert row["successes"] >= 2 and row["library"]
+    assert not stale.exists()  # the library is there now
     lib = ReferenceLibrary.find(tmp_path / "refs", "scripted", "libero_spatial", 0)
     assert len(lib.lengths) == 2 and lib.c > 0 and lib.alpha > 0
     assert lib.meta["policy_settings"]["noise"] in ("0.0", "0")
@@ -56,7 +60,10 @@ def test_a_policy_that_never_succeeds_writes_no_library(tmp_path):
     )  # fmt: skip
     assert result.returncode == 1, result.stderr
     assert "too few successes" in result.stdout and "Traceback" not in result.stderr
-    assert not (tmp_path / "refs").exists() or not list((tmp_path / "refs").iterdir())
+    assert not list((tmp_path / "refs").glob("*.npz"))
+    record = read_unfilled(tmp_path / "refs", "constant", "libero_spatial", 1)  # so that `train` does not retry it
+    assert record is not None and (record["successes"], record["attempted"], record["needed"]) == (0, 2, 2)
+    assert record["path"].endswith("constant__libero_spatial__task01.unfilled.json")
 
 
 def test_bad_settings_are_refused(tmp_path):

@@ -295,3 +295,9 @@ def test_a_task_whose_policy_never_fills_a_library_trains_without_one_and_says_s
         len(p.read_text().splitlines()) for p in (tmp_path / "run" / "references").glob("round*/episodes.jsonl")
     )
     assert tried == 8
+    # A second run on the same libraries does not try the task again: the collection's record says why.
+    again = run_train(cfg.replace(run_dir=tmp_path / "run2"), progress=False)
+    assert not (tmp_path / "run2" / "references").exists()
+    why = again["without_library"]["0"]
+    assert why.startswith("0 of 8 reference episodes succeeded in an earlier collection, 2 needed; delete ")
+    assert why.endswith("scripted__libero_spatial__task00.unfilled.json to collect again")
