@@ -217,9 +217,10 @@ def _report(cfg: CollectConfig, report: list[dict]) -> int:
     out = report_console()
     out.print(table)
     out.print(f"libraries in {cfg.out_dir}; episodes in {rollout.run_dir}")
-    if any(not r["library"] for r in report):
-        out.print(
-            "tasks without a library are recorded beside the libraries (*.unfilled.json): `train` runs them without one"
-        )
     missing = [r["task"] for r in report if not r["library"]]
+    if missing:
+        out.print(
+            "a task without a library is recorded beside the libraries (*.unfilled.json): `train` runs it "
+            "without one and does not collect it again; delete the record to retry"
+        )
     return 1 if missing else 0
