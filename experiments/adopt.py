@@ -1,4 +1,5 @@
-"""A train run's paired evaluation as cells of an `eval` grid (`agentic-exec eval --adopt RUN`).
+"""Another run's episodes as cells of an `eval` grid (`agentic-exec eval --adopt RUN`): a train
+run's paired evaluation, or the cells of another `eval` run directory.
 
 `agentic-exec train` ends with a paired evaluation of its learned policy and its baselines on
 the episodes `eval` plans too (initial states 0 .., seeds from the same base seed), in rollout
@@ -8,6 +9,10 @@ second time. A directory is adopted only into a cell that holds no episodes yet 
 rollout would have the same identity (suite, seed, disturbance, frozen policy and its options,
 recovery, step budget, reference libraries); the learned policy's cell is the supervisor whose
 checkpoint file has the run's policy.safetensors bytes, wherever it lies.
+
+An `eval` run directory (one with eval_config.json) gives its cells the same way, each to the
+cell with its rollout's identity and supervisor (a checkpoint matched by its bytes): a grid run
+in parts, by suite or on two machines, becomes one table without copying directories by hand.
 """
 
 from __future__ import annotations
@@ -17,7 +22,16 @@ import json
 import shutil
 from pathlib import Path
 
-from experiments.grid import Cell, EvalConfig, cell_dir, cell_rollout, supervisor_name, supervisor_target
+from experiments.grid import (
+    CONFIG_FILE,
+    POLICY_NAMES,
+    Cell,
+    EvalConfig,
+    cell_dir,
+    cell_rollout,
+    supervisor_name,
+    supervisor_target,
+)
 from sim_worker.rollout import RUN_IDENTITY
 
 #: The train run's directory of its learned policy's evaluation (the others are named by baseline).
@@ -27,13 +41,27 @@ LEARNED = "learned"
 IDENTITY = (*(k for k in RUN_IDENTITY if k != "supervisor"), "backend")
 
 
-def adopt_problems(runs: list[Path]) -> list[str]:
-    """What is wrong with `--adopt`: a directory that is not a finished train run."""
-    return [
-        f"adopt {run}: not a finished train run (no policy.safetensors and eval/ in it)"
-        for run in runs
-        if not (run / "policy.safetensors").is_file() or not (run / "eval").is_dir()
-    ]
+def _is_train_run(run: Path) -> bool:
+    return (run / "policy.safetensors").is_file() and (run / "eval").is_dir()
+
+
+def _is_grid(run: Path) -> bool:
+    return (run / CONFIG_FILE).is_file()
+
+
+def adopt_problems(runs: list[Path], run_dir: Path | None = None) -> list[str]:
+    """What is wrong with `--adopt`: a directory that is neither a finished train run nor an
+    `eval` run directory, or the grid's own directory."""
+    problems = []
+    for run in runs:
+        if run_dir is not None and _same_dir(run, run_dir):
+            problems.append(f"adopt {run}: that is this grid's own run directory")
+        elif not (_is_train_run(run) or _is_grid(run)):
+            problems.append(
+                f"adopt {run}: not a finished train run (no policy.safetensors and eval/ in it) "
+                f"and not an eval run directory (no {CONFIG_FILE})"
+            )
+    return problems
 
 
 def _digest(path: Path) -> str:
@@ -46,15 +74,32 @@ def _same_dir(a: str | Path | None, b: str | Path | None) -> bool:
     return Path(a).resolve() == Path(b).resolve()
 
 
-def _supervisor(cfg: EvalConfig, policy: str, checkpoint: str, suite: str) -> str | None:
-    """The grid's supervisor spec a train run's eval/<setting>/<policy> on `suite` belongs to, or None."""
-    if policy != LEARNED:
-        return policy if policy in cfg.supervisors else None
+def _supervisor(cfg: EvalConfig, who: str, suite: str) -> str | None:
+    """The grid's supervisor spec for a rollout's supervisor `who` on `suite` (a fixed policy's
+    name, or `sha256:<digest>` of its checkpoint), or None."""
+    if not who.startswith("sha256:"):
+        return who if who in cfg.supervisors else None
     for spec in cfg.supervisors:
         target = Path(supervisor_target(spec, suite))
-        if target.suffix == ".safetensors" and target.is_file() and _digest(target) == checkpoint:
+        if target.suffix == ".safetensors" and target.is_file() and "sha256:" + _digest(target) == who:
             return spec
     return None
+
+
+def _sources(run: Path) -> list[tuple[Path, str, str]]:
+    """(rollout directory, setting, its supervisor as `_supervisor` takes it) for every rollout
+    with episodes that `run` offers; a checkpoint that is not on this machine is named as it was."""
+    if _is_train_run(run):
+        learned = "sha256:" + _digest(run / "policy.safetensors")
+        dirs = sorted(p for p in (run / "eval").glob("*/*") if p.is_dir())
+        return [(d, d.parent.name, learned if d.name == LEARNED else d.name) for d in dirs]
+    out = []
+    for d in sorted(p for p in run.glob("*/*/*/*") if (p / "config.json").is_file()):
+        who = str(json.loads((d / "config.json").read_text()).get("supervisor", ""))
+        if who not in POLICY_NAMES and Path(who).is_file():
+            who = "sha256:" + _digest(Path(who))
+        out.append((d, d.parent.parent.name, who))
+    return out
 
 
 def _cell(cfg: EvalConfig, source: dict, setting: str, supervisor: str) -> tuple[Cell | None, str]:
@@ -76,23 +121,22 @@ def _cell(cfg: EvalConfig, source: dict, setting: str, supervisor: str) -> tuple
 
 
 def adopt(cfg: EvalConfig) -> list[str]:
-    """Copy every adoptable rollout of `cfg.adopt`'s train runs into its empty cell; one line per
-    rollout saying what happened. ValueError when a run's evaluations fit none of the grid's cells."""
+    """Copy every adoptable rollout of `cfg.adopt`'s runs into its empty cell; one line per
+    rollout saying what happened. ValueError when a run's rollouts fit none of the grid's cells."""
     from sim_worker.run_dir import RunDir
 
     lines = []
     for run in cfg.adopt:
-        checkpoint = _digest(run / "policy.safetensors")
         fitted, skipped = 0, []
-        for source_dir in sorted(p for p in (run / "eval").glob("*/*") if p.is_dir()):
-            setting, policy = source_dir.parent.name, source_dir.name
+        for source_dir, setting, who in _sources(run):
             source = RunDir(source_dir)
             if setting not in cfg.settings or not source.episodes_log.exists() or not source.config.exists():
                 continue
             settings = json.loads(source.config.read_text())
-            supervisor = _supervisor(cfg, policy, checkpoint, settings.get("suite", ""))
+            supervisor = _supervisor(cfg, who, settings.get("suite", ""))
             if supervisor is None:
-                skipped.append(f"{source_dir}: no supervisor of this grid is {policy!r} (its checkpoint?)")
+                what = "its checkpoint" if who.startswith("sha256:") else repr(who)
+                skipped.append(f"{source_dir}: no supervisor of this grid is {what}")
                 continue
             cell, why = _cell(cfg, settings, setting, supervisor)
             if cell is None:
@@ -111,6 +155,6 @@ def adopt(cfg: EvalConfig) -> list[str]:
             episodes = len(target.episodes_log.read_text().splitlines())
             lines.append(f"{source_dir}: {episodes} episodes adopted as {supervisor_name(supervisor)} / {setting}")
         if not fitted:
-            raise ValueError(f"adopt {run}: none of its evaluations fits this grid: " + "; ".join(skipped))
+            raise ValueError(f"adopt {run}: none of its rollouts fits this grid: " + "; ".join(skipped))
         lines += [f"not adopted: {s}" for s in skipped]
     return lines

@@ -44,7 +44,7 @@ def _text_options() -> dict:
         "adopt": TextOption(
             lambda text: [Path(p) for p in comma_separated(text)],
             lambda runs: ",".join(map(str, runs)) or "none",
-            metavar="TRAIN_RUN[,...]",
+            metavar="RUN_DIR[,...]",
         ),
     }
 

@@ -172,10 +172,11 @@ class EvalConfig(Config):
     training_window: int = Field(default=1, ge=1)
     """Figure 5: metrics rows (trainer updates or DAgger rounds) in each run's running mean."""
     adopt: list[Path] = Field(default_factory=list)
-    """Train run directories whose paired evaluation becomes this grid's cells instead of being run
-    again (docs/evaluation.md): RUN/eval/<setting>/learned goes to the supervisor whose checkpoint has
-    the run's policy.safetensors bytes, RUN/eval/<setting>/<baseline> to that baseline; only into
-    empty cells with the same suite, seed, frozen policy, recovery and reference libraries."""
+    """Train run directories whose paired evaluation, or other `eval` run directories whose cells,
+    become this grid's cells instead of being run again (docs/evaluation.md): RUN/eval/<setting>/learned
+    goes to the supervisor whose checkpoint has the run's policy.safetensors bytes, a baseline to that
+    baseline, another grid's cell to the cell of its supervisor; only into empty cells with the same
+    suite, seed, frozen policy, recovery and reference libraries."""
 
     def selection(self) -> dict[str, list[int]]:
         """Suite -> task indices (`parse_selection` of suites and tasks)."""
@@ -220,7 +221,7 @@ class EvalConfig(Config):
             problems.append(f"supervisor names must be unique (name checkpoints NAME=PATH): {sup_names}")
         from experiments.adopt import adopt_problems
 
-        return problems + training_problems(self.training) + adopt_problems(self.adopt)
+        return problems + training_problems(self.training) + adopt_problems(self.adopt, self.run_dir)
 
     def baseline(self) -> str | None:
         """The supervisor of the "w/o" column: always-execute when it runs."""

@@ -104,3 +104,10 @@ def test_eval_stops_resumes_and_writes_table_one_and_figure_six(tmp_path):
     figure7 = json.loads((cfg.run_dir / "figure7.json").read_text())["pooled"]
     recoveries = sum(len(figure7["oracle"][m]) for m in ("RETRY", "REPAIR", "RESET"))
     assert recoveries == decisions and len(figure7["always-execute"]["EXECUTE"]) > 0
+
+    # Another grid takes this one's cells (`--adopt RUN_DIR`): nothing is simulated again, the
+    # table is the same, and the episodes are this run's.
+    merged_cfg = cfg.replace(run_dir=tmp_path / "merged", adopt=[cfg.run_dir])
+    merged = run_eval(merged_cfg, progress=False, until=lambda: pytest.fail("an adopted episode ran again"))
+    assert merged["complete"] and len(merged["adopted"]) == len(cells)
+    assert merged["table"]["rows"] == table["rows"]

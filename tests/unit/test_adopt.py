@@ -75,7 +75,7 @@ def test_another_checkpoint_or_other_settings_are_not_adopted_and_say_why(tmp_pa
     other.write_bytes(b"weights")
     lines = adopt(grid(tmp_path, other))  # the baseline still fits, the learned policy does not
     assert lines[0].endswith("4 episodes adopted as always-execute / disturbance")
-    assert "not adopted" in lines[1] and "'learned'" in lines[1]
+    assert "not adopted" in lines[1] and "learned: no supervisor of this grid is its checkpoint" in lines[1]
 
 
 @pytest.mark.parametrize(
@@ -97,8 +97,10 @@ def test_other_reference_libraries_are_other_settings(tmp_path):
 def test_a_directory_that_is_no_finished_train_run_is_a_config_problem(tmp_path):
     (tmp_path / "train").mkdir()
     (tmp_path / "ckpt.safetensors").write_bytes(b"w")
-    with pytest.raises(ValueError, match="not a finished train run"):
+    with pytest.raises(ValueError, match="not a finished train run .* and not an eval run directory"):
         grid(tmp_path, tmp_path / "ckpt.safetensors")
+    with pytest.raises(ValueError, match="this grid's own run directory"):
+        grid(tmp_path, tmp_path / "ckpt.safetensors", adopt=[tmp_path / "table1"])
 
 
 def test_the_command_table_one_prints_gives_back_the_config(tmp_path):
@@ -135,3 +137,58 @@ def test_a_checkpoint_per_suite_takes_the_runs_learned_cell_of_its_suite(tmp_pat
         (cell_dir(cfg.run_dir, "nr", "disturbance", "suite", "libero_spatial") / "config.json").read_text()
     )
     assert moved["supervisor"] == str(policies / "libero_spatial.safetensors")
+
+
+def test_another_eval_run_directorys_cells_join_the_grid(tmp_path):
+    """A grid run in parts: the cells of one suite's eval run directory join the table of the
+    others, each into the cell of its supervisor (a checkpoint matched by its bytes), with the
+    grid's own frozen policy name; a cell of a supervisor the table does not have stays out, with the reason."""
+    from experiments.grid import write_config
+
+    checkpoint = tmp_path / "policies" / "suite.safetensors"
+    checkpoint.parent.mkdir()
+    checkpoint.write_bytes(b"weights")
+    (tmp_path / "references").mkdir()
+    part = grid(
+        tmp_path,
+        checkpoint,
+        adopt=[],
+        run_dir=tmp_path / "part",
+        frozen=[FrozenPolicy.parse("other=scripted,recover=false")],
+    )
+    write_config(part)
+    ids = planned_ids(part, "libero_spatial")
+    for supervisor in part.supervisors:
+        cell = (part.frozen[0], "disturbance", supervisor, "libero_spatial")
+        out = cell_dir(part.run_dir, "other", "disturbance", supervisor, "libero_spatial")
+        out.mkdir(parents=True)
+        (out / "config.json").write_text(json.dumps(cell_rollout(part, cell).to_dict()))
+        rows = [{"episode_id": e, "success": True, "policy": supervisor} for e in ids]
+        (out / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    stray = cell_dir(part.run_dir, "other", "disturbance", "threshold", "libero_spatial")  # not in the table
+    stray.mkdir(parents=True)
+    rollout = cell_rollout(part, (part.frozen[0], "disturbance", "threshold", "libero_spatial")).to_dict()
+    (stray / "config.json").write_text(json.dumps(rollout))
+    (stray / "episodes.jsonl").write_text(json.dumps({"episode_id": ids[0], "success": False}) + "\n")
+
+    copied = tmp_path / "elsewhere.safetensors"  # the table names the same checkpoint by another path
+    copied.write_bytes(b"weights")
+    cfg = grid(tmp_path, copied, adopt=[part.run_dir])
+    lines = adopt(cfg)
+    assert sorted(line.rsplit(" as ", 1)[1] for line in lines if "adopted as" in line) == [
+        "always-execute / disturbance",
+        "suite / disturbance",
+    ]
+    assert any(
+        line.startswith("not adopted: ") and "no supervisor of this grid is 'threshold'" in line for line in lines
+    )
+    for supervisor in cfg.supervisors:
+        rows = cell_episodes(cfg, (cfg.frozen[0], "disturbance", supervisor, "libero_spatial"))
+        assert [r["episode_id"] for r in rows] == ids and {r["policy"] for r in rows} != {None}
+    moved = json.loads(
+        (cell_dir(cfg.run_dir, "nr", "disturbance", "suite", "libero_spatial") / "config.json").read_text()
+    )
+    assert moved["supervisor"] == str(copied) and moved["adopted_from"].endswith(
+        "other/disturbance/suite/libero_spatial"
+    )
+    assert [line for line in adopt(cfg) if "adopted as" in line] == []  # the grid's own now
