@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 from agentic_exec import __version__
 
@@ -44,8 +46,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _exit_on_sigterm() -> None:
+    """SIGTERM (`kill`, `docker stop`, a batch scheduler's time limit) ends a command as Ctrl-C
+    does: its `finally` blocks run, so the processes it started are stopped instead of left
+    running, and what it did is recorded (`eval` adds the run's wall time). Servers install
+    their own handlers (graceful gRPC shutdown) over this one."""
+
+    def stop(signum, frame):
+        raise SystemExit(128 + signum)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, stop)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _exit_on_sigterm()
     return importlib.import_module(COMMANDS[args.command]).run(args)
 
 
