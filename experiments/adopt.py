@@ -86,19 +86,31 @@ def _supervisor(cfg: EvalConfig, who: str, suite: str) -> str | None:
     return None
 
 
-def _sources(run: Path) -> list[tuple[Path, str, str]]:
-    """(rollout directory, setting, its supervisor as `_supervisor` takes it) for every rollout
-    with episodes that `run` offers; a checkpoint that is not on this machine is named as it was."""
-    if _is_train_run(run):
+def _sources(run: Path) -> list[tuple[Path, str, dict, str]]:
+    """(rollout directory, setting, its config.json, its supervisor as `_supervisor` takes it) for
+    every rollout with episodes that `run` offers; a checkpoint that is not on this machine is
+    named as it was."""
+    from sim_worker.run_dir import RunDir
+
+    train = _is_train_run(run)
+    if train:
         learned = "sha256:" + _digest(run / "policy.safetensors")
-        dirs = sorted(p for p in (run / "eval").glob("*/*") if p.is_dir())
-        return [(d, d.parent.name, learned if d.name == LEARNED else d.name) for d in dirs]
+        dirs = [(d, d.parent.name) for d in sorted((run / "eval").glob("*/*")) if d.is_dir()]
+    else:
+        dirs = [(d, d.parent.parent.name) for d in sorted(run.glob("*/*/*/*")) if d.is_dir()]
     out = []
-    for d in sorted(p for p in run.glob("*/*/*/*") if (p / "config.json").is_file()):
-        who = str(json.loads((d / "config.json").read_text()).get("supervisor", ""))
-        if who not in POLICY_NAMES and Path(who).is_file():
-            who = "sha256:" + _digest(Path(who))
-        out.append((d, d.parent.parent.name, who))
+    for d, setting in dirs:
+        source = RunDir(d)
+        if not source.episodes_log.exists() or not source.config.exists():
+            continue
+        settings = json.loads(source.config.read_text())
+        if train:
+            who = learned if d.name == LEARNED else d.name
+        else:
+            who = str(settings.get("supervisor", ""))
+            if who not in POLICY_NAMES and Path(who).is_file():
+                who = "sha256:" + _digest(Path(who))
+        out.append((d, setting, settings, who))
     return out
 
 
@@ -128,11 +140,9 @@ def adopt(cfg: EvalConfig) -> list[str]:
     lines = []
     for run in cfg.adopt:
         fitted, skipped = 0, []
-        for source_dir, setting, who in _sources(run):
-            source = RunDir(source_dir)
-            if setting not in cfg.settings or not source.episodes_log.exists() or not source.config.exists():
+        for source_dir, setting, settings, who in _sources(run):
+            if setting not in cfg.settings:
                 continue
-            settings = json.loads(source.config.read_text())
             supervisor = _supervisor(cfg, who, settings.get("suite", ""))
             if supervisor is None:
                 what = "its checkpoint" if who.startswith("sha256:") else repr(who)

@@ -461,9 +461,10 @@ def _collect_missing_references(
             for row in collect_references(collect, progress=progress)
             if not row["library"]
         }
-    for task, why in sorted(without.items()):
+    without = dict(sorted(without.items()))
+    for task, why in without.items():
         log.warning("%s task %d has no reference library (%s): it runs with q_global held at 1", cfg.suite, task, why)
-    return dict(sorted(without.items()))
+    return without
 
 
 def _train_seed(cfg: TrainConfig) -> int:
