@@ -43,18 +43,21 @@ def test_a_terminated_eval_stops_its_workers_and_records_its_wall_time(tmp_path)
     )  # fmt: skip
     deadline = time.monotonic() + 120
     workers: set[int] = set()
-    while time.monotonic() < deadline and not workers:  # the simulation worker, started by the rollout
-        time.sleep(0.5)
-        workers = {c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()}
-    assert workers, "no worker process started"
-    time.sleep(3)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 128 + signal.SIGTERM
-    assert "Traceback" not in err
-    time.sleep(2)
-    assert not [w for w in workers if _alive(w)], "a worker outlived the command"
-    assert float((run / "wall_s.txt").read_text()) > 0
-    for w in workers:  # never leave one behind, whatever the asserts said
-        if _alive(w):
-            os.kill(w, signal.SIGKILL)
+    try:
+        while time.monotonic() < deadline and not workers:  # the simulation worker, started by the rollout
+            time.sleep(0.5)
+            workers = {c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()}
+        assert workers, "no worker process started"
+        time.sleep(3)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 128 + signal.SIGTERM
+        assert "Traceback" not in err
+        time.sleep(2)
+        assert not [w for w in workers if _alive(w)], "a worker outlived the command"
+        assert float((run / "wall_s.txt").read_text()) > 0
+    finally:  # never leave a process behind, whatever the asserts said
+        for pid in {proc.pid, *workers}:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        proc.wait(timeout=60)
